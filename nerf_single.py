@@ -1,0 +1,775 @@
+"""mini-NeRF: a single-file, faithful NeRF (Mildenhall et al., 2020) in PyTorch.
+
+    python nerf_single.py                              # train lego with the paper's settings
+    python nerf_single.py train --res 100 --W 128      # any Config field: --name value
+    python nerf_single.py train --resume checkpoints/lego/latest.pt
+    python nerf_single.py eval   --checkpoint checkpoints/lego/latest.pt
+    python nerf_single.py render --checkpoint checkpoints/lego/latest.pt --n_frames 120
+
+Read top to bottom: Config, device and precision, data, rays, positional encoding, the MLP,
+volume rendering, hierarchical sampling, render_rays, EMA and the LR schedule, metrics,
+files, train / eval / render, and the command line.
+"""
+import json
+import math
+import os
+import sys
+import time
+from copy import deepcopy
+from dataclasses import asdict, dataclass, fields
+
+import imageio.v2 as imageio
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from tqdm import tqdm
+
+
+# ----------------------------------------------------------------------------- Config
+@dataclass
+class Config:
+    # data: a scene in the NeRF Blender format
+    scene_dir: str = "data/nerf_synthetic/lego"
+    res: int = 400                # image width in pixels for training and evaluation
+    white_bkgd: bool = True       # Blender scenes are rendered on transparency
+    testskip: int = 8             # evaluate on every testskip-th test view
+    near: float = 2.0
+    far: float = 6.0
+    # model (paper, Appendix A)
+    L_pos: int = 10               # frequencies of gamma(x): 3 + 6*10 = 63 inputs
+    L_dir: int = 4                # frequencies of gamma(d): 3 + 6*4 = 27 inputs
+    D: int = 8                    # layers of the position trunk
+    W: int = 256                  # their width
+    skip: int = 4                 # gamma(x) is concatenated again after this layer
+    N_coarse: int = 64            # stratified samples per ray
+    N_fine: int = 128             # extra importance samples per ray
+    # optimisation
+    batch_rays: int = 4096
+    lr: float = 5e-4
+    warmup_iters: int = 1000
+    lr_decay: int = 250           # the LR falls 10x every lr_decay thousand iterations
+    n_iters: int = 200_000
+    time_budget: float = 0.0      # also stop after this many seconds of training (0: none)
+    ema_decay: float = 0.9999     # EMA weights are the ones evaluated and rendered
+    precrop_iters: int = 500      # first iterations sample only the image centre ...
+    precrop_frac: float = 0.5     # ... this fraction of it, so white scenes do not collapse
+    collapse_check: int = 2000    # warn if train PSNR is still at background level here
+    # device and precision
+    device: str = "auto"          # auto (cuda, then mps, then cpu) | cuda | mps | cpu
+    precision: str = "auto"       # auto (fp16 on cuda, else bf16) | fp32 | bf16 | fp16
+    seed: int = 0
+    chunk: int = 8192             # rays per forward pass when rendering whole images
+    # run: files go to out_dir/run_name (run_name defaults to the scene's folder name)
+    out_dir: str = "checkpoints"
+    run_name: str = ""
+    i_print: int = 100
+    i_test: int = 10_000
+    i_video: int = 100_000
+    i_save: int = 10_000
+
+
+class UserError(Exception):
+    """Bad input from the user: reported as one line, exit code 2, no traceback."""
+
+
+def check_config(cfg):
+    checks = [
+        (cfg.near > 0 and cfg.far > cfg.near, f"need 0 < near < far, got near={cfg.near} far={cfg.far}"),
+        (cfg.N_coarse >= 2, f"N_coarse must be at least 2, got {cfg.N_coarse}"),
+        (cfg.N_fine >= 1, f"N_fine must be at least 1, got {cfg.N_fine}"),
+        (cfg.res >= 1, f"res must be positive, got {cfg.res}"),
+        (cfg.batch_rays >= 1, f"batch_rays must be positive, got {cfg.batch_rays}"),
+        (cfg.chunk >= 1, f"chunk must be positive, got {cfg.chunk}"),
+        (cfg.testskip >= 1, f"testskip must be at least 1, got {cfg.testskip}"),
+        (cfg.D >= 1 and cfg.W >= 2, f"need D >= 1 and W >= 2, got D={cfg.D} W={cfg.W}"),
+        (0 <= cfg.skip < cfg.D, f"skip must be a layer index below D={cfg.D}, got {cfg.skip}"),
+        (cfg.L_pos >= 0 and cfg.L_dir >= 0, "L_pos and L_dir must be non-negative"),
+        (0.0 <= cfg.ema_decay < 1.0, f"ema_decay must be in [0, 1), got {cfg.ema_decay}"),
+        (0.0 < cfg.precrop_frac <= 1.0, f"precrop_frac must be in (0, 1], got {cfg.precrop_frac}"),
+        (cfg.lr > 0 and cfg.lr_decay > 0, "lr and lr_decay must be positive"),
+        (min(cfg.i_print, cfg.i_test, cfg.i_video, cfg.i_save) >= 1, "i_print, i_test, i_video, i_save must be positive"),
+        (cfg.device in ("auto", "cuda", "mps", "cpu"), f"device must be auto, cuda, mps or cpu, got {cfg.device!r}"),
+        (cfg.precision in ("auto", "fp32", "bf16", "fp16"), f"precision must be auto, fp32, bf16 or fp16, got {cfg.precision!r}"),
+    ]
+    for ok, msg in checks:
+        if not ok:
+            raise UserError(msg)
+
+
+# ----------------------------------------------------------------------------- device and precision
+def pick_device(name):
+    if name == "auto":
+        if torch.cuda.is_available():
+            return torch.device("cuda")
+        if torch.backends.mps.is_available():
+            return torch.device("mps")
+        return torch.device("cpu")
+    if (name == "cuda" and not torch.cuda.is_available()) or (name == "mps" and not torch.backends.mps.is_available()):
+        raise UserError(f"device {name!r} was asked for but is not available here")
+    return torch.device(name)
+
+
+def pick_precision(name, device):
+    """The autocast dtype, or None for fp32. The MLP's matrix products run in it; the
+    encoding, volume rendering, sampling and the loss always stay in fp32."""
+    if name == "auto":
+        name = "fp16" if device.type == "cuda" else "bf16"
+    return {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[name]
+
+
+def autocast(device, dtype):
+    return torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None)
+
+
+# ----------------------------------------------------------------------------- data
+@dataclass
+class Views:
+    """One split of a scene: images composited on the background, cameras, intrinsics."""
+    images: torch.Tensor   # [N, H, W, 3] float in [0, 1]
+    alphas: torch.Tensor   # [N, H, W]
+    poses: torch.Tensor    # [N, 4, 4] camera-to-world, OpenGL convention (camera looks down -z)
+    focal: tuple           # (fx, fy) in pixels
+    center: tuple          # (cx, cy) principal point in pixels
+
+    @property
+    def H(self):
+        return self.images.shape[1]
+
+    @property
+    def W(self):
+        return self.images.shape[2]
+
+
+def load_blender(scene_dir, split, res, white_bkgd=True, skip=1):
+    """Read transforms_<split>.json and its RGBA PNGs, composite straight alpha on the
+    background (rgb*a + bg*(1-a)) and area-downsample to width `res`. Compositing before
+    downsampling is the premultiplied-correct order; a scene already at width `res` is
+    left untouched, so a 400x400 copy is not halved again."""
+    path = os.path.join(scene_dir, f"transforms_{split}.json")
+    if not os.path.isdir(scene_dir):
+        raise UserError(f"scene directory {scene_dir!r} not found: download the NeRF synthetic "
+                        f"scenes and put lego there (data/README.md explains the layout)")
+    if not os.path.isfile(path):
+        raise UserError(f"{path} not found: a Blender scene needs transforms_{{train,val,test}}.json")
+    with open(path) as f:
+        meta = json.load(f)
+    frames = meta["frames"][::skip]
+    rgba = []
+    for frame in frames:
+        fname = os.path.join(scene_dir, frame["file_path"])
+        if not os.path.splitext(fname)[1]:
+            fname += ".png"
+        img = imageio.imread(fname)
+        rgba.append(torch.from_numpy(np.asarray(img, dtype=np.float32) / np.iinfo(img.dtype).max))
+    rgba = torch.stack(rgba)                                        # [N, H0, W0, 4]
+    alpha = rgba[..., 3:]
+    bg = 1.0 if white_bkgd else 0.0
+    rgb = rgba[..., :3] * alpha + bg * (1.0 - alpha)
+    H0, W0 = rgba.shape[1:3]
+    if res > W0:
+        raise UserError(f"res={res} is larger than the images' width {W0}: no upsampling")
+    H = round(H0 * res / W0)
+    if res != W0:
+        x = torch.cat([rgb, alpha], -1).permute(0, 3, 1, 2)
+        x = F.interpolate(x, size=(H, res), mode="area").permute(0, 2, 3, 1)
+        rgb, alpha = x[..., :3], x[..., 3:]
+    focal = 0.5 * res / math.tan(0.5 * meta["camera_angle_x"])  # the angle holds at any size
+    poses = torch.tensor([fr["transform_matrix"] for fr in frames], dtype=torch.float32)
+    return Views(rgb.contiguous(), alpha[..., 0].contiguous(), poses, (focal, focal), (res / 2, H / 2))
+
+
+# ----------------------------------------------------------------------------- rays
+def pixel_rays(i, j, focal, center, c2w):
+    """Rays through the centres of pixels (column i, row j). Camera space is OpenGL's:
+    x right, y up, looking down -z; `c2w` [..., 4, 4] rotates and places them in the world."""
+    fx, fy = focal
+    cx, cy = center
+    dirs = torch.stack([(i + 0.5 - cx) / fx, -(j + 0.5 - cy) / fy, -torch.ones_like(i)], -1)
+    rays_d = (c2w[..., :3, :3] @ dirs[..., None])[..., 0]
+    rays_o = c2w[..., :3, 3].expand_as(rays_d)
+    return rays_o, rays_d
+
+
+def get_rays(H, W, focal, c2w, center=None):
+    """All H*W rays of one camera, [H, W, 3] each. `focal` is f or (fx, fy); the principal
+    point defaults to the image centre."""
+    focal = (focal, focal) if isinstance(focal, (int, float)) else focal
+    j, i = torch.meshgrid(torch.arange(H, dtype=torch.float32, device=c2w.device),
+                          torch.arange(W, dtype=torch.float32, device=c2w.device), indexing="ij")
+    return pixel_rays(i, j, focal, center or (W / 2, H / 2), c2w)
+
+
+def pose_spherical(theta, phi, radius):
+    """Camera-to-world of a camera on a sphere of `radius` looking at the origin, at
+    azimuth `theta` and elevation `phi` (degrees), in the Blender scenes' world frame (z up)."""
+    th, ph = math.radians(theta), math.radians(phi)
+    trans = torch.tensor([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, radius], [0, 0, 0, 1]], dtype=torch.float32)
+    rot_phi = torch.tensor([[1, 0, 0, 0], [0, math.cos(ph), -math.sin(ph), 0],
+                            [0, math.sin(ph), math.cos(ph), 0], [0, 0, 0, 1]], dtype=torch.float32)
+    rot_theta = torch.tensor([[math.cos(th), 0, -math.sin(th), 0], [0, 1, 0, 0],
+                              [math.sin(th), 0, math.cos(th), 0], [0, 0, 0, 1]], dtype=torch.float32)
+    blender = torch.tensor([[-1, 0, 0, 0], [0, 0, 1, 0], [0, 1, 0, 0], [0, 0, 0, 1]], dtype=torch.float32)
+    return blender @ rot_theta @ rot_phi @ trans
+
+
+# ----------------------------------------------------------------------------- positional encoding
+def positional_encoding(x, L):
+    """gamma(x) = (x, sin(2^0 x), cos(2^0 x), ..., sin(2^{L-1} x), cos(2^{L-1} x)), [..., 3 + 6L].
+
+    The frequencies are 2^k without the paper's pi, as in the original code: scene points
+    reach |x| ~ 4, so the lowest frequency still spans the scene without wrapping. Always
+    computed in fp32: at L=10, 2^9 x needs more mantissa than bf16 or fp16 has."""
+    with torch.autocast(x.device.type, enabled=False):
+        x = x.float()
+        freqs = 2.0 ** torch.arange(L, dtype=torch.float32, device=x.device)
+        xf = x[..., None, :] * freqs[:, None]                       # [..., L, 3]
+        enc = torch.stack([torch.sin(xf), torch.cos(xf)], -2)       # [..., L, 2, 3]
+        return torch.cat([x, enc.flatten(-3)], -1)
+
+
+# ----------------------------------------------------------------------------- the NeRF MLP
+class NeRF(nn.Module):
+    """F(x, d) -> (c, sigma). sigma depends on position only; colour also on direction."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.L_pos, self.L_dir, self.skip = cfg.L_pos, cfg.L_dir, cfg.skip
+        pos_ch, dir_ch = 3 + 6 * cfg.L_pos, 3 + 6 * cfg.L_dir
+        self.pts_layers = nn.ModuleList(
+            nn.Linear(pos_ch if i == 0 else cfg.W + (pos_ch if i == cfg.skip + 1 else 0), cfg.W)
+            for i in range(cfg.D))
+        self.sigma_layer = nn.Linear(cfg.W, 1)
+        self.feature_layer = nn.Linear(cfg.W, cfg.W)
+        self.dir_layer = nn.Linear(cfg.W + dir_ch, cfg.W // 2)
+        self.rgb_layer = nn.Linear(cfg.W // 2, 3)
+
+    def trunk(self, x):
+        g = positional_encoding(x, self.L_pos)
+        h = g
+        for i, layer in enumerate(self.pts_layers):
+            h = F.relu(layer(h))
+            if i == self.skip:
+                h = torch.cat([h, g.to(h.dtype)], -1)
+        return h
+
+    def forward(self, x, d):
+        """x: [..., 3] points; d: unit view directions broadcastable to x (one per ray is
+        enough: it is encoded once and shared by the ray's samples). Returns raw [..., 4] =
+        (rgb logits, sigma before ReLU)."""
+        h = self.trunk(x)
+        sigma = self.sigma_layer(h)
+        feature = self.feature_layer(h)
+        gd = positional_encoding(d, self.L_dir).to(feature.dtype).expand(*feature.shape[:-1], -1)
+        h = F.relu(self.dir_layer(torch.cat([feature, gd], -1)))
+        return torch.cat([self.rgb_layer(h), sigma], -1)
+
+
+def make_model(cfg):
+    return nn.ModuleDict({"coarse": NeRF(cfg), "fine": NeRF(cfg)})
+
+
+# ----------------------------------------------------------------------------- volume rendering
+DELTA_INF = 1e10   # the last sample's interval reaches to infinity (it stays in fp32: > fp16's max)
+SIGMA_MAX = 1e10   # sigma beyond this is opaque anyway; the cap keeps sigma*delta from inf*0 = NaN
+
+
+def volume_render(raw, z_vals, rays_d, white_bkgd=False):
+    """The quadrature of the paper's Eq. 3 on samples z_vals [R, N] of rays r(t) = o + t d.
+
+        delta_i = (t_{i+1} - t_i) |d|            world-space interval (the last one: infinite)
+        alpha_i = 1 - exp(-sigma_i delta_i)
+        T_i     = exp(-sum_{j<i} sigma_j delta_j) = prod_{j<i} (1 - alpha_j)
+        weights = T_i alpha_i,  C = sum_i weights_i c_i  (+ (1 - sum_i weights_i) * white)
+
+    T_i is an exclusive cumulative sum in log space: exact, with no cumprod underflow and no
+    1e-10 fudge. Runs in fp32 whatever the autocast. Returns (rgb_map [R, 3], depth [R]:
+    the weighted mean of z, weights [R, N])."""
+    with torch.autocast(raw.device.type, enabled=False):
+        raw, z_vals, rays_d = raw.float(), z_vals.float(), rays_d.float()
+        delta = (z_vals[..., 1:] - z_vals[..., :-1]).clamp(min=0.0)
+        delta = torch.cat([delta, torch.full_like(delta[..., :1], DELTA_INF)], -1)
+        delta = delta * rays_d.norm(dim=-1, keepdim=True)
+        sigma = F.relu(raw[..., 3]).clamp(max=SIGMA_MAX)
+        sigma_delta = sigma * delta
+        alpha = -torch.expm1(-sigma_delta)
+        T = torch.exp(-torch.cat([torch.zeros_like(sigma_delta[..., :1]),
+                                  torch.cumsum(sigma_delta[..., :-1], -1)], -1))
+        weights = T * alpha
+        rgb = torch.sigmoid(raw[..., :3])
+        rgb_map = (weights[..., None] * rgb).sum(-2)
+        acc = weights.sum(-1)
+        depth = (weights * z_vals).sum(-1) / acc.clamp(min=1e-10)
+        if white_bkgd:
+            rgb_map = rgb_map + (1.0 - acc[..., None])
+        return rgb_map, depth, weights
+
+
+# ----------------------------------------------------------------------------- hierarchical sampling
+def sample_pdf(bins, weights, N, det=False, u=None):
+    """Draw N samples per ray from the piecewise-constant PDF that `weights` [R, B] put on
+    the intervals between `bins` [R, B+1] (paper section 5.2), by inverting its piecewise-
+    linear CDF. det=True uses evenly spaced u in [0, 1]; `u` [R, N] may be given directly."""
+    if torch.isnan(weights).any():
+        raise ValueError("sample_pdf: weights contain NaN (the network's density is not finite)")
+    weights = weights.float() + 1e-5          # the paper's floor: empty bins still get samples
+    cdf = torch.cumsum(weights, -1)
+    cdf = torch.cat([torch.zeros_like(cdf[..., :1]), cdf / cdf[..., -1:]], -1)  # ends at exactly 1
+    if u is None:
+        shape = (*cdf.shape[:-1], N)
+        u = (torch.linspace(0.0, 1.0, N, device=cdf.device).expand(shape) if det
+             else torch.rand(shape, device=cdf.device))
+    u = u.contiguous()
+    idx = torch.searchsorted(cdf.contiguous(), u, right=True)
+    below = (idx - 1).clamp(min=0)
+    above = idx.clamp(max=cdf.shape[-1] - 1)
+    cdf_b, cdf_a = cdf.gather(-1, below), cdf.gather(-1, above)
+    bins_b, bins_a = bins.gather(-1, below), bins.gather(-1, above)
+    denom = cdf_a - cdf_b
+    t = (u - cdf_b) / torch.where(denom < 1e-5, torch.ones_like(denom), denom)
+    samples = bins_b + t * (bins_a - bins_b)
+    return torch.minimum(torch.maximum(samples, bins[..., :1]), bins[..., -1:])
+
+
+# ----------------------------------------------------------------------------- render_rays
+def render_rays(coarse, fine, rays_o, rays_d, near, far, N_coarse, N_fine,
+                perturb=True, white_bkgd=True):
+    """Coarse pass on stratified samples, inverse-CDF sampling of the coarse weights, fine
+    pass on the union of both sample sets (paper section 5.2). rays_* are [R, 3]."""
+    viewdirs = (rays_d / rays_d.norm(dim=-1, keepdim=True))[:, None]
+    t = torch.linspace(0.0, 1.0, N_coarse, device=rays_o.device)
+    z_c = (near * (1.0 - t) + far * t).expand(rays_o.shape[0], N_coarse)
+    if perturb:   # stratified: one uniform sample inside each of the N_coarse bins
+        mids = 0.5 * (z_c[:, 1:] + z_c[:, :-1])
+        lower = torch.cat([z_c[:, :1], mids], -1)
+        upper = torch.cat([mids, z_c[:, -1:]], -1)
+        z_c = lower + (upper - lower) * torch.rand_like(z_c)
+
+    def shade(net, z):
+        pts = rays_o[:, None] + rays_d[:, None] * z[..., None]
+        return volume_render(net(pts, viewdirs), z, rays_d, white_bkgd)
+
+    rgb_c, _, w_c = shade(coarse, z_c)
+    z_mid = 0.5 * (z_c[:, 1:] + z_c[:, :-1])
+    # detach: the fine samples' placement is not a path for the coarse network's gradient
+    z_f = sample_pdf(z_mid, w_c[:, 1:-1].detach(), N_fine, det=not perturb)
+    z = torch.sort(torch.cat([z_c, z_f], -1), -1).values
+    rgb, depth, w = shade(fine, z)
+    return {"rgb_c": rgb_c, "rgb": rgb, "depth": depth, "acc": w.sum(-1)}
+
+
+def render_kwargs(cfg, perturb):
+    return dict(near=cfg.near, far=cfg.far, N_coarse=cfg.N_coarse, N_fine=cfg.N_fine,
+                perturb=perturb, white_bkgd=cfg.white_bkgd)
+
+
+@torch.no_grad()
+def render_image(model, H, W, focal, c2w, center, chunk, dtype, **kw):
+    """Render one camera in chunks of rays, deterministically. Returns rgb [H, W, 3],
+    depth [H, W] and acc [H, W] on the CPU."""
+    rays_o, rays_d = get_rays(H, W, focal, c2w, center)
+    rays_o, rays_d = rays_o.reshape(-1, 3), rays_d.reshape(-1, 3)
+    outs = []
+    with autocast(rays_o.device, dtype):
+        for k in range(0, rays_o.shape[0], chunk):
+            out = render_rays(model["coarse"], model["fine"], rays_o[k:k + chunk], rays_d[k:k + chunk], **kw)
+            outs.append([out["rgb"].float().cpu(), out["depth"].float().cpu(), out["acc"].float().cpu()])
+    rgb, depth, acc = (torch.cat(x) for x in zip(*outs))
+    return rgb.reshape(H, W, 3).clamp(0, 1), depth.reshape(H, W), acc.reshape(H, W)
+
+
+# ----------------------------------------------------------------------------- EMA and LR schedule
+class EMA:
+    """Exponential moving average of the weights. The effective decay ramps up as
+    min(decay, (1 + n) / (10 + n)) after n updates, so a short run's average is not
+    dominated by the random initialisation (0.9999 remembers ~10k steps)."""
+
+    def __init__(self, model, decay):
+        self.decay = decay
+        self.n = 0
+        self.shadow = deepcopy(model).eval().requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model):
+        self.n += 1
+        d = min(self.decay, (1 + self.n) / (10 + self.n))
+        for s, p in zip(self.shadow.parameters(), model.parameters()):
+            s.lerp_(p.detach().float(), 1.0 - d)
+
+    def state_dict(self):
+        return {"n": self.n, "shadow": self.shadow.state_dict()}
+
+    def load_state_dict(self, state):
+        self.n = state["n"]
+        self.shadow.load_state_dict(state["shadow"])
+
+
+def get_lr(i, cfg):
+    """Linear warm-up to cfg.lr over warmup_iters, times an exponential decay of 10x every
+    lr_decay thousand iterations (the paper's 5e-4 -> 5e-5 schedule)."""
+    warmup = min(1.0, (i + 1) / cfg.warmup_iters) if cfg.warmup_iters > 0 else 1.0
+    return cfg.lr * warmup * 0.1 ** (i / (cfg.lr_decay * 1000))
+
+
+# ----------------------------------------------------------------------------- metrics
+def psnr(img, gt):
+    return (-10.0 * torch.log10(F.mse_loss(img.float(), gt.float()))).item()
+
+
+def ssim(img, gt):
+    """SSIM (Wang et al., 2004) with the standard 11x11 Gaussian window, sigma 1.5,
+    K1 = 0.01, K2 = 0.03, on images in [0, 1], averaged over channels and valid pixels.
+    In float64: the variances are differences of nearly equal moments. Images smaller than
+    11 pixels use the largest odd window that fits."""
+    x = img.double().permute(2, 0, 1)[:, None]   # [3, 1, H, W]
+    y = gt.double().permute(2, 0, 1)[:, None]
+    size = min(11, x.shape[-2] - 1 + x.shape[-2] % 2, x.shape[-1] - 1 + x.shape[-1] % 2)
+    g = torch.exp(-(torch.arange(size, dtype=torch.float64) - size // 2) ** 2 / (2 * 1.5 ** 2))
+    g = g / g.sum()
+    win = (g[:, None] * g[None, :])[None, None]
+
+    def blur(t):
+        return F.conv2d(t, win)
+    mu_x, mu_y = blur(x), blur(y)
+    var_x = blur(x * x) - mu_x ** 2
+    var_y = blur(y * y) - mu_y ** 2
+    cov = blur(x * y) - mu_x * mu_y
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    s = ((2 * mu_x * mu_y + c1) * (2 * cov + c2)) / ((mu_x ** 2 + mu_y ** 2 + c1) * (var_x + var_y + c2))
+    return s.mean().item()
+
+
+# ----------------------------------------------------------------------------- files: runs, logs, checkpoints, images, video
+def run_dir(cfg):
+    return os.path.join(cfg.out_dir, cfg.run_name or os.path.basename(os.path.normpath(cfg.scene_dir)))
+
+
+def append_metrics(path, record):
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def save_checkpoint(path, state):
+    """Atomic: write a temporary file, then rename, so a crash never leaves a half file."""
+    tmp = path + ".tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path):
+    if not os.path.isfile(path):
+        raise UserError(f"checkpoint {path} not found")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise UserError(f"checkpoint {path} cannot be read ({type(e).__name__}): is it a truncated or foreign file?")
+
+
+def model_from_checkpoint(path, overrides=None):
+    """Rebuild the networks from the checkpoint's own config, with its EMA weights."""
+    ckpt = load_checkpoint(path)
+    try:
+        cfg = Config(**ckpt["config"])
+    except (KeyError, TypeError) as e:
+        raise UserError(f"checkpoint {path} holds no mini-NeRF config ({e})")
+    for k, v in (overrides or {}).items():
+        setattr(cfg, k, v)
+    check_config(cfg)
+    model = make_model(cfg)
+    try:
+        model.load_state_dict(ckpt["ema"]["shadow"])
+    except (KeyError, RuntimeError) as e:
+        raise UserError(f"checkpoint {path} does not match the architecture of its config: {str(e).splitlines()[0]}")
+    return cfg, model, ckpt
+
+
+def to_uint8(img):
+    return (img.clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy()
+
+
+def save_video(path, frames, fps):
+    # H.264 in yuv420p needs even sizes: repeat the last row / column of odd-sized frames
+    H, W = frames[0].shape[:2]
+    frames = [np.pad(f, ((0, H % 2), (0, W % 2), (0, 0)), mode="edge") for f in frames]
+    imageio.mimwrite(path, frames, fps=fps, quality=8, macro_block_size=1)
+
+
+# ----------------------------------------------------------------------------- train / eval / render
+def orbit(model, cfg, H, W, focal, device, dtype, n_frames):
+    """A 360-degree orbit at elevation -30 degrees, radius 4, as uint8 frames."""
+    frames = []
+    for theta in np.linspace(-180.0, 180.0, n_frames + 1)[:-1]:
+        c2w = pose_spherical(float(theta), -30.0, 4.0).to(device)
+        rgb, _, _ = render_image(model, H, W, focal, c2w, None, cfg.chunk, dtype, **render_kwargs(cfg, False))
+        frames.append(to_uint8(rgb))
+    return frames
+
+
+def evaluate(model, views, cfg, device, dtype, out_dir=None):
+    """PSNR and SSIM of deterministic renders against held-out views. With out_dir, also
+    writes prediction | ground truth | depth side by side for each view."""
+    per_view = []
+    for k in range(len(views.poses)):
+        t0 = time.perf_counter()
+        rgb, depth, acc = render_image(model, views.H, views.W, views.focal, views.poses[k].to(device),
+                                       views.center, cfg.chunk, dtype, **render_kwargs(cfg, False))
+        seconds = time.perf_counter() - t0
+        gt = views.images[k]
+        per_view.append({"view": k * cfg.testskip, "psnr": psnr(rgb, gt), "ssim": ssim(rgb, gt), "seconds": seconds})
+        if out_dir:
+            disp = (1.0 - (depth - cfg.near) / (cfg.far - cfg.near)).clamp(0, 1) * acc   # near: bright
+            side = torch.cat([rgb, gt, disp[..., None].expand(-1, -1, 3)], 1)
+            imageio.imwrite(os.path.join(out_dir, f"r_{k * cfg.testskip:03d}.png"), to_uint8(side))
+    mean = {m: float(np.mean([v[m] for v in per_view])) for m in ("psnr", "ssim", "seconds")}
+    return {"psnr": mean["psnr"], "ssim": mean["ssim"], "seconds_per_image": mean["seconds"], "views": per_view}
+
+
+def sample_batch(views, n, device, crop_frac=None):
+    """n random pixels from all training images (only their central crop_frac while
+    pre-cropping), with their rays made on the fly from the (image, pixel) indices."""
+    N, H, W = views.images.shape[:3]
+    img = torch.randint(N, (n,), device=device)
+    if crop_frac is None:
+        j = torch.randint(H, (n,), device=device)
+        i = torch.randint(W, (n,), device=device)
+    else:
+        dh, dw = max(1, int(H / 2 * crop_frac)), max(1, int(W / 2 * crop_frac))
+        j = H // 2 - dh + torch.randint(2 * dh, (n,), device=device)
+        i = W // 2 - dw + torch.randint(2 * dw, (n,), device=device)
+    rays_o, rays_d = pixel_rays(i.float(), j.float(), views.focal, views.center, views.poses[img])
+    return rays_o, rays_d, views.images[img, j, i]
+
+
+class NonFiniteError(RuntimeError):
+    pass
+
+
+def rng_state(device):
+    state = {"cpu": torch.get_rng_state()}
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state()
+    elif device.type == "mps":
+        state["mps"] = torch.mps.get_rng_state()
+    return state
+
+
+def set_rng_state(state, device):
+    torch.set_rng_state(state["cpu"])
+    if device.type == "cuda" and "cuda" in state:
+        torch.cuda.set_rng_state(state["cuda"])
+    elif device.type == "mps" and "mps" in state:
+        torch.mps.set_rng_state(state["mps"])
+
+
+def train(cfg, resume=None):
+    check_config(cfg)
+    device = pick_device(cfg.device)
+    dtype = pick_precision(cfg.precision, device)
+    train_views = load_blender(cfg.scene_dir, "train", cfg.res, cfg.white_bkgd)
+    test_views = load_blender(cfg.scene_dir, "test", cfg.res, cfg.white_bkgd, skip=cfg.testskip)
+    train_views.images, train_views.poses = train_views.images.to(device), train_views.poses.to(device)
+    out = run_dir(cfg)
+    os.makedirs(out, exist_ok=True)
+    metrics_path = os.path.join(out, "metrics.jsonl")
+
+    torch.manual_seed(cfg.seed)
+    model = make_model(cfg).to(device)
+    ema = EMA(model, cfg.ema_decay)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=(0.9, 0.999), eps=1e-7)
+    scaler = torch.amp.GradScaler(device.type, enabled=dtype == torch.float16)
+    start, train_time = 0, 0.0
+    if resume:
+        state = load_checkpoint(resume)
+        model.load_state_dict(state["model"])
+        ema.load_state_dict(state["ema"])
+        opt.load_state_dict(state["optimizer"])
+        scaler.load_state_dict(state["scaler"])
+        start, train_time = state["iter"], state["train_time"]
+        set_rng_state(state["rng"], device)
+    # the PSNR of predicting only the background: a run stuck there has collapsed
+    bg = 1.0 if cfg.white_bkgd else 0.0
+    bg_psnr = psnr(torch.full_like(train_views.images, bg), train_views.images)
+    print(f"mini-NeRF | {device.type} {dtype or 'fp32'} | {len(train_views.poses)} train views "
+          f"{train_views.H}x{train_views.W} | {len(test_views.poses)} test views | run dir {out}")
+
+    def checkpoint(it):
+        params = list(model.parameters()) + list(ema.shadow.parameters())
+        if not all(torch.isfinite(p).all() for p in params):
+            raise NonFiniteError(f"iteration {it}: non-finite weights, checkpoint not written")
+        state = {"iter": it, "train_time": train_time, "config": asdict(cfg), "model": model.state_dict(),
+                 "ema": ema.state_dict(), "optimizer": opt.state_dict(), "scaler": scaler.state_dict(),
+                 "rng": rng_state(device)}
+        save_checkpoint(os.path.join(out, f"ckpt_{it:06d}.pt"), state)
+        save_checkpoint(os.path.join(out, "latest.pt"), state)
+
+    recent = []
+    pbar = tqdm(range(start, cfg.n_iters), initial=start, total=cfg.n_iters, dynamic_ncols=True)
+    for i in pbar:
+        t0 = time.perf_counter()
+        lr = get_lr(i, cfg)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        crop = cfg.precrop_frac if i < cfg.precrop_iters and cfg.precrop_frac < 1 else None
+        rays_o, rays_d, target = sample_batch(train_views, cfg.batch_rays, device, crop)
+        with autocast(device, dtype):
+            res = render_rays(model["coarse"], model["fine"], rays_o, rays_d, **render_kwargs(cfg, True))
+        loss_c = F.mse_loss(res["rgb_c"].float(), target)
+        loss_f = F.mse_loss(res["rgb"].float(), target)
+        loss = loss_c + loss_f
+        if not torch.isfinite(loss):
+            raise NonFiniteError(f"iteration {i}: the loss is {loss.item()}; the network's output "
+                                 f"overflowed (try --precision fp32 or a lower --lr)")
+        opt.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        # with fp16 the GradScaler skips steps with inf gradients and lowers its scale
+        if not scaler.is_enabled():
+            gnorm = torch.stack([p.grad.norm() for p in model.parameters() if p.grad is not None]).sum()
+            if not torch.isfinite(gnorm):
+                raise NonFiniteError(f"iteration {i}: non-finite gradients with a finite loss "
+                                     f"(try --precision fp32 or a lower --lr)")
+        scaler.step(opt)
+        scaler.update()
+        ema.update(model)
+        train_time += time.perf_counter() - t0
+
+        it = i + 1
+        train_psnr = -10.0 * math.log10(max(loss_f.item(), 1e-10))
+        recent.append(train_psnr)
+        out_of_time = cfg.time_budget > 0 and train_time >= cfg.time_budget
+        last = it == cfg.n_iters or out_of_time
+        if it % cfg.i_print == 0 or last:
+            mean_psnr = sum(recent) / len(recent)
+            recent = []
+            rays_s = it * cfg.batch_rays / max(train_time, 1e-9) if start == 0 else None
+            pbar.set_postfix(loss=f"{loss.item():.4f}", train_psnr=f"{mean_psnr:.2f}", lr=f"{lr:.2e}")
+            tqdm.write(f"iter {it:06d} | loss {loss.item():.4f} | train-batch psnr {mean_psnr:.2f} dB | "
+                       f"lr {lr:.2e} | {train_time:.0f}s" + (f" | {rays_s:.0f} rays/s" if rays_s else ""))
+            append_metrics(metrics_path, {"iter": it, "time": train_time, "loss": loss.item(),
+                                          "train_psnr": mean_psnr, "lr": lr})
+            if start < cfg.collapse_check <= it < cfg.collapse_check + cfg.i_print and mean_psnr < bg_psnr + 1.0:
+                tqdm.write(f"warning: train PSNR {mean_psnr:.2f} dB after {it} iterations is at the "
+                           f"background-only level ({bg_psnr:.2f} dB): the scene may have collapsed to empty "
+                           f"space; try a longer --precrop_iters or a different --seed")
+        if it % cfg.i_test == 0 or last:
+            r = evaluate(ema.shadow, test_views, cfg, device, dtype)
+            tqdm.write(f"iter {it:06d} | TEST psnr {r['psnr']:.2f} dB | ssim {r['ssim']:.4f} | "
+                       f"{r['seconds_per_image']:.2f} s/image (EMA weights, {len(test_views.poses)} test views)")
+            append_metrics(metrics_path, {"iter": it, "time": train_time, "test_psnr": r["psnr"],
+                                          "test_ssim": r["ssim"], "seconds_per_image": r["seconds_per_image"]})
+        if it % cfg.i_video == 0 or last:
+            frames = orbit(ema.shadow, cfg, test_views.H, test_views.W, test_views.focal, device, dtype, 24)
+            save_video(os.path.join(out, f"video_{it:06d}.mp4"), frames, fps=24)
+        if it % cfg.i_save == 0 or last:
+            checkpoint(it)
+        if out_of_time:
+            tqdm.write(f"time budget of {cfg.time_budget:.0f}s of training reached at iteration {it}")
+            break
+    pbar.close()
+    return out
+
+
+def run_eval(path, overrides):
+    cfg, model, ckpt = model_from_checkpoint(path, overrides)
+    device = pick_device(cfg.device)
+    dtype = pick_precision(cfg.precision, device)
+    views = load_blender(cfg.scene_dir, "test", cfg.res, cfg.white_bkgd, skip=cfg.testskip)
+    out_dir = os.path.join(os.path.dirname(path) or ".", f"eval_{ckpt['iter']:06d}")
+    os.makedirs(out_dir, exist_ok=True)
+    r = evaluate(model.to(device), views, cfg, device, dtype, out_dir)
+    r.update(checkpoint=path, iter=ckpt["iter"], device=device.type, precision=str(dtype or "fp32"))
+    with open(os.path.join(out_dir, "results.json"), "w") as f:
+        json.dump(r, f, indent=1)
+    print(f"test PSNR {r['psnr']:.2f} dB | SSIM {r['ssim']:.4f} | {r['seconds_per_image']:.2f} s/image | "
+          f"{len(views.poses)} views -> {out_dir}")
+    return r
+
+
+def run_render(path, overrides, n_frames=120, fps=30):
+    if n_frames < 1 or fps < 1:
+        raise UserError(f"--n_frames and --fps must be positive, got {n_frames} and {fps}")
+    cfg, model, ckpt = model_from_checkpoint(path, overrides)
+    device = pick_device(cfg.device)
+    dtype = pick_precision(cfg.precision, device)
+    # intrinsics of the test cameras at the run's resolution (the json alone: no images read)
+    with open(os.path.join(cfg.scene_dir, "transforms_test.json")) as f:
+        angle = json.load(f)["camera_angle_x"]
+    focal = 0.5 * cfg.res / math.tan(0.5 * angle)
+    frames = orbit(model.to(device), cfg, cfg.res, cfg.res, (focal, focal), device, dtype, n_frames)
+    path_out = os.path.join(os.path.dirname(path) or ".", f"orbit_{ckpt['iter']:06d}.mp4")
+    save_video(path_out, frames, fps)
+    print(f"wrote {path_out} ({n_frames} frames at {fps} fps)")
+    return path_out
+
+
+# ----------------------------------------------------------------------------- command line
+COMMANDS = {"train": {"--resume": str}, "eval": {"--checkpoint": str},
+            "render": {"--checkpoint": str, "--n_frames": int, "--fps": int}}
+
+
+def parse_value(name, text, typ):
+    if typ is bool:
+        if text.lower() in ("1", "true", "yes", "on"):
+            return True
+        if text.lower() in ("0", "false", "no", "off"):
+            return False
+        raise UserError(f"--{name} expects a boolean (true/false), got {text!r}")
+    try:
+        return typ(text)
+    except ValueError:
+        raise UserError(f"--{name} expects {typ.__name__}, got {text!r}")
+
+
+def parse_args(argv):
+    """[command] [--option value ...]: the command's own options, then any Config field.
+    Returns (command, options, Config overrides)."""
+    cmd = "train"
+    if argv and not argv[0].startswith("-"):
+        cmd, argv = argv[0], argv[1:]
+    if cmd not in COMMANDS:
+        raise UserError(f"unknown command {cmd!r}: use one of {', '.join(COMMANDS)}")
+    types = {f.name: f.type for f in fields(Config)}
+    opts, overrides = {}, {}
+    for k in range(0, len(argv), 2):
+        key = argv[k]
+        if not key.startswith("--"):
+            raise UserError(f"expected --name value, got {key!r}")
+        if k + 1 >= len(argv):
+            raise UserError(f"{key} needs a value")
+        name, text = key[2:], argv[k + 1]
+        if key in COMMANDS[cmd]:
+            opts[name] = parse_value(name, text, COMMANDS[cmd][key])
+        elif name in types:
+            overrides[name] = parse_value(name, text, types[name])
+        else:
+            raise UserError(f"unknown setting --{name}: not an option of {cmd!r} nor a Config field")
+    if cmd in ("eval", "render") and "checkpoint" not in opts:
+        raise UserError(f"{cmd} needs --checkpoint PATH")
+    return cmd, opts, overrides
+
+
+def main(argv=None):
+    try:
+        cmd, opts, overrides = parse_args(sys.argv[1:] if argv is None else argv)
+        if cmd == "train":
+            if "resume" in opts:    # a resumed run keeps its own config, plus any overrides
+                cfg = Config(**load_checkpoint(opts["resume"])["config"])
+                for k, v in overrides.items():
+                    setattr(cfg, k, v)
+            else:
+                cfg = Config(**overrides)
+            train(cfg, resume=opts.get("resume"))
+        elif cmd == "eval":
+            run_eval(opts["checkpoint"], overrides)
+        else:
+            run_render(opts["checkpoint"], overrides, opts.get("n_frames", 120), opts.get("fps", 30))
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except NonFiniteError as e:
+        print(f"error: training stopped: {e}; the last checkpoint on disk is finite", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

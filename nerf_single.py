@@ -44,6 +44,15 @@ class Config:
     skip: int = 4                 # gamma(x) is concatenated again after this layer
     N_coarse: int = 64            # stratified samples per ray
     N_fine: int = 128             # extra importance samples per ray
+    # sampler: "uniform" is the paper's; "occupancy" evaluates the MLP only where the scene is
+    sampler: str = "uniform"
+    bound: float = 1.5            # occupancy: the scene lies in [-bound, bound]^3
+    occ_res: int = 128            # occupancy grid cells per side
+    occ_thresh: float = 0.01      # a cell is empty when alpha across it stays below this
+    occ_warmup: int = 256         # iterations before the grid's first measurement
+    occ_every: int = 16           # iterations between grid updates
+    occ_decay: float = 0.95       # running-max decay of a cell's density per update
+    T_min: float = 1e-4           # occupancy, rendering: stop a ray once T_i falls below this
     # optimisation
     batch_rays: int = 4096
     lr: float = 5e-4
@@ -91,6 +100,10 @@ def check_config(cfg):
         (min(cfg.i_print, cfg.i_test, cfg.i_video, cfg.i_save) >= 1, "i_print, i_test, i_video, i_save must be positive"),
         (cfg.device in ("auto", "cuda", "mps", "cpu"), f"device must be auto, cuda, mps or cpu, got {cfg.device!r}"),
         (cfg.precision in ("auto", "fp32", "bf16", "fp16"), f"precision must be auto, fp32, bf16 or fp16, got {cfg.precision!r}"),
+        (cfg.sampler in ("uniform", "occupancy"), f"sampler must be uniform or occupancy, got {cfg.sampler!r}"),
+        (cfg.bound > 0 and cfg.occ_res >= 1 and cfg.occ_every >= 1, "bound, occ_res and occ_every must be positive"),
+        (0.0 <= cfg.occ_decay <= 1.0 and cfg.occ_thresh >= 0 and 0.0 <= cfg.T_min < 1.0,
+         "need occ_decay in [0, 1], occ_thresh >= 0 and T_min in [0, 1)"),
     ]
     for ok, msg in checks:
         if not ok:
@@ -253,6 +266,10 @@ class NeRF(nn.Module):
                 h = torch.cat([h, g.to(h.dtype)], -1)
         return h
 
+    def density(self, x):
+        """sigma before ReLU at points x [..., 3], without the colour branch."""
+        return self.sigma_layer(self.trunk(x))[..., 0]
+
     def forward(self, x, d):
         """x: [..., 3] points; d: unit view directions broadcastable to x (one per ray is
         enough: it is encoded once and shared by the ray's samples). Returns raw [..., 4] =
@@ -274,6 +291,13 @@ DELTA_INF = 1e10   # the last sample's interval reaches to infinity (it stays in
 SIGMA_MAX = 1e10   # sigma beyond this is opaque anyway; the cap keeps sigma*delta from inf*0 = NaN
 
 
+def intervals(z_vals, rays_d):
+    """delta_i = (t_{i+1} - t_i) |d| in world units; the last interval reaches to infinity."""
+    delta = (z_vals[..., 1:] - z_vals[..., :-1]).clamp(min=0.0)
+    delta = torch.cat([delta, torch.full_like(delta[..., :1], DELTA_INF)], -1)
+    return delta * rays_d.float().norm(dim=-1, keepdim=True)
+
+
 def volume_render(raw, z_vals, rays_d, white_bkgd=False):
     """The quadrature of the paper's Eq. 3 on samples z_vals [R, N] of rays r(t) = o + t d.
 
@@ -286,12 +310,8 @@ def volume_render(raw, z_vals, rays_d, white_bkgd=False):
     1e-10 fudge. Runs in fp32 whatever the autocast. Returns (rgb_map [R, 3], depth [R]:
     the weighted mean of z, weights [R, N])."""
     with torch.autocast(raw.device.type, enabled=False):
-        raw, z_vals, rays_d = raw.float(), z_vals.float(), rays_d.float()
-        delta = (z_vals[..., 1:] - z_vals[..., :-1]).clamp(min=0.0)
-        delta = torch.cat([delta, torch.full_like(delta[..., :1], DELTA_INF)], -1)
-        delta = delta * rays_d.norm(dim=-1, keepdim=True)
-        sigma = F.relu(raw[..., 3]).clamp(max=SIGMA_MAX)
-        sigma_delta = sigma * delta
+        raw, z_vals = raw.float(), z_vals.float()
+        sigma_delta = F.relu(raw[..., 3]).clamp(max=SIGMA_MAX) * intervals(z_vals, rays_d)
         alpha = -torch.expm1(-sigma_delta)
         T = torch.exp(-torch.cat([torch.zeros_like(sigma_delta[..., :1]),
                                   torch.cumsum(sigma_delta[..., :-1], -1)], -1))
@@ -331,11 +351,101 @@ def sample_pdf(bins, weights, N, det=False, u=None):
     return torch.minimum(torch.maximum(samples, bins[..., :1]), bins[..., -1:])
 
 
+# ----------------------------------------------------------------------------- occupancy: model only what the scene needs
+def ray_box(rays_o, rays_d, bound):
+    """Entry and exit t of rays o + t d through the box [-bound, bound]^3 (slab method);
+    t_in >= t_out where a ray misses it. A zero direction component either spans its slab
+    or misses it whole, rather than dividing 0 by 0."""
+    zero = rays_d == 0
+    d = torch.where(zero, torch.ones_like(rays_d), rays_d)
+    t1, t2 = (-bound - rays_o) / d, (bound - rays_o) / d
+    inf = torch.full_like(rays_d, float("inf"))
+    inside = rays_o.abs() <= bound
+    t_lo = torch.where(zero, torch.where(inside, -inf, inf), torch.minimum(t1, t2))
+    t_hi = torch.where(zero, torch.where(inside, inf, -inf), torch.maximum(t1, t2))
+    return t_lo.amax(-1), t_hi.amin(-1)
+
+
+class OccupancyGrid:
+    """res^3 cells over the scene box, each holding a decayed running maximum of the density
+    measured at random points inside it (as Instant-NGP and NerfAcc do). A cell is occupied
+    while alpha across it, 1 - exp(-sigma * cell), could exceed the threshold; samples in
+    other cells are not evaluated, their density taken as zero. Before the first update
+    every cell is occupied."""
+
+    def __init__(self, bound, res, device):
+        self.bound, self.res = bound, res
+        self.density = torch.zeros(res ** 3, device=device)
+        self.occupied = torch.ones(res ** 3, dtype=torch.bool, device=device)
+
+    def cell(self, pts):
+        ijk = ((pts + self.bound) * (self.res / (2 * self.bound))).long().clamp(0, self.res - 1)
+        return (ijk[..., 0] * self.res + ijk[..., 1]) * self.res + ijk[..., 2]
+
+    def lookup(self, pts):
+        return self.occupied[self.cell(pts)] & (pts.abs() <= self.bound).all(-1)
+
+    @torch.no_grad()
+    def update(self, density_fn, cells, decay, thresh, chunk=65536):
+        """Re-measure `cells` (flat indices), one uniformly random point in each."""
+        ijk = torch.stack([cells // self.res ** 2, cells // self.res % self.res, cells % self.res], -1)
+        pts = (ijk + torch.rand(ijk.shape, device=ijk.device)) * (2 * self.bound / self.res) - self.bound
+        sigma = torch.cat([F.relu(density_fn(pts[k:k + chunk]).float()) for k in range(0, len(pts), chunk)])
+        self.density[cells] = torch.maximum(self.density[cells] * decay, sigma)
+        alpha = -torch.expm1(-self.density * (2 * self.bound / self.res))
+        # below the mean too: early on, when all density is low, the grid still keeps the
+        # densest cells instead of declaring the whole scene empty
+        self.occupied = alpha > min(thresh, alpha.mean().item())
+
+    def state_dict(self):
+        return {"bound": self.bound, "res": self.res, "density": self.density, "occupied": self.occupied}
+
+    def load_state_dict(self, state):
+        if (state["bound"], state["res"]) != (self.bound, self.res):
+            raise ValueError(f"grid of {state['res']}^3 cells in +-{state['bound']}, "
+                             f"expected {self.res}^3 in +-{self.bound}")
+        self.density.copy_(state["density"])
+        self.occupied.copy_(state["occupied"])
+
+
+def update_grid(grid, model, it, cfg):
+    """The grid's schedule: all cells at the first update, then every occ_every iterations
+    a random 1/64 of all cells plus as many of the occupied ones (where surfaces move)."""
+    n = grid.res ** 3
+    device = grid.density.device
+    if it == cfg.occ_warmup:
+        cells = torch.arange(n, device=device)
+    else:
+        occ = grid.occupied.nonzero()[:, 0]
+        k = max(1, n // 64)
+        cells = torch.cat([torch.randint(n, (k,), device=device),
+                           occ[torch.randint(len(occ), (k,), device=device)] if len(occ) else occ])
+    grid.update(model["fine"].density, cells, cfg.occ_decay, cfg.occ_thresh)
+
+
 # ----------------------------------------------------------------------------- render_rays
 def render_rays(coarse, fine, rays_o, rays_d, near, far, N_coarse, N_fine,
-                perturb=True, white_bkgd=True):
+                perturb=True, white_bkgd=True, grid=None, T_min=0.0):
     """Coarse pass on stratified samples, inverse-CDF sampling of the coarse weights, fine
-    pass on the union of both sample sets (paper section 5.2). rays_* are [R, 3]."""
+    pass on the union of both sample sets (paper section 5.2). rays_* are [R, 3].
+
+    With an OccupancyGrid, rays are first clipped to its box, rays that cross no occupied
+    cell are not rendered at all (background colour), and samples in empty cells are not
+    evaluated. With T_min > 0 samples are evaluated front to back in groups, and a ray
+    stops once its transmittance T_i is below T_min (early ray termination)."""
+    R = rays_o.shape[0]
+    bg = 1.0 if white_bkgd else 0.0
+    hit = None
+    if grid is not None:
+        t_in, t_out = ray_box(rays_o, rays_d, grid.bound)
+        near = t_in.clamp(min=near)[:, None]
+        far = t_out.clamp(max=far)[:, None]
+        # march at half a cell: does the segment cross any occupied cell?
+        n_march = 2 * grid.res
+        t = near + (far - near) * (torch.arange(n_march, device=rays_o.device) + 0.5) / n_march
+        hit = (near[:, 0] < far[:, 0]) & grid.lookup(rays_o[:, None] + rays_d[:, None] * t[..., None]).any(-1)
+        idx = hit.nonzero()[:, 0]
+        rays_o, rays_d, near, far = rays_o[idx], rays_d[idx], near[idx], far[idx]
     viewdirs = (rays_d / rays_d.norm(dim=-1, keepdim=True))[:, None]
     t = torch.linspace(0.0, 1.0, N_coarse, device=rays_o.device)
     z_c = (near * (1.0 - t) + far * t).expand(rays_o.shape[0], N_coarse)
@@ -347,7 +457,24 @@ def render_rays(coarse, fine, rays_o, rays_d, near, far, N_coarse, N_fine,
 
     def shade(net, z):
         pts = rays_o[:, None] + rays_d[:, None] * z[..., None]
-        return volume_render(net(pts, viewdirs), z, rays_d, white_bkgd)
+        if grid is None and T_min <= 0:
+            raw = net(pts, viewdirs)
+        else:
+            mask = grid.lookup(pts) if grid is not None else torch.ones(z.shape, dtype=torch.bool, device=z.device)
+            raw = pts.new_zeros(*z.shape, 4)   # unevaluated samples: sigma = 0, no contribution
+            dirs = viewdirs.expand_as(pts)
+            delta = intervals(z, rays_d)
+            log_T = torch.zeros(z.shape[0], device=z.device)
+            step = 16 if T_min > 0 else z.shape[1]
+            for k in range(0, z.shape[1], step):
+                m = mask[:, k:k + step]
+                if T_min > 0:
+                    m = m & (log_T > math.log(T_min))[:, None]
+                if m.any():
+                    raw[:, k:k + step][m] = net(pts[:, k:k + step][m], dirs[:, k:k + step][m]).float()
+                if T_min > 0:
+                    log_T = log_T - (F.relu(raw[:, k:k + step, 3]) * delta[:, k:k + step]).sum(-1)
+        return volume_render(raw, z, rays_d, white_bkgd)
 
     rgb_c, _, w_c = shade(coarse, z_c)
     z_mid = 0.5 * (z_c[:, 1:] + z_c[:, :-1])
@@ -355,12 +482,21 @@ def render_rays(coarse, fine, rays_o, rays_d, near, far, N_coarse, N_fine,
     z_f = sample_pdf(z_mid, w_c[:, 1:-1].detach(), N_fine, det=not perturb)
     z = torch.sort(torch.cat([z_c, z_f], -1), -1).values
     rgb, depth, w = shade(fine, z)
-    return {"rgb_c": rgb_c, "rgb": rgb, "depth": depth, "acc": w.sum(-1)}
+    out = {"rgb_c": rgb_c, "rgb": rgb, "depth": depth, "acc": w.sum(-1)}
+    if hit is None:
+        return out
+    full = {"rgb_c": torch.full((R, 3), bg, device=hit.device), "rgb": torch.full((R, 3), bg, device=hit.device),
+            "depth": torch.zeros(R, device=hit.device), "acc": torch.zeros(R, device=hit.device)}
+    for k, v in out.items():
+        full[k] = full[k].index_put((idx,), v.to(full[k].dtype))
+    return full
 
 
-def render_kwargs(cfg, perturb):
-    return dict(near=cfg.near, far=cfg.far, N_coarse=cfg.N_coarse, N_fine=cfg.N_fine,
-                perturb=perturb, white_bkgd=cfg.white_bkgd)
+def render_kwargs(cfg, perturb, grid=None):
+    """Training (perturb) samples stochastically; rendering is deterministic and, with the
+    occupancy sampler, stops rays early."""
+    return dict(near=cfg.near, far=cfg.far, N_coarse=cfg.N_coarse, N_fine=cfg.N_fine, perturb=perturb,
+                white_bkgd=cfg.white_bkgd, grid=grid, T_min=0.0 if perturb or grid is None else cfg.T_min)
 
 
 @torch.no_grad()
@@ -483,6 +619,17 @@ def model_from_checkpoint(path, overrides=None):
     return cfg, model, ckpt
 
 
+def grid_from_checkpoint(ckpt, cfg, device):
+    if cfg.sampler != "occupancy":
+        return None
+    grid = OccupancyGrid(cfg.bound, cfg.occ_res, device)
+    try:
+        grid.load_state_dict(ckpt["grid"])
+    except (KeyError, ValueError) as e:
+        raise UserError(f"checkpoint holds no occupancy grid that fits its config ({e})")
+    return grid
+
+
 def to_uint8(img):
     return (img.clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy()
 
@@ -495,24 +642,24 @@ def save_video(path, frames, fps):
 
 
 # ----------------------------------------------------------------------------- train / eval / render
-def orbit(model, cfg, H, W, focal, device, dtype, n_frames):
+def orbit(model, cfg, H, W, focal, device, dtype, n_frames, grid=None):
     """A 360-degree orbit at elevation -30 degrees, radius 4, as uint8 frames."""
     frames = []
     for theta in np.linspace(-180.0, 180.0, n_frames + 1)[:-1]:
         c2w = pose_spherical(float(theta), -30.0, 4.0).to(device)
-        rgb, _, _ = render_image(model, H, W, focal, c2w, None, cfg.chunk, dtype, **render_kwargs(cfg, False))
+        rgb, _, _ = render_image(model, H, W, focal, c2w, None, cfg.chunk, dtype, **render_kwargs(cfg, False, grid))
         frames.append(to_uint8(rgb))
     return frames
 
 
-def evaluate(model, views, cfg, device, dtype, out_dir=None):
+def evaluate(model, views, cfg, device, dtype, out_dir=None, grid=None):
     """PSNR and SSIM of deterministic renders against held-out views. With out_dir, also
     writes prediction | ground truth | depth side by side for each view."""
     per_view = []
     for k in range(len(views.poses)):
         t0 = time.perf_counter()
         rgb, depth, acc = render_image(model, views.H, views.W, views.focal, views.poses[k].to(device),
-                                       views.center, cfg.chunk, dtype, **render_kwargs(cfg, False))
+                                       views.center, cfg.chunk, dtype, **render_kwargs(cfg, False, grid))
         seconds = time.perf_counter() - t0
         gt = views.images[k]
         per_view.append({"view": k * cfg.testskip, "psnr": psnr(rgb, gt), "ssim": ssim(rgb, gt), "seconds": seconds})
@@ -577,9 +724,12 @@ def train(cfg, resume=None):
     ema = EMA(model, cfg.ema_decay)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=(0.9, 0.999), eps=1e-7)
     scaler = torch.amp.GradScaler(device.type, enabled=dtype == torch.float16)
+    grid = OccupancyGrid(cfg.bound, cfg.occ_res, device) if cfg.sampler == "occupancy" else None
     start, train_time = 0, 0.0
     if resume:
         state = load_checkpoint(resume)
+        if grid is not None:
+            grid.load_state_dict(state["grid"])
         model.load_state_dict(state["model"])
         ema.load_state_dict(state["ema"])
         opt.load_state_dict(state["optimizer"])
@@ -598,7 +748,7 @@ def train(cfg, resume=None):
             raise NonFiniteError(f"iteration {it}: non-finite weights, checkpoint not written")
         state = {"iter": it, "train_time": train_time, "config": asdict(cfg), "model": model.state_dict(),
                  "ema": ema.state_dict(), "optimizer": opt.state_dict(), "scaler": scaler.state_dict(),
-                 "rng": rng_state(device)}
+                 "rng": rng_state(device), **({"grid": grid.state_dict()} if grid is not None else {})}
         save_checkpoint(os.path.join(out, f"ckpt_{it:06d}.pt"), state)
         save_checkpoint(os.path.join(out, "latest.pt"), state)
 
@@ -612,7 +762,7 @@ def train(cfg, resume=None):
         crop = cfg.precrop_frac if i < cfg.precrop_iters and cfg.precrop_frac < 1 else None
         rays_o, rays_d, target = sample_batch(train_views, cfg.batch_rays, device, crop)
         with autocast(device, dtype):
-            res = render_rays(model["coarse"], model["fine"], rays_o, rays_d, **render_kwargs(cfg, True))
+            res = render_rays(model["coarse"], model["fine"], rays_o, rays_d, **render_kwargs(cfg, True, grid))
         loss_c = F.mse_loss(res["rgb_c"].float(), target)
         loss_f = F.mse_loss(res["rgb"].float(), target)
         loss = loss_c + loss_f
@@ -623,16 +773,19 @@ def train(cfg, resume=None):
         scaler.scale(loss).backward()
         # with fp16 the GradScaler skips steps with inf gradients and lowers its scale
         if not scaler.is_enabled():
-            gnorm = torch.stack([p.grad.norm() for p in model.parameters() if p.grad is not None]).sum()
-            if not torch.isfinite(gnorm):
+            grads = [p.grad.norm() for p in model.parameters() if p.grad is not None]
+            if grads and not torch.isfinite(torch.stack(grads).sum()):
                 raise NonFiniteError(f"iteration {i}: non-finite gradients with a finite loss "
                                      f"(try --precision fp32 or a lower --lr)")
         scaler.step(opt)
         scaler.update()
         ema.update(model)
+        it = i + 1
+        if grid is not None and it >= cfg.occ_warmup and (it - cfg.occ_warmup) % cfg.occ_every == 0:
+            with autocast(device, dtype):
+                update_grid(grid, model, it, cfg)
         train_time += time.perf_counter() - t0
 
-        it = i + 1
         train_psnr = -10.0 * math.log10(max(loss_f.item(), 1e-10))
         recent.append(train_psnr)
         out_of_time = cfg.time_budget > 0 and train_time >= cfg.time_budget
@@ -651,13 +804,13 @@ def train(cfg, resume=None):
                            f"background-only level ({bg_psnr:.2f} dB): the scene may have collapsed to empty "
                            f"space; try a longer --precrop_iters or a different --seed")
         if it % cfg.i_test == 0 or last:
-            r = evaluate(ema.shadow, test_views, cfg, device, dtype)
+            r = evaluate(ema.shadow, test_views, cfg, device, dtype, grid=grid)
             tqdm.write(f"iter {it:06d} | TEST psnr {r['psnr']:.2f} dB | ssim {r['ssim']:.4f} | "
                        f"{r['seconds_per_image']:.2f} s/image (EMA weights, {len(test_views.poses)} test views)")
             append_metrics(metrics_path, {"iter": it, "time": train_time, "test_psnr": r["psnr"],
                                           "test_ssim": r["ssim"], "seconds_per_image": r["seconds_per_image"]})
         if it % cfg.i_video == 0 or last:
-            frames = orbit(ema.shadow, cfg, test_views.H, test_views.W, test_views.focal, device, dtype, 24)
+            frames = orbit(ema.shadow, cfg, test_views.H, test_views.W, test_views.focal, device, dtype, 24, grid)
             save_video(os.path.join(out, f"video_{it:06d}.mp4"), frames, fps=24)
         if it % cfg.i_save == 0 or last:
             checkpoint(it)
@@ -675,7 +828,7 @@ def run_eval(path, overrides):
     views = load_blender(cfg.scene_dir, "test", cfg.res, cfg.white_bkgd, skip=cfg.testskip)
     out_dir = os.path.join(os.path.dirname(path) or ".", f"eval_{ckpt['iter']:06d}")
     os.makedirs(out_dir, exist_ok=True)
-    r = evaluate(model.to(device), views, cfg, device, dtype, out_dir)
+    r = evaluate(model.to(device), views, cfg, device, dtype, out_dir, grid_from_checkpoint(ckpt, cfg, device))
     r.update(checkpoint=path, iter=ckpt["iter"], device=device.type, precision=str(dtype or "fp32"))
     with open(os.path.join(out_dir, "results.json"), "w") as f:
         json.dump(r, f, indent=1)
@@ -694,7 +847,8 @@ def run_render(path, overrides, n_frames=120, fps=30):
     with open(os.path.join(cfg.scene_dir, "transforms_test.json")) as f:
         angle = json.load(f)["camera_angle_x"]
     focal = 0.5 * cfg.res / math.tan(0.5 * angle)
-    frames = orbit(model.to(device), cfg, cfg.res, cfg.res, (focal, focal), device, dtype, n_frames)
+    frames = orbit(model.to(device), cfg, cfg.res, cfg.res, (focal, focal), device, dtype, n_frames,
+                   grid_from_checkpoint(ckpt, cfg, device))
     path_out = os.path.join(os.path.dirname(path) or ".", f"orbit_{ckpt['iter']:06d}.mp4")
     save_video(path_out, frames, fps)
     print(f"wrote {path_out} ({n_frames} frames at {fps} fps)")

@@ -76,7 +76,7 @@ class UserError(Exception):
 def check_config(cfg):
     checks = [
         (cfg.near > 0 and cfg.far > cfg.near, f"need 0 < near < far, got near={cfg.near} far={cfg.far}"),
-        (cfg.N_coarse >= 2, f"N_coarse must be at least 2, got {cfg.N_coarse}"),
+        (cfg.N_coarse >= 3, f"N_coarse must be at least 3 (the fine samples go between inner coarse ones), got {cfg.N_coarse}"),
         (cfg.N_fine >= 1, f"N_fine must be at least 1, got {cfg.N_fine}"),
         (cfg.res >= 1, f"res must be positive, got {cfg.res}"),
         (cfg.batch_rays >= 1, f"batch_rays must be positive, got {cfg.batch_rays}"),
@@ -283,13 +283,13 @@ def volume_render(raw, z_vals, rays_d, white_bkgd=False):
         weights = T_i alpha_i,  C = sum_i weights_i c_i  (+ (1 - sum_i weights_i) * white)
 
     T_i is an exclusive cumulative sum in log space: exact, with no cumprod underflow and no
-    1e-10 fudge. Runs in fp32 whatever the autocast. Returns (rgb_map [R, 3], depth [R]:
-    the weighted mean of z, weights [R, N])."""
+    1e-10 fudge. Runs in fp32 whatever the autocast (float64 inputs stay float64). The
+    sentinel is added after scaling by |d|, so the last interval is infinite for any |d|.
+    Returns (rgb_map [R, 3], depth [R]: the weighted mean of z, weights [R, N])."""
     with torch.autocast(raw.device.type, enabled=False):
-        raw, z_vals, rays_d = raw.float(), z_vals.float(), rays_d.float()
-        delta = (z_vals[..., 1:] - z_vals[..., :-1]).clamp(min=0.0)
+        raw, z_vals, rays_d = (x.to(torch.promote_types(x.dtype, torch.float32)) for x in (raw, z_vals, rays_d))
+        delta = (z_vals[..., 1:] - z_vals[..., :-1]).clamp(min=0.0) * rays_d.norm(dim=-1, keepdim=True)
         delta = torch.cat([delta, torch.full_like(delta[..., :1], DELTA_INF)], -1)
-        delta = delta * rays_d.norm(dim=-1, keepdim=True)
         sigma = F.relu(raw[..., 3]).clamp(max=SIGMA_MAX)
         sigma_delta = sigma * delta
         alpha = -torch.expm1(-sigma_delta)
@@ -310,8 +310,8 @@ def sample_pdf(bins, weights, N, det=False, u=None):
     """Draw N samples per ray from the piecewise-constant PDF that `weights` [R, B] put on
     the intervals between `bins` [R, B+1] (paper section 5.2), by inverting its piecewise-
     linear CDF. det=True uses evenly spaced u in [0, 1]; `u` [R, N] may be given directly."""
-    if torch.isnan(weights).any():
-        raise ValueError("sample_pdf: weights contain NaN (the network's density is not finite)")
+    if not torch.isfinite(weights).all():
+        raise ValueError("sample_pdf: weights contain NaN or inf (the network's density is not finite)")
     weights = weights.float() + 1e-5          # the paper's floor: empty bins still get samples
     cdf = torch.cumsum(weights, -1)
     cdf = torch.cat([torch.zeros_like(cdf[..., :1]), cdf / cdf[..., -1:]], -1)  # ends at exactly 1
@@ -617,7 +617,7 @@ def train(cfg, resume=None):
         loss_f = F.mse_loss(res["rgb"].float(), target)
         loss = loss_c + loss_f
         if not torch.isfinite(loss):
-            raise NonFiniteError(f"iteration {i}: the loss is {loss.item()}; the network's output "
+            raise NonFiniteError(f"iteration {i + 1}: the loss is {loss.item()}; the network's output "
                                  f"overflowed (try --precision fp32 or a lower --lr)")
         opt.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
@@ -625,7 +625,7 @@ def train(cfg, resume=None):
         if not scaler.is_enabled():
             gnorm = torch.stack([p.grad.norm() for p in model.parameters() if p.grad is not None]).sum()
             if not torch.isfinite(gnorm):
-                raise NonFiniteError(f"iteration {i}: non-finite gradients with a finite loss "
+                raise NonFiniteError(f"iteration {i + 1}: non-finite gradients with a finite loss "
                                      f"(try --precision fp32 or a lower --lr)")
         scaler.step(opt)
         scaler.update()

@@ -85,7 +85,7 @@ class UserError(Exception):
 def check_config(cfg):
     checks = [
         (cfg.near > 0 and cfg.far > cfg.near, f"need 0 < near < far, got near={cfg.near} far={cfg.far}"),
-        (cfg.N_coarse >= 2, f"N_coarse must be at least 2, got {cfg.N_coarse}"),
+        (cfg.N_coarse >= 3, f"N_coarse must be at least 3 (the fine samples go between inner coarse ones), got {cfg.N_coarse}"),
         (cfg.N_fine >= 1, f"N_fine must be at least 1, got {cfg.N_fine}"),
         (cfg.res >= 1, f"res must be positive, got {cfg.res}"),
         (cfg.batch_rays >= 1, f"batch_rays must be positive, got {cfg.batch_rays}"),
@@ -292,10 +292,11 @@ SIGMA_MAX = 1e10   # sigma beyond this is opaque anyway; the cap keeps sigma*del
 
 
 def intervals(z_vals, rays_d):
-    """delta_i = (t_{i+1} - t_i) |d| in world units; the last interval reaches to infinity."""
-    delta = (z_vals[..., 1:] - z_vals[..., :-1]).clamp(min=0.0)
-    delta = torch.cat([delta, torch.full_like(delta[..., :1], DELTA_INF)], -1)
-    return delta * rays_d.float().norm(dim=-1, keepdim=True)
+    """delta_i = (t_{i+1} - t_i) |d| in world units. The last interval reaches to infinity
+    whatever |d| is, so the sentinel is appended after the scaling."""
+    rays_d = rays_d.to(torch.promote_types(rays_d.dtype, z_vals.dtype))
+    delta = (z_vals[..., 1:] - z_vals[..., :-1]).clamp(min=0.0) * rays_d.norm(dim=-1, keepdim=True)
+    return torch.cat([delta, torch.full_like(delta[..., :1], DELTA_INF)], -1)
 
 
 def volume_render(raw, z_vals, rays_d, white_bkgd=False):
@@ -307,10 +308,10 @@ def volume_render(raw, z_vals, rays_d, white_bkgd=False):
         weights = T_i alpha_i,  C = sum_i weights_i c_i  (+ (1 - sum_i weights_i) * white)
 
     T_i is an exclusive cumulative sum in log space: exact, with no cumprod underflow and no
-    1e-10 fudge. Runs in fp32 whatever the autocast. Returns (rgb_map [R, 3], depth [R]:
-    the weighted mean of z, weights [R, N])."""
+    1e-10 fudge. Runs in fp32 whatever the autocast (float64 inputs stay float64).
+    Returns (rgb_map [R, 3], depth [R]: the weighted mean of z, weights [R, N])."""
     with torch.autocast(raw.device.type, enabled=False):
-        raw, z_vals = raw.float(), z_vals.float()
+        raw, z_vals = (x.to(torch.promote_types(x.dtype, torch.float32)) for x in (raw, z_vals))
         sigma_delta = F.relu(raw[..., 3]).clamp(max=SIGMA_MAX) * intervals(z_vals, rays_d)
         alpha = -torch.expm1(-sigma_delta)
         T = torch.exp(-torch.cat([torch.zeros_like(sigma_delta[..., :1]),
@@ -330,8 +331,8 @@ def sample_pdf(bins, weights, N, det=False, u=None):
     """Draw N samples per ray from the piecewise-constant PDF that `weights` [R, B] put on
     the intervals between `bins` [R, B+1] (paper section 5.2), by inverting its piecewise-
     linear CDF. det=True uses evenly spaced u in [0, 1]; `u` [R, N] may be given directly."""
-    if torch.isnan(weights).any():
-        raise ValueError("sample_pdf: weights contain NaN (the network's density is not finite)")
+    if not torch.isfinite(weights).all():
+        raise ValueError("sample_pdf: weights contain NaN or inf (the network's density is not finite)")
     weights = weights.float() + 1e-5          # the paper's floor: empty bins still get samples
     cdf = torch.cumsum(weights, -1)
     cdf = torch.cat([torch.zeros_like(cdf[..., :1]), cdf / cdf[..., -1:]], -1)  # ends at exactly 1
@@ -767,7 +768,7 @@ def train(cfg, resume=None):
         loss_f = F.mse_loss(res["rgb"].float(), target)
         loss = loss_c + loss_f
         if not torch.isfinite(loss):
-            raise NonFiniteError(f"iteration {i}: the loss is {loss.item()}; the network's output "
+            raise NonFiniteError(f"iteration {i + 1}: the loss is {loss.item()}; the network's output "
                                  f"overflowed (try --precision fp32 or a lower --lr)")
         opt.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
@@ -775,7 +776,7 @@ def train(cfg, resume=None):
         if not scaler.is_enabled():
             grads = [p.grad.norm() for p in model.parameters() if p.grad is not None]
             if grads and not torch.isfinite(torch.stack(grads).sum()):
-                raise NonFiniteError(f"iteration {i}: non-finite gradients with a finite loss "
+                raise NonFiniteError(f"iteration {i + 1}: non-finite gradients with a finite loss "
                                      f"(try --precision fp32 or a lower --lr)")
         scaler.step(opt)
         scaler.update()

@@ -685,7 +685,7 @@ def sample_batch(views, n, device, crop_frac=None):
         j = H // 2 - dh + torch.randint(2 * dh, (n,), device=device)
         i = W // 2 - dw + torch.randint(2 * dw, (n,), device=device)
     rays_o, rays_d = pixel_rays(i.float(), j.float(), views.focal, views.center, views.poses[img])
-    return rays_o, rays_d, views.images[img, j, i]
+    return rays_o, rays_d, views.images[img, j, i].float()
 
 
 class NonFiniteError(RuntimeError):
@@ -709,13 +709,44 @@ def set_rng_state(state, device):
         torch.mps.set_rng_state(state["mps"])
 
 
+def train_step(model, opt, scaler, views, cfg, i, device, dtype, grid=None):
+    """One step of Adam on L = |C_c - C|^2 + |C_f - C|^2 over a batch of random rays.
+    Returns (loss, fine loss, lr)."""
+    lr = get_lr(i, cfg)
+    for g in opt.param_groups:
+        g["lr"] = lr
+    crop = cfg.precrop_frac if i < cfg.precrop_iters and cfg.precrop_frac < 1 else None
+    rays_o, rays_d, target = sample_batch(views, cfg.batch_rays, device, crop)
+    with autocast(device, dtype):
+        res = render_rays(model["coarse"], model["fine"], rays_o, rays_d, **render_kwargs(cfg, True, grid))
+    loss_c = F.mse_loss(res["rgb_c"].float(), target)
+    loss_f = F.mse_loss(res["rgb"].float(), target)
+    loss = loss_c + loss_f
+    if not torch.isfinite(loss):
+        raise NonFiniteError(f"iteration {i + 1}: the loss is {loss.item()}; the network's output "
+                             f"overflowed (try --precision fp32 or a lower --lr)")
+    opt.zero_grad(set_to_none=True)
+    scaler.scale(loss).backward()
+    # with fp16 the GradScaler skips steps with inf gradients and lowers its scale
+    if not scaler.is_enabled():
+        grads = [p.grad.norm() for p in model.parameters() if p.grad is not None]
+        if grads and not torch.isfinite(torch.stack(grads).sum()):
+            raise NonFiniteError(f"iteration {i + 1}: non-finite gradients with a finite loss "
+                                 f"(try --precision fp32 or a lower --lr)")
+    scaler.step(opt)
+    scaler.update()
+    return loss, loss_f, lr
+
+
 def train(cfg, resume=None):
     check_config(cfg)
     device = pick_device(cfg.device)
     dtype = pick_precision(cfg.precision, device)
     train_views = load_blender(cfg.scene_dir, "train", cfg.res, cfg.white_bkgd)
     test_views = load_blender(cfg.scene_dir, "test", cfg.res, cfg.white_bkgd, skip=cfg.testskip)
-    train_views.images, train_views.poses = train_views.images.to(device), train_views.poses.to(device)
+    # the training images are held once, in half precision; rays are made per batch from
+    # (image, pixel) indices rather than cached for every pixel
+    train_views.images, train_views.poses = train_views.images.to(device, torch.float16), train_views.poses.to(device)
     out = run_dir(cfg)
     os.makedirs(out, exist_ok=True)
     metrics_path = os.path.join(out, "metrics.jsonl")
@@ -757,29 +788,7 @@ def train(cfg, resume=None):
     pbar = tqdm(range(start, cfg.n_iters), initial=start, total=cfg.n_iters, dynamic_ncols=True)
     for i in pbar:
         t0 = time.perf_counter()
-        lr = get_lr(i, cfg)
-        for g in opt.param_groups:
-            g["lr"] = lr
-        crop = cfg.precrop_frac if i < cfg.precrop_iters and cfg.precrop_frac < 1 else None
-        rays_o, rays_d, target = sample_batch(train_views, cfg.batch_rays, device, crop)
-        with autocast(device, dtype):
-            res = render_rays(model["coarse"], model["fine"], rays_o, rays_d, **render_kwargs(cfg, True, grid))
-        loss_c = F.mse_loss(res["rgb_c"].float(), target)
-        loss_f = F.mse_loss(res["rgb"].float(), target)
-        loss = loss_c + loss_f
-        if not torch.isfinite(loss):
-            raise NonFiniteError(f"iteration {i + 1}: the loss is {loss.item()}; the network's output "
-                                 f"overflowed (try --precision fp32 or a lower --lr)")
-        opt.zero_grad(set_to_none=True)
-        scaler.scale(loss).backward()
-        # with fp16 the GradScaler skips steps with inf gradients and lowers its scale
-        if not scaler.is_enabled():
-            grads = [p.grad.norm() for p in model.parameters() if p.grad is not None]
-            if grads and not torch.isfinite(torch.stack(grads).sum()):
-                raise NonFiniteError(f"iteration {i + 1}: non-finite gradients with a finite loss "
-                                     f"(try --precision fp32 or a lower --lr)")
-        scaler.step(opt)
-        scaler.update()
+        loss, loss_f, lr = train_step(model, opt, scaler, train_views, cfg, i, device, dtype, grid)
         ema.update(model)
         it = i + 1
         if grid is not None and it >= cfg.occ_warmup and (it - cfg.occ_warmup) % cfg.occ_every == 0:

@@ -13,6 +13,7 @@ files, train / eval / render, and the command line.
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from copy import deepcopy
@@ -123,6 +124,9 @@ def autocast(device, dtype):
 
 
 # ----------------------------------------------------------------------------- data
+DATA_DIR = "data"   # downloaded scenes and the built-in one, relative to where the program runs
+
+
 @dataclass
 class Views:
     """One split of a scene: images composited on the background, cameras, intrinsics."""
@@ -131,6 +135,7 @@ class Views:
     poses: torch.Tensor    # [N, 4, 4] camera-to-world, OpenGL convention (camera looks down -z)
     focal: tuple           # (fx, fy) in pixels
     center: tuple          # (cx, cy) principal point in pixels
+    depths: torch.Tensor = None   # [N, H, W] ground-truth z-depth (0 where alpha is 0), if the scene has it
 
     @property
     def H(self):
@@ -141,42 +146,139 @@ class Views:
         return self.images.shape[2]
 
 
+def read_rgba(fname):
+    """An image file as float RGBA [H, W, 4] in [0, 1]. Grey and RGB images are opaque;
+    integer pixels are scaled by their type's maximum (16-bit PNGs keep their precision)."""
+    try:
+        img = np.asarray(imageio.imread(fname))
+    except Exception as e:
+        raise UserError(f"{fname} cannot be read as an image ({type(e).__name__}): is it truncated or not an image?")
+    if img.dtype not in (np.bool_, np.uint8, np.uint16):
+        raise UserError(f"{fname} has {img.dtype} pixels: only 8- and 16-bit integer images can be read")
+    if img.ndim == 2:
+        img = img[..., None]
+    if img.ndim != 3 or img.shape[-1] not in (1, 2, 3, 4):
+        raise UserError(f"{fname} has shape {img.shape}: expected grey, grey+alpha, RGB or RGBA pixels")
+    x = img.astype(np.float32) / (1.0 if img.dtype == np.bool_ else np.iinfo(img.dtype).max)
+    rgb = x[..., :3] if x.shape[-1] >= 3 else np.repeat(x[..., :1], 3, -1)
+    alpha = x[..., -1:] if x.shape[-1] in (2, 4) else np.ones_like(x[..., :1])
+    return np.concatenate([rgb, alpha], -1)
+
+
+def read_transforms(path):
+    """transforms_<split>.json as a dict with a non-empty list of frames."""
+    if not os.path.isfile(path):
+        raise UserError(f"{path} not found: a Blender scene needs transforms_{{train,val,test}}.json")
+    try:
+        with open(path) as f:
+            meta = json.load(f)
+    except (ValueError, UnicodeDecodeError) as e:
+        raise UserError(f"{path} is not valid JSON ({str(e).splitlines()[0]})")
+    if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list) or not meta["frames"]:
+        raise UserError(f"{path} has no \"frames\" list: not a Blender-format transforms file")
+    return meta
+
+
+def frame_file(scene_dir, path, k, frame, key="file_path", ext=".png"):
+    """The file a frame names, which must lie inside the scene directory (textually: a
+    scene may hold symlinks, but no `..` may lead out of it)."""
+    if not isinstance(frame, dict) or not isinstance(frame.get(key), str):
+        raise UserError(f"{path}: frame {k} has no {key}")
+    root = os.path.abspath(scene_dir)
+    fname = os.path.abspath(os.path.join(root, frame[key]))
+    if os.path.commonpath([root, fname]) != root:
+        raise UserError(f"{path}: frame {k}'s {key} {frame[key]!r} points outside the scene directory")
+    if not os.path.splitext(fname)[1]:
+        fname += ext
+    if not os.path.isfile(fname):
+        raise UserError(f"{fname} not found (frame {k} of {path})")
+    return fname
+
+
+def intrinsics(meta, path, W0, H0):
+    """(fx, fy), (cx, cy) in pixels of the W0 x H0 images: instant-ngp's fl_x, fl_y, cx, cy
+    (with w, h) where present, else the Blender scenes' camera_angle_x, square pixels and
+    the principal point at the centre."""
+    try:
+        w, h = float(meta.get("w", W0)), float(meta.get("h", H0))
+        if "fl_x" in meta:
+            fx = float(meta["fl_x"])
+            fy = float(meta.get("fl_y", fx))
+        elif "camera_angle_x" in meta:
+            fx = fy = 0.5 * W0 / math.tan(0.5 * float(meta["camera_angle_x"]))
+        else:
+            raise UserError(f"{path} has neither camera_angle_x nor fl_x: the focal length is unknown")
+        cx, cy = float(meta.get("cx", W0 / 2)), float(meta.get("cy", H0 / 2))
+    except (TypeError, ValueError) as e:
+        raise UserError(f"{path}: the camera intrinsics are not numbers ({e})")
+    if (w, h) != (W0, H0):
+        raise UserError(f"{path} says the images are {w:g}x{h:g} (w x h) but they are {W0}x{H0}")
+    if not (fx > 0 and fy > 0 and math.isfinite(fx) and math.isfinite(fy)):
+        raise UserError(f"{path}: the focal length must be positive, got fx={fx} fy={fy}")
+    return (fx, fy), (cx, cy)
+
+
 def load_blender(scene_dir, split, res, white_bkgd=True, skip=1):
     """Read transforms_<split>.json and its RGBA PNGs, composite straight alpha on the
     background (rgb*a + bg*(1-a)) and area-downsample to width `res`. Compositing before
     downsampling is the premultiplied-correct order; a scene already at width `res` is
-    left untouched, so a 400x400 copy is not halved again."""
-    path = os.path.join(scene_dir, f"transforms_{split}.json")
+    left untouched, so a 400x400 copy is not halved again. scene_dir "builtin" is the
+    built-in scene at width `res`, written on first use. Ground-truth depth is read where
+    every frame names a depth_file_path (.npy, z-depth)."""
+    scene_dir = builtin_scene(res) if scene_dir == "builtin" else scene_dir
     if not os.path.isdir(scene_dir):
-        raise UserError(f"scene directory {scene_dir!r} not found: download the NeRF synthetic "
-                        f"scenes and put lego there (data/README.md explains the layout)")
-    if not os.path.isfile(path):
-        raise UserError(f"{path} not found: a Blender scene needs transforms_{{train,val,test}}.json")
-    with open(path) as f:
-        meta = json.load(f)
+        raise UserError(f"scene directory {scene_dir!r} not found: download the NeRF synthetic scenes "
+                        f"(python nerf_single.py download lego) or put lego there by hand "
+                        f"(data/README.md explains the layout), or try --scene_dir builtin")
+    path = os.path.join(scene_dir, f"transforms_{split}.json")
+    if not os.listdir(scene_dir):
+        raise UserError(f"scene directory {scene_dir!r} is empty: {path} not found")
+    meta = read_transforms(path)
     frames = meta["frames"][::skip]
-    rgba = []
-    for frame in frames:
-        fname = os.path.join(scene_dir, frame["file_path"])
-        if not os.path.splitext(fname)[1]:
-            fname += ".png"
-        img = imageio.imread(fname)
-        rgba.append(torch.from_numpy(np.asarray(img, dtype=np.float32) / np.iinfo(img.dtype).max))
-    rgba = torch.stack(rgba)                                        # [N, H0, W0, 4]
+    rgba, poses, depths = [], [], []
+    with_depth = all(isinstance(fr, dict) and "depth_file_path" in fr for fr in frames)
+    for k, frame in enumerate(frames):
+        fname = frame_file(scene_dir, path, k * skip, frame)
+        img = read_rgba(fname)
+        if rgba and img.shape != rgba[0].shape:
+            raise UserError(f"{fname} is {img.shape[1]}x{img.shape[0]} but the split's first image is "
+                            f"{rgba[0].shape[1]}x{rgba[0].shape[0]}: all images of a split must be one size")
+        pose = np.asarray(frame.get("transform_matrix"), dtype=object)
+        if pose.shape != (4, 4):
+            raise UserError(f"{path}: frame {k * skip} has no 4x4 transform_matrix")
+        try:
+            poses.append(pose.astype(np.float32))
+        except (TypeError, ValueError):
+            raise UserError(f"{path}: frame {k * skip}'s transform_matrix is not numbers")
+        rgba.append(img)
+        if with_depth:
+            dname = frame_file(scene_dir, path, k * skip, frame, "depth_file_path", ".npy")
+            try:
+                depth = np.load(dname, allow_pickle=False)
+            except Exception as e:
+                raise UserError(f"{dname} cannot be read as a depth map ({type(e).__name__})")
+            if depth.shape != img.shape[:2]:
+                raise UserError(f"{dname} is {depth.shape} but its image {fname} is {img.shape[:2]}")
+            depths.append(depth.astype(np.float32))
+    rgba = torch.from_numpy(np.stack(rgba))                         # [N, H0, W0, 4]
     alpha = rgba[..., 3:]
     bg = 1.0 if white_bkgd else 0.0
     rgb = rgba[..., :3] * alpha + bg * (1.0 - alpha)
     H0, W0 = rgba.shape[1:3]
+    (fx, fy), (cx, cy) = intrinsics(meta, path, W0, H0)
     if res > W0:
         raise UserError(f"res={res} is larger than the images' width {W0}: no upsampling")
     H = round(H0 * res / W0)
+    depth = torch.from_numpy(np.stack(depths))[..., None] if with_depth else torch.zeros_like(alpha)
     if res != W0:
-        x = torch.cat([rgb, alpha], -1).permute(0, 3, 1, 2)
+        # depth is averaged where the surface covers the pixel, as volume rendering weighs it
+        x = torch.cat([rgb, alpha, depth * alpha], -1).permute(0, 3, 1, 2)
         x = F.interpolate(x, size=(H, res), mode="area").permute(0, 2, 3, 1)
-        rgb, alpha = x[..., :3], x[..., 3:]
-    focal = 0.5 * res / math.tan(0.5 * meta["camera_angle_x"])  # the angle holds at any size
-    poses = torch.tensor([fr["transform_matrix"] for fr in frames], dtype=torch.float32)
-    return Views(rgb.contiguous(), alpha[..., 0].contiguous(), poses, (focal, focal), (res / 2, H / 2))
+        rgb, alpha = x[..., :3], x[..., 3:4]
+        depth = x[..., 4:] / alpha.clamp(min=1e-6) * (alpha > 0)
+    sx, sy = res / W0, H / H0   # the angle holds at any size: intrinsics scale with the image
+    return Views(rgb.contiguous(), alpha[..., 0].contiguous(), torch.from_numpy(np.stack(poses)),
+                 (fx * sx, fy * sy), (cx * sx, cy * sy), depth[..., 0].contiguous() if with_depth else None)
 
 
 # ----------------------------------------------------------------------------- rays
@@ -211,6 +313,140 @@ def pose_spherical(theta, phi, radius):
                               [math.sin(th), 0, math.cos(th), 0], [0, 0, 0, 1]], dtype=torch.float32)
     blender = torch.tensor([[-1, 0, 0, 0], [0, 0, 1, 0], [0, 1, 0, 0], [0, 0, 0, 1]], dtype=torch.float32)
     return blender @ rot_theta @ rot_phi @ trans
+
+
+# ----------------------------------------------------------------------------- the built-in scene
+# A small scene in the Blender format, ray-cast against analytic shapes, so the program runs
+# (and is tested) with no download and with exact ground truth: alpha is whether a pixel's
+# centre ray hits a shape, depth is the hit's z-depth t along get_rays' d (whose camera-space
+# z is -1), the quantity render_rays' depth estimates. All shapes lie within radius 1.9 of
+# the origin, so with cameras at radius 4 every hit is inside the default near=2, far=6.
+BUILTIN_SPHERES = [   # centre, radius, look
+    ((-0.45, -0.3, -0.15), 0.5, "checker"),
+    ((0.5, 0.4, -0.25), 0.4, "glossy"),     # a highlight that moves with the view direction
+]
+BUILTIN_BOXES = [     # min corner, max corner, look
+    ((-1.0, -1.0, -0.95), (1.0, 1.0, -0.65), "tiles"),
+    ((0.15, -0.85, -0.65), (0.75, -0.25, 0.05), "stripes"),
+    ((-0.04, 0.55, -0.65), (0.04, 0.63, 0.95), "pole"),      # thin: ~3 pixels wide at 100x100
+]
+BUILTIN_LIGHT = (0.4, -0.3, 0.85)
+BUILTIN_SPLITS = {"train": 100, "val": 10, "test": 40}
+
+
+def hit_sphere(o, d, c, r):
+    """Smallest t > 0 with |o + t d - c| = r (inf where the ray misses), and the normal."""
+    oc = o - torch.tensor(c, dtype=o.dtype)
+    a, b, q = (d * d).sum(-1), 2 * (d * oc).sum(-1), (oc * oc).sum(-1) - r * r
+    disc = b * b - 4 * a * q
+    t = (-b - disc.clamp(min=0).sqrt()) / (2 * a)
+    t = torch.where((disc >= 0) & (t > 0), t, torch.full_like(t, math.inf))
+    return t, (o + t[:, None] * d - torch.tensor(c, dtype=o.dtype)) / r
+
+
+def hit_box(o, d, lo, hi):
+    """The slab method: entry t of the axis-aligned box (inf where the ray misses), and the
+    normal of the face it enters through."""
+    t1 = (torch.tensor(lo, dtype=o.dtype) - o) / d
+    t2 = (torch.tensor(hi, dtype=o.dtype) - o) / d
+    t_in, axis = torch.minimum(t1, t2).max(-1)
+    t_out = torch.maximum(t1, t2).min(-1).values
+    t = torch.where((t_in <= t_out) & (t_in > 0), t_in, torch.full_like(t_in, math.inf))
+    n = -F.one_hot(axis, 3).to(o.dtype) * torch.sign(d)
+    return t, n
+
+
+def shade(look, p, n, d):
+    """Colour of surface points p with normals n seen along d: a texture times diffuse light,
+    plus a view-dependent Blinn-Phong highlight on the glossy sphere."""
+    light = torch.tensor(BUILTIN_LIGHT, dtype=p.dtype)
+    light = light / light.norm()
+    diffuse = 0.35 + 0.65 * (n @ light).clamp(min=0)[:, None]
+
+    def two(mask, a, b):
+        return torch.where(mask[:, None], torch.tensor(a, dtype=p.dtype), torch.tensor(b, dtype=p.dtype))
+    if look == "checker":   # 8 x 4 squares in longitude and latitude
+        lon, lat = torch.atan2(n[:, 1], n[:, 0]), torch.asin(n[:, 2].clamp(-1, 1))
+        odd = (torch.floor(lon / (math.pi / 4)) + torch.floor(lat / (math.pi / 4))) % 2 == 1
+        base = two(odd, (0.95, 0.55, 0.1), (0.35, 0.12, 0.05))
+    elif look == "tiles":
+        base = two((torch.floor(p[:, 0] / 0.25) + torch.floor(p[:, 1] / 0.25)) % 2 == 1,
+                   (0.8, 0.78, 0.7), (0.3, 0.55, 0.35))
+    elif look == "stripes":
+        base = two(torch.sin(2 * math.pi * p[:, 2] / 0.2) > 0, (0.85, 0.15, 0.15), (0.95, 0.85, 0.3))
+    elif look == "pole":
+        base = torch.tensor((0.12, 0.12, 0.15), dtype=p.dtype).expand_as(p)
+    else:                   # glossy
+        base = torch.tensor((0.15, 0.3, 0.85), dtype=p.dtype).expand_as(p)
+    rgb = base * diffuse
+    if look == "glossy":
+        h = light - d / d.norm(dim=-1, keepdim=True)
+        h = h / h.norm(dim=-1, keepdim=True)
+        rgb = rgb + 0.9 * ((n * h).sum(-1).clamp(min=0) ** 40)[:, None]
+    return rgb.clamp(0, 1)
+
+
+def cast_rays(rays_o, rays_d):
+    """Nearest hit among the built-in shapes: (t [R], rgb [R, 3], hit [R])."""
+    o, d = rays_o.double(), rays_d.double()
+    shapes = ([(hit_sphere(o, d, c, r), look) for c, r, look in BUILTIN_SPHERES] +
+              [(hit_box(o, d, lo, hi), look) for lo, hi, look in BUILTIN_BOXES])
+    ts = torch.stack([t for (t, _), _ in shapes])                   # [S, R]
+    t, nearest = ts.min(0)
+    hit = torch.isfinite(t)
+    rgb = torch.zeros_like(o)
+    for s, ((t_s, n_s), look) in enumerate(shapes):
+        m = hit & (nearest == s)
+        rgb[m] = shade(look, o[m] + t[m, None] * d[m], n_s[m], d[m])
+    return torch.where(hit, t, torch.zeros_like(t)), rgb, hit
+
+
+def write_builtin_scene(root, W=100, H=None, center=None, seed=0, splits=None, camera_angle_x=0.6911):
+    """Write the built-in scene to root: per split, transforms_<split>.json (camera_angle_x
+    like lego, and instant-ngp's fl_x, fl_y, cx, cy, w, h for non-square or off-centre
+    cameras) and per view an RGBA PNG plus its exact z-depth as .npy (0 where alpha is 0).
+    Cameras lie on the upper hemisphere at radius 4, looking at the origin, drawn from `seed`."""
+    H = H or W
+    cx, cy = center or (W / 2, H / 2)
+    f = 0.5 * W / math.tan(0.5 * camera_angle_x)
+    rng = np.random.default_rng(seed)
+    for split, n in (splits or BUILTIN_SPLITS).items():
+        os.makedirs(os.path.join(root, split), exist_ok=True)
+        frames = []
+        for k in range(n):
+            theta = rng.uniform(-180.0, 180.0)
+            phi = -math.degrees(math.asin(rng.uniform(0.1, 0.95)))   # even in area over the hemisphere
+            c2w = pose_spherical(theta, phi, 4.0)
+            rays_o, rays_d = get_rays(H, W, (f, f), c2w, (cx, cy))
+            t, rgb, hit = cast_rays(rays_o.reshape(-1, 3), rays_d.reshape(-1, 3))
+            rgba = torch.cat([rgb, hit[:, None].double()], -1).reshape(H, W, 4)
+            name = f"{split}/r_{k}"
+            imageio.imwrite(os.path.join(root, name + ".png"), (rgba.numpy() * 255 + 0.5).astype(np.uint8))
+            np.save(os.path.join(root, name + "_depth.npy"), t.reshape(H, W).float().numpy())
+            frames.append({"file_path": "./" + name, "depth_file_path": f"./{name}_depth.npy",
+                           "transform_matrix": c2w.tolist()})
+        with open(os.path.join(root, f"transforms_{split}.json"), "w") as fh:
+            json.dump({"camera_angle_x": camera_angle_x, "fl_x": f, "fl_y": f, "cx": cx, "cy": cy,
+                       "w": W, "h": H, "frames": frames}, fh, indent=1)
+    return root
+
+
+def builtin_scene(res):
+    """The built-in scene at width res, under DATA_DIR; written on first use to a temporary
+    folder that is renamed into place, so a crash never leaves a scene that looks complete."""
+    root = os.path.join(DATA_DIR, f"builtin_{res}")
+    if not os.path.isdir(root):
+        tmp = f"{root}.tmp{os.getpid()}"
+        print(f"writing the built-in scene to {root} (first use)")
+        try:
+            write_builtin_scene(tmp, res)
+            os.rename(tmp, root)
+        except OSError:
+            if not os.path.isdir(root):
+                raise
+        finally:          # also when interrupted; or another process renamed its copy first
+            shutil.rmtree(tmp, ignore_errors=True)
+    return root
 
 
 # ----------------------------------------------------------------------------- positional encoding
@@ -465,21 +701,28 @@ def load_checkpoint(path):
         raise UserError(f"checkpoint {path} cannot be read ({type(e).__name__}): is it a truncated or foreign file?")
 
 
-def model_from_checkpoint(path, overrides=None):
-    """Rebuild the networks from the checkpoint's own config, with its EMA weights."""
-    ckpt = load_checkpoint(path)
+def config_from_checkpoint(path, ckpt, overrides=None):
+    """The run's own config, plus any overrides from the command line."""
     try:
         cfg = Config(**ckpt["config"])
-    except (KeyError, TypeError) as e:
-        raise UserError(f"checkpoint {path} holds no mini-NeRF config ({e})")
+    except (KeyError, TypeError, IndexError) as e:
+        raise UserError(f"checkpoint {path} holds no mini-NeRF config ({type(e).__name__}: {e})")
     for k, v in (overrides or {}).items():
         setattr(cfg, k, v)
     check_config(cfg)
+    return cfg
+
+
+def model_from_checkpoint(path, overrides=None):
+    """Rebuild the networks from the checkpoint's own config, with its EMA weights."""
+    ckpt = load_checkpoint(path)
+    cfg = config_from_checkpoint(path, ckpt, overrides)
     model = make_model(cfg)
     try:
         model.load_state_dict(ckpt["ema"]["shadow"])
-    except (KeyError, RuntimeError) as e:
-        raise UserError(f"checkpoint {path} does not match the architecture of its config: {str(e).splitlines()[0]}")
+    except (KeyError, TypeError, RuntimeError) as e:
+        raise UserError(f"checkpoint {path} does not match the architecture of its config: "
+                        f"{(str(e).splitlines() or [type(e).__name__])[0]}")
     return cfg, model, ckpt
 
 
@@ -495,19 +738,24 @@ def save_video(path, frames, fps):
 
 
 # ----------------------------------------------------------------------------- train / eval / render
-def orbit(model, cfg, H, W, focal, device, dtype, n_frames):
-    """A 360-degree orbit at elevation -30 degrees, radius 4, as uint8 frames."""
+def orbit(model, cfg, views, device, dtype, n_frames):
+    """A 360-degree orbit at elevation -30 degrees, radius 4, as uint8 frames, with the
+    intrinsics (size, focal, principal point) of `views`."""
     frames = []
     for theta in np.linspace(-180.0, 180.0, n_frames + 1)[:-1]:
         c2w = pose_spherical(float(theta), -30.0, 4.0).to(device)
-        rgb, _, _ = render_image(model, H, W, focal, c2w, None, cfg.chunk, dtype, **render_kwargs(cfg, False))
+        rgb, _, _ = render_image(model, views.H, views.W, views.focal, c2w, views.center, cfg.chunk, dtype,
+                                 **render_kwargs(cfg, False))
         frames.append(to_uint8(rgb))
     return frames
 
 
 def evaluate(model, views, cfg, device, dtype, out_dir=None):
-    """PSNR and SSIM of deterministic renders against held-out views. With out_dir, also
-    writes prediction | ground truth | depth side by side for each view."""
+    """PSNR and SSIM of deterministic renders against held-out views and, where the views
+    have ground-truth depth, the mean absolute z-depth error on the pixels whose
+    ground-truth alpha is above 0.5 (the surface covers most of the pixel: elsewhere depth
+    is undefined or mixed). With out_dir, also writes prediction | ground truth | depth
+    side by side for each view."""
     per_view = []
     for k in range(len(views.poses)):
         t0 = time.perf_counter()
@@ -516,12 +764,22 @@ def evaluate(model, views, cfg, device, dtype, out_dir=None):
         seconds = time.perf_counter() - t0
         gt = views.images[k]
         per_view.append({"view": k * cfg.testskip, "psnr": psnr(rgb, gt), "ssim": ssim(rgb, gt), "seconds": seconds})
+        opaque = views.alphas[k] > 0.5
+        if views.depths is not None and opaque.any():
+            per_view[-1]["depth_mae"] = (depth[opaque] - views.depths[k][opaque]).abs().mean().item()
         if out_dir:
             disp = (1.0 - (depth - cfg.near) / (cfg.far - cfg.near)).clamp(0, 1) * acc   # near: bright
             side = torch.cat([rgb, gt, disp[..., None].expand(-1, -1, 3)], 1)
             imageio.imwrite(os.path.join(out_dir, f"r_{k * cfg.testskip:03d}.png"), to_uint8(side))
     mean = {m: float(np.mean([v[m] for v in per_view])) for m in ("psnr", "ssim", "seconds")}
-    return {"psnr": mean["psnr"], "ssim": mean["ssim"], "seconds_per_image": mean["seconds"], "views": per_view}
+    r = {"psnr": mean["psnr"], "ssim": mean["ssim"], "seconds_per_image": mean["seconds"], "views": per_view}
+    if any("depth_mae" in v for v in per_view):
+        r["depth_mae"] = float(np.mean([v["depth_mae"] for v in per_view if "depth_mae" in v]))
+    return r
+
+
+def depth_text(r):
+    return f" | depth error {r['depth_mae']:.3f}" if "depth_mae" in r else ""
 
 
 def sample_batch(views, n, device, crop_frac=None):
@@ -580,12 +838,16 @@ def train(cfg, resume=None):
     start, train_time = 0, 0.0
     if resume:
         state = load_checkpoint(resume)
-        model.load_state_dict(state["model"])
-        ema.load_state_dict(state["ema"])
-        opt.load_state_dict(state["optimizer"])
-        scaler.load_state_dict(state["scaler"])
-        start, train_time = state["iter"], state["train_time"]
-        set_rng_state(state["rng"], device)
+        try:
+            model.load_state_dict(state["model"])
+            ema.load_state_dict(state["ema"])
+            opt.load_state_dict(state["optimizer"])
+            scaler.load_state_dict(state["scaler"])
+            start, train_time = state["iter"], state["train_time"]
+            set_rng_state(state["rng"], device)
+        except (KeyError, TypeError, ValueError, RuntimeError) as e:
+            raise UserError(f"checkpoint {resume} cannot be resumed with this config: "
+                            f"{(str(e).splitlines() or [type(e).__name__])[0]}")
     # the PSNR of predicting only the background: a run stuck there has collapsed
     bg = 1.0 if cfg.white_bkgd else 0.0
     bg_psnr = psnr(torch.full_like(train_views.images, bg), train_views.images)
@@ -652,12 +914,13 @@ def train(cfg, resume=None):
                            f"space; try a longer --precrop_iters or a different --seed")
         if it % cfg.i_test == 0 or last:
             r = evaluate(ema.shadow, test_views, cfg, device, dtype)
-            tqdm.write(f"iter {it:06d} | TEST psnr {r['psnr']:.2f} dB | ssim {r['ssim']:.4f} | "
+            tqdm.write(f"iter {it:06d} | TEST psnr {r['psnr']:.2f} dB | ssim {r['ssim']:.4f}{depth_text(r)} | "
                        f"{r['seconds_per_image']:.2f} s/image (EMA weights, {len(test_views.poses)} test views)")
             append_metrics(metrics_path, {"iter": it, "time": train_time, "test_psnr": r["psnr"],
-                                          "test_ssim": r["ssim"], "seconds_per_image": r["seconds_per_image"]})
+                                          "test_ssim": r["ssim"], "seconds_per_image": r["seconds_per_image"],
+                                          **({"test_depth_mae": r["depth_mae"]} if "depth_mae" in r else {})})
         if it % cfg.i_video == 0 or last:
-            frames = orbit(ema.shadow, cfg, test_views.H, test_views.W, test_views.focal, device, dtype, 24)
+            frames = orbit(ema.shadow, cfg, test_views, device, dtype, 24)
             save_video(os.path.join(out, f"video_{it:06d}.mp4"), frames, fps=24)
         if it % cfg.i_save == 0 or last:
             checkpoint(it)
@@ -679,7 +942,7 @@ def run_eval(path, overrides):
     r.update(checkpoint=path, iter=ckpt["iter"], device=device.type, precision=str(dtype or "fp32"))
     with open(os.path.join(out_dir, "results.json"), "w") as f:
         json.dump(r, f, indent=1)
-    print(f"test PSNR {r['psnr']:.2f} dB | SSIM {r['ssim']:.4f} | {r['seconds_per_image']:.2f} s/image | "
+    print(f"test PSNR {r['psnr']:.2f} dB | SSIM {r['ssim']:.4f}{depth_text(r)} | {r['seconds_per_image']:.2f} s/image | "
           f"{len(views.poses)} views -> {out_dir}")
     return r
 
@@ -690,11 +953,9 @@ def run_render(path, overrides, n_frames=120, fps=30):
     cfg, model, ckpt = model_from_checkpoint(path, overrides)
     device = pick_device(cfg.device)
     dtype = pick_precision(cfg.precision, device)
-    # intrinsics of the test cameras at the run's resolution (the json alone: no images read)
-    with open(os.path.join(cfg.scene_dir, "transforms_test.json")) as f:
-        angle = json.load(f)["camera_angle_x"]
-    focal = 0.5 * cfg.res / math.tan(0.5 * angle)
-    frames = orbit(model.to(device), cfg, cfg.res, cfg.res, (focal, focal), device, dtype, n_frames)
+    # the test cameras' intrinsics and image size at the run's resolution (one view read)
+    views = load_blender(cfg.scene_dir, "test", cfg.res, cfg.white_bkgd, skip=sys.maxsize)
+    frames = orbit(model.to(device), cfg, views, device, dtype, n_frames)
     path_out = os.path.join(os.path.dirname(path) or ".", f"orbit_{ckpt['iter']:06d}.mp4")
     save_video(path_out, frames, fps)
     print(f"wrote {path_out} ({n_frames} frames at {fps} fps)")
@@ -752,9 +1013,7 @@ def main(argv=None):
         cmd, opts, overrides = parse_args(sys.argv[1:] if argv is None else argv)
         if cmd == "train":
             if "resume" in opts:    # a resumed run keeps its own config, plus any overrides
-                cfg = Config(**load_checkpoint(opts["resume"])["config"])
-                for k, v in overrides.items():
-                    setattr(cfg, k, v)
+                cfg = config_from_checkpoint(opts["resume"], load_checkpoint(opts["resume"]), overrides)
             else:
                 cfg = Config(**overrides)
             train(cfg, resume=opts.get("resume"))

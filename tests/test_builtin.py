@@ -1,0 +1,153 @@
+"""The built-in scene: exact ground truth, rays that agree with it (non-square, off-centre
+cameras too), and the whole program end to end on it, with no download."""
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+import nerf_single as ns
+from test_core import run_cli
+
+
+def scene_sdf(x):
+    """Signed distance to the built-in shapes, written from their parameters alone."""
+    d = []
+    for c, r, _ in ns.BUILTIN_SPHERES:
+        d.append((x - torch.tensor(c, dtype=x.dtype)).norm(dim=-1) - r)
+    for lo, hi, _ in ns.BUILTIN_BOXES:
+        lo, hi = torch.tensor(lo, dtype=x.dtype), torch.tensor(hi, dtype=x.dtype)
+        q = (x - (lo + hi) / 2).abs() - (hi - lo) / 2
+        d.append(q.clamp(min=0).norm(dim=-1) + q.max(-1).values.clamp(max=0))
+    return torch.stack(d).min(0).values
+
+
+def first_hit(rays_o, rays_d, near=2.0, far=6.0, n=2000):
+    """March each ray densely: the first t inside a shape (inf if none), step (far-near)/n."""
+    t = torch.linspace(near, far, n, dtype=torch.float64)
+    inside = scene_sdf(rays_o.double()[:, None] + rays_d.double()[:, None] * t[:, None]) <= 0
+    first = torch.where(inside.any(-1), t[inside.float().argmax(-1)], torch.full_like(rays_o[:, 0].double(), np.inf))
+    return first
+
+
+def test_builtin_scene_is_deterministic_and_exact(tmp_path):
+    splits = {"train": 3, "test": 2}
+    a = ns.write_builtin_scene(str(tmp_path / "a"), 24, splits=splits, seed=1)
+    b = ns.write_builtin_scene(str(tmp_path / "b"), 24, splits=splits, seed=1)
+    c = ns.write_builtin_scene(str(tmp_path / "c"), 24, splits=splits, seed=2)
+    for name in ("train/r_0.png", "train/r_2_depth.npy", "test/r_1.png", "transforms_train.json"):
+        assert open(os.path.join(a, name), "rb").read() == open(os.path.join(b, name), "rb").read(), name
+    meta, other = (json.load(open(os.path.join(s, "transforms_train.json"))) for s in (a, c))
+    assert meta["camera_angle_x"] == 0.6911 and len(meta["frames"]) == 3
+    assert meta["frames"][0]["transform_matrix"] != other["frames"][0]["transform_matrix"]
+    v = ns.load_blender(a, "train", 24)
+    assert set(np.unique(v.alphas.numpy())) == {0.0, 1.0}     # one ray per pixel centre
+    assert torch.all((v.depths == 0) == (v.alphas == 0))
+    hit = v.depths[v.alphas > 0]
+    assert hit.min() > 2.0 and hit.max() < 6.0                 # inside the default near / far
+    cams = v.poses[:, :3, 3]
+    torch.testing.assert_close(cams.norm(dim=-1), torch.full((3,), 4.0))
+    assert torch.all(cams[:, 2] > 0)                           # upper hemisphere
+
+
+def test_rays_of_a_non_square_off_centre_scene_hit_the_shapes_at_the_gt_depth(tmp_path):
+    W, H, cx, cy = 40, 26, 23.0, 10.5
+    root = ns.write_builtin_scene(str(tmp_path / "s"), W, H=H, center=(cx, cy), splits={"train": 2})
+    v = ns.load_blender(root, "train", W)
+    assert (v.H, v.W) == (H, W) and v.center == (cx, cy)
+    meta = json.load(open(os.path.join(root, "transforms_train.json")))
+    for k in range(2):
+        rays_o, rays_d = ns.get_rays(v.H, v.W, v.focal, v.poses[k], v.center)
+        # the pinhole model, written out: pixel (i, j) centre, x right, y up, looking down -z
+        j, i = 26 - 1, 40 - 1
+        cam = torch.tensor([(i + 0.5 - meta["cx"]) / meta["fl_x"], -(j + 0.5 - meta["cy"]) / meta["fl_y"], -1.0])
+        torch.testing.assert_close(rays_d[j, i], v.poses[k][:3, :3] @ cam)
+        t = first_hit(rays_o.reshape(-1, 3), rays_d.reshape(-1, 3)).reshape(H, W)
+        opaque = v.alphas[k] > 0.5
+        assert opaque.float().mean() > 0.2
+        assert torch.all(torch.isinf(t[~opaque]))              # background rays miss every shape
+        err = (t[opaque] - v.depths[k][opaque].double()).abs()
+        assert err.max() < 2 * 4.0 / 2000                      # the march's step: z-depth, not distance
+    # downsampled 2x: each pixel's ray is the mean of its four, its depth their alpha-weighted mean
+    half = ns.load_blender(root, "train", W // 2)
+    assert half.center == (cx / 2, cy / 2)
+    _, d_half = ns.get_rays(half.H, half.W, half.focal, half.poses[0], half.center)
+    _, d_full = ns.get_rays(v.H, v.W, v.focal, v.poses[0], v.center)
+    torch.testing.assert_close(d_half, d_full.reshape(H // 2, 2, W // 2, 2, 3).mean((1, 3)))
+    a4 = v.alphas[0].reshape(H // 2, 2, W // 2, 2)
+    d4 = v.depths[0].reshape(H // 2, 2, W // 2, 2)
+    cover = a4.sum((1, 3))
+    assert ((cover > 0) & (cover < 4)).any()                   # edge pixels, partly covered
+    want = torch.where(cover > 0, (d4 * a4).sum((1, 3)) / cover.clamp(min=1), torch.zeros_like(cover))
+    torch.testing.assert_close(half.depths[0], want)
+    torch.testing.assert_close(half.alphas[0], cover / 4)
+
+
+def test_builtin_is_written_once_and_atomically(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    real = ns.write_builtin_scene
+
+    def crash(root, W):
+        real(root, W, splits={"train": 1})
+        raise KeyboardInterrupt
+    monkeypatch.setattr(ns, "write_builtin_scene", crash)
+    with pytest.raises(KeyboardInterrupt):
+        ns.load_blender("builtin", "train", 16)
+    assert os.listdir(tmp_path / "data") == []                     # no scene that looks complete
+    monkeypatch.setattr(ns, "write_builtin_scene", real)
+    v = ns.load_blender("builtin", "train", 16)
+    assert len(v.poses) == ns.BUILTIN_SPLITS["train"] and v.depths is not None
+    stamp = os.path.getmtime(tmp_path / "data" / "builtin_16" / "train" / "r_0.png")
+    ns.load_blender("builtin", "test", 16)
+    assert os.path.getmtime(tmp_path / "data" / "builtin_16" / "train" / "r_0.png") == stamp
+    assert os.listdir(tmp_path / "data") == ["builtin_16"]
+
+
+def test_builtin_end_to_end_train_eval_render(tmp_path):
+    """The README's commands on the built-in scene: a tiny network learns held-out views
+    and their depth far beyond an untrained one."""
+    opts = ["--scene_dir", "builtin", "--res", "32", "--W", "32", "--D", "2", "--skip", "0", "--N_coarse", "16",
+            "--N_fine", "16", "--batch_rays", "512", "--lr", "2e-3", "--n_iters", "400", "--warmup_iters", "50",
+            "--precrop_iters", "0", "--i_test", "10000", "--i_video", "10000", "--i_save", "10000",
+            "--device", "cpu", "--precision", "fp32"]
+    p = run_cli("train", *opts, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-2000:]
+    ckpt = tmp_path / "checkpoints" / "builtin" / "latest.pt"
+    p = run_cli("eval", "--checkpoint", str(ckpt), cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "depth error" in p.stdout
+    r = json.load(open(tmp_path / "checkpoints" / "builtin" / "eval_000400" / "results.json"))
+
+    cfg, model, _ = ns.model_from_checkpoint(str(ckpt))
+    views = ns.load_blender(str(tmp_path / "data" / "builtin_32"), "test", 32, skip=cfg.testskip)
+    torch.manual_seed(0)
+    untrained = ns.evaluate(ns.make_model(cfg), views, cfg, torch.device("cpu"), None)
+    background = ns.psnr(torch.ones_like(views.images), views.images)
+    assert r["psnr"] > untrained["psnr"] + 5 and r["psnr"] > background + 5, (r["psnr"], untrained["psnr"], background)
+    assert r["depth_mae"] < 0.4 * untrained["depth_mae"], (r["depth_mae"], untrained["depth_mae"])
+    # the depth error is over the pixels the ground truth marks opaque, and only those
+    errs = []
+    for k in range(len(views.poses)):
+        _, depth, _ = ns.render_image(model, views.H, views.W, views.focal, views.poses[k], views.center,
+                                      cfg.chunk, None, **ns.render_kwargs(cfg, False))
+        m = views.alphas[k] > 0.5
+        errs.append((depth[m] - views.depths[k][m]).abs().mean().item())
+    assert r["depth_mae"] == pytest.approx(np.mean(errs), rel=1e-4)
+
+    p = run_cli("render", "--checkpoint", str(ckpt), "--n_frames", "3", cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-2000:]
+    import imageio.v2 as imageio
+    frames = imageio.mimread(tmp_path / "checkpoints" / "builtin" / "orbit_000400.mp4")
+    assert len(frames) == 3 and frames[0].shape == (32, 32, 3)
+    assert np.std(np.stack(frames).astype(np.float32)) > 10
+
+
+def test_render_uses_the_scenes_intrinsics_and_aspect(tmp_path):
+    root = ns.write_builtin_scene(str(tmp_path / "s"), 20, H=12, center=(8.0, 7.0), splits={"train": 2, "test": 2})
+    from conftest import tiny_config
+    cfg = tiny_config(root, tmp_path / "out", res=20, n_iters=2, i_save=2)
+    ns.train(cfg)
+    video = ns.run_render(str(tmp_path / "out" / "run" / "latest.pt"), {}, n_frames=2, fps=5)
+    import imageio.v2 as imageio
+    assert imageio.mimread(video)[0].shape == (12, 20, 3)

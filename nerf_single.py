@@ -696,16 +696,24 @@ def load_checkpoint(path):
     if not os.path.isfile(path):
         raise UserError(f"checkpoint {path} not found")
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
         raise UserError(f"checkpoint {path} cannot be read ({type(e).__name__}): is it a truncated or foreign file?")
+    if not isinstance(ckpt, dict):
+        raise UserError(f"checkpoint {path} holds no mini-NeRF config (it is a {type(ckpt).__name__})")
+    return ckpt
+
+
+def architecture_error(path, e):
+    first = (str(e).splitlines() or [type(e).__name__])[0]
+    return UserError(f"checkpoint {path} does not match the architecture of its config: {first}")
 
 
 def config_from_checkpoint(path, ckpt, overrides=None):
     """The run's own config, plus any overrides from the command line."""
     try:
         cfg = Config(**ckpt["config"])
-    except (KeyError, TypeError, IndexError) as e:
+    except (KeyError, TypeError) as e:
         raise UserError(f"checkpoint {path} holds no mini-NeRF config ({type(e).__name__}: {e})")
     for k, v in (overrides or {}).items():
         setattr(cfg, k, v)
@@ -721,8 +729,7 @@ def model_from_checkpoint(path, overrides=None):
     try:
         model.load_state_dict(ckpt["ema"]["shadow"])
     except (KeyError, TypeError, RuntimeError) as e:
-        raise UserError(f"checkpoint {path} does not match the architecture of its config: "
-                        f"{(str(e).splitlines() or [type(e).__name__])[0]}")
+        raise architecture_error(path, e)
     return cfg, model, ckpt
 
 
@@ -846,8 +853,7 @@ def train(cfg, resume=None):
             start, train_time = state["iter"], state["train_time"]
             set_rng_state(state["rng"], device)
         except (KeyError, TypeError, ValueError, RuntimeError) as e:
-            raise UserError(f"checkpoint {resume} cannot be resumed with this config: "
-                            f"{(str(e).splitlines() or [type(e).__name__])[0]}")
+            raise architecture_error(resume, e)
     # the PSNR of predicting only the background: a run stuck there has collapsed
     bg = 1.0 if cfg.white_bkgd else 0.0
     bg_psnr = psnr(torch.full_like(train_views.images, bg), train_views.images)

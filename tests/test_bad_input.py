@@ -1,0 +1,206 @@
+"""Bad input is a user error: one line naming the file, exit code 2, and nothing the user
+had (scene, checkpoints) is changed. What can be read correctly is read correctly."""
+import hashlib
+import json
+import math
+import os
+import shutil
+import struct
+import zlib
+
+import imageio.v2 as imageio
+import numpy as np
+import pytest
+import torch
+
+import nerf_single as ns
+from conftest import tiny_config, write_scene
+from test_core import run_cli
+
+
+def write_png(path, a):
+    """A PNG of any bit depth and channel count, by hand: 16-bit colour cannot be written
+    through imageio."""
+    H, W = a.shape[:2]
+    a = a.reshape(H, W, -1)
+    color_type = {1: 0, 2: 4, 3: 2, 4: 6}[a.shape[2]]
+    raw = b"".join(b"\0" + a[j].astype(f">u{a.dtype.itemsize}").tobytes() for j in range(H))
+
+    def chunk(tag, data):
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
+    ihdr = struct.pack(">IIBBBBB", W, H, 8 * a.dtype.itemsize, color_type, 0, 0, 0)
+    with open(path, "wb") as f:
+        f.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+
+
+def snapshot(root):
+    return {os.path.relpath(os.path.join(d, f), root): hashlib.sha256(open(os.path.join(d, f), "rb").read()).hexdigest()
+            for d, _, files in os.walk(root) for f in files}
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A scene and a run trained on it: what a user has and must not lose."""
+    root = tmp_path_factory.mktemp("user")
+    write_scene(root / "scene", n=3)   # eval reads views 0 and 2 (testskip 2): break view 2
+    cfg = tiny_config(root / "scene", root / "ckpts", n_iters=2, i_save=2)
+    ns.train(cfg)
+    return root, cfg
+
+
+def cli_options(cfg):
+    return [a for k, v in vars(cfg).items() if k != "scene_dir" for a in (f"--{k}", str(v))]
+
+
+def check_user_error(capsys, argv, words):
+    rc = ns.main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and err[0].startswith("error: "), err
+    for w in words:
+        assert w in err[0], err[0]
+    return err[0]
+
+
+def edit_json(scene, fn):
+    for split in ("train", "test"):
+        p = os.path.join(scene, f"transforms_{split}.json")
+        meta = json.load(open(p))
+        fn(meta)
+        json.dump(meta, open(p, "w"))
+
+
+def write_text(path, text):
+    with open(path, "w") as f:
+        f.write(text)
+
+
+def truncate(path):
+    data = open(path, "rb").read()
+    with open(path, "wb") as f:
+        f.write(data[:len(data) // 2])
+
+
+def float_tiff(scene):
+    from PIL import Image
+    for split in ("train", "test"):
+        Image.fromarray(np.random.rand(8, 8).astype(np.float32)).save(os.path.join(scene, split, "r_2.tif"))
+    edit_json(scene, lambda m: m["frames"][2].update(file_path=m["frames"][2]["file_path"] + ".tif"))
+
+
+def escape(meta):
+    meta["frames"][2]["file_path"] = "../../x"
+
+
+BAD_SCENES = {   # name: (how to break a copy of the scene, words the message must hold)
+    "missing": (lambda s: shutil.rmtree(s), ["not found", "--scene_dir builtin"]),
+    "empty": (lambda s: [shutil.rmtree(s), os.makedirs(s)], ["empty", "transforms_"]),
+    "not json": (lambda s: [write_text(os.path.join(s, f"transforms_{x}.json"), "{frames: oops") for x in ("train", "test")],
+                 ["transforms_", "not valid JSON"]),
+    "no frames": (lambda s: edit_json(s, lambda m: m.pop("frames")), ["transforms_", "frames"]),
+    "no focal": (lambda s: edit_json(s, lambda m: m.pop("camera_angle_x")), ["transforms_", "camera_angle_x"]),
+    "bad pose": (lambda s: edit_json(s, lambda m: m["frames"][2].update(transform_matrix=[[1, 0], [0, 1]])),
+                 ["transforms_", "frame 2", "4x4"]),
+    "image missing": (lambda s: [os.remove(os.path.join(s, x, "r_2.png")) for x in ("train", "test")],
+                      ["r_2.png", "not found"]),
+    "image truncated": (lambda s: [truncate(os.path.join(s, x, "r_2.png")) for x in ("train", "test")],
+                        ["r_2.png", "truncated"]),
+    "not an image": (lambda s: [write_text(os.path.join(s, x, "r_2.png"), "hello") for x in ("train", "test")],
+                     ["r_2.png", "cannot be read"]),
+    "sizes differ": (lambda s: [imageio.imwrite(os.path.join(s, x, "r_2.png"), np.zeros((6, 8, 4), np.uint8))
+                                for x in ("train", "test")], ["r_2.png", "8x6", "one size"]),
+    "float pixels": (float_tiff, ["r_2.tif", "float32"]),
+    "escapes": (lambda s: edit_json(s, escape), ["../../x", "outside the scene directory"]),
+    "intrinsics disagree": (lambda s: edit_json(s, lambda m: m.update(w=16, h=8)), ["transforms_", "16x8", "8x8"]),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_SCENES))
+@pytest.mark.parametrize("cmd", ["train", "eval"])
+def test_bad_scene_is_a_user_error_and_changes_nothing(trained, tmp_path, capsys, case, cmd):
+    user, cfg = trained
+    scene = tmp_path / "scene"
+    shutil.copytree(user / "scene", scene)
+    breaks, words = BAD_SCENES[case]
+    breaks(str(scene))
+    before, scene_before = snapshot(user), snapshot(tmp_path)
+    if cmd == "train":   # into the user's existing run: a half-started run would overwrite it
+        argv = ["train", "--scene_dir", str(scene), *cli_options(cfg)]
+    else:
+        argv = ["eval", "--checkpoint", str(user / "ckpts" / "run" / "latest.pt"), "--scene_dir", str(scene)]
+    check_user_error(capsys, argv, words)
+    assert snapshot(user) == before and snapshot(tmp_path) == scene_before
+
+
+def test_bad_scene_from_the_command_line_has_no_traceback(trained, tmp_path):
+    user, cfg = trained
+    p = run_cli("train", "--scene_dir", str(tmp_path / "nowhere"), *cli_options(cfg), cwd=tmp_path)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "Traceback" not in p.stderr
+    assert "nowhere" in p.stderr and not os.path.exists(tmp_path / "checkpoints")
+
+
+def broken_checkpoints(user, tmp_path):
+    good = user / "ckpts" / "run" / "latest.pt"
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(good.read_bytes()[:1000])
+    state = torch.load(good, weights_only=True)
+    state["config"]["W"] = 32                                  # the weights are W=16
+    torch.save(state, tmp_path / "wider.pt")
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
+    torch.save(torch.zeros(3), tmp_path / "tensor.pt")
+    return {"missing.pt": ["not found"], "truncated.pt": ["cannot be read"],
+            "wider.pt": ["architecture"], "foreign.pt": ["no mini-NeRF config"], "tensor.pt": ["no mini-NeRF config"]}
+
+
+@pytest.mark.parametrize("cmd", ["eval", "render", "train"])
+def test_bad_checkpoint_is_a_user_error_naming_it(trained, tmp_path, capsys, cmd):
+    user, _ = trained
+    cases = broken_checkpoints(user, tmp_path)
+    before, ours = snapshot(user), snapshot(tmp_path)
+    for name, words in cases.items():
+        path = str(tmp_path / name)
+        argv = {"eval": ["eval", "--checkpoint", path], "render": ["render", "--checkpoint", path, "--n_frames", "2"],
+                "train": ["train", "--resume", path]}[cmd]
+        check_user_error(capsys, argv, [path, *words])
+    assert snapshot(user) == before and snapshot(tmp_path) == ours
+
+
+# ---------------------------------------------------------------- what can be read, is read correctly
+def test_grey_rgb_and_16_bit_images_are_read_correctly(tmp_path):
+    imgs = write_scene(tmp_path, n=5, splits=("train",))
+    rng = np.random.default_rng(3)
+    rgba16 = rng.integers(0, 65536, size=(8, 8, 4)).astype(np.uint16)
+    grey16 = rng.integers(0, 65536, size=(8, 8)).astype(np.uint16)
+    write_png(tmp_path / "train" / "r_0.png", rgba16)                      # 16-bit RGBA
+    write_png(tmp_path / "train" / "r_1.png", grey16)                      # 16-bit grey
+    write_png(tmp_path / "train" / "r_2.png", imgs["train"][2][..., :3])   # RGB, no alpha
+    write_png(tmp_path / "train" / "r_3.png", imgs["train"][3][..., [0, 3]])  # grey + alpha
+    v = ns.load_blender(str(tmp_path), "train", 8, white_bkgd=True)
+    x = rgba16 / 65535.0
+    np.testing.assert_allclose(v.images[0].numpy(), x[..., :3] * x[..., 3:] + 1 - x[..., 3:], atol=2.01 / 255)   # 8 bits of rgb and of alpha
+    np.testing.assert_allclose(v.alphas[0].numpy(), x[..., 3], atol=1.01 / 255)
+    np.testing.assert_allclose(v.images[1].numpy(), np.repeat(grey16[..., None] / 65535.0, 3, -1), atol=1e-6)
+    np.testing.assert_allclose(v.images[2].numpy(), imgs["train"][2][..., :3] / 255.0, atol=1e-6)
+    assert torch.all(v.alphas[1:3] == 1)
+    la = imgs["train"][3][..., [0, 3]] / 255.0
+    np.testing.assert_allclose(v.images[3].numpy(), np.repeat(la[..., :1] * la[..., 1:] + 1 - la[..., 1:], 3, -1),
+                               atol=1e-6)
+    np.testing.assert_allclose(v.alphas[3].numpy(), la[..., 1], atol=1e-6)
+
+
+def test_instant_ngp_intrinsics_are_used(tmp_path):
+    write_scene(tmp_path, n=2, H=6, W=8, splits=("train",))
+    p = tmp_path / "transforms_train.json"
+    meta = json.load(open(p))
+    del meta["camera_angle_x"]
+    meta.update(fl_x=7.0, fl_y=9.0, cx=3.25, cy=2.5, w=8, h=6)
+    json.dump(meta, open(p, "w"))
+    v = ns.load_blender(str(tmp_path), "train", 8)
+    assert (v.H, v.W) == (6, 8) and v.focal == (7.0, 9.0) and v.center == (3.25, 2.5)
+    half = ns.load_blender(str(tmp_path), "train", 4)
+    assert half.focal == (3.5, 4.5) and half.center == (3.25 / 2, 1.25)
+    meta.pop("fl_y")    # one focal length: square pixels
+    json.dump(meta, open(p, "w"))
+    assert ns.load_blender(str(tmp_path), "train", 8).focal == (7.0, 7.0)
+    write_scene(tmp_path / "blender", n=1, H=6, W=8, camera_angle_x=0.9, splits=("train",))
+    v = ns.load_blender(str(tmp_path / "blender"), "train", 8)
+    assert v.focal == pytest.approx((4 / math.tan(0.45),) * 2) and v.center == (4.0, 3.0)

@@ -5,17 +5,25 @@
     python nerf_single.py train --resume checkpoints/lego/latest.pt
     python nerf_single.py eval   --checkpoint checkpoints/lego/latest.pt
     python nerf_single.py render --checkpoint checkpoints/lego/latest.pt --n_frames 120
+    python nerf_single.py download lego                # fetch the scene into data/nerf_synthetic
+    python nerf_single.py train --scene_dir builtin --res 100   # a built-in scene: no download
 
-Read top to bottom: Config, device and precision, data, rays, positional encoding, the MLP,
-volume rendering, hierarchical sampling, render_rays, EMA and the LR schedule, metrics,
-files, train / eval / render, and the command line.
+Read top to bottom: Config, device and precision, data, rays, the built-in scene,
+positional encoding, the MLP, volume rendering, hierarchical sampling, render_rays, EMA and
+the LR schedule, metrics, files, train / eval / render, the download, and the command line.
 """
+import http.client
 import json
 import math
 import os
+import posixpath
 import shutil
 import sys
 import time
+import urllib.error
+import urllib.parse
+import urllib.request
+import zipfile
 from copy import deepcopy
 from dataclasses import asdict, dataclass, fields
 
@@ -31,7 +39,8 @@ from tqdm import tqdm
 @dataclass
 class Config:
     # data: a scene in the NeRF Blender format
-    scene_dir: str = "data/nerf_synthetic/lego"
+    scene_dir: str = "data/nerf_synthetic/lego"   # or "builtin": a procedural scene, no download
+    data_url: str = "http://cseweb.ucsd.edu/~viscomp/projects/LF/papers/ECCV20/nerf/nerf_example_data.zip"
     res: int = 400                # image width in pixels for training and evaluation
     white_bkgd: bool = True       # Blender scenes are rendered on transparency
     testskip: int = 8             # evaluate on every testskip-th test view
@@ -968,9 +977,122 @@ def run_render(path, overrides, n_frames=120, fps=30):
     return path_out
 
 
+# ----------------------------------------------------------------------------- the real dataset: download
+SPLITS = ("train", "val", "test")
+DOWNLOAD_TRIES = 3   # connections per run; an interrupted one resumes where it stopped
+
+
+def no_network(url, e):
+    return UserError(f"cannot reach {urllib.parse.urlparse(url).netloc} ({getattr(e, 'reason', e)}): without a "
+                     f"network, try the built-in scene (--scene_dir builtin) or get the scene by hand as "
+                     f"data/README.md explains")
+
+
+def fetch(url, dest):
+    """Download url to dest with a progress bar. Bytes arrive in dest.part, which an HTTP
+    Range request continues after an interruption (in this run or a later one); only a
+    whole file is renamed to dest."""
+    part = dest + ".part"
+    for _ in range(DOWNLOAD_TRIES):
+        have = os.path.getsize(part) if os.path.isfile(part) else 0
+        request = urllib.request.Request(url, headers={"Range": f"bytes={have}-"} if have else {})
+        try:
+            response = urllib.request.urlopen(request, timeout=60)
+        except urllib.error.HTTPError as e:
+            if e.code == 416 and have:   # nothing left to send: the part is whole
+                os.replace(part, dest)
+                return dest
+            raise UserError(f"{url} answered HTTP {e.code} {e.reason}")
+        except (urllib.error.URLError, OSError) as e:
+            raise no_network(url, e)
+        with response:
+            if response.status != 206:   # the server sends the whole file: start again
+                have = 0
+            size = response.headers.get("Content-Length")
+            total = have + int(size) if size else None
+            got = have
+            os.makedirs(os.path.dirname(dest) or ".", exist_ok=True)
+            with open(part, "ab" if have else "wb") as f, tqdm(total=total, initial=have, unit="B", unit_scale=True,
+                                                               desc=os.path.basename(dest)) as bar:
+                try:
+                    while chunk := response.read(1 << 20):
+                        f.write(chunk)
+                        bar.update(len(chunk))
+                        got += len(chunk)
+                except (OSError, http.client.HTTPException):
+                    pass                 # an interrupted transfer: what arrived is kept
+        if total is None or got >= total:
+            os.replace(part, dest)
+            return dest
+        tqdm.write(f"download interrupted at {got} of {total} bytes: resuming")
+    raise UserError(f"the download of {url} was interrupted {DOWNLOAD_TRIES} times; {part} keeps the "
+                    f"{got} bytes so far: run the same command again to resume")
+
+
+def extract_scene(archive, scene, dest):
+    """Check that the zip archive holds the scene's three transforms files and every image
+    they name, then extract that scene alone into a temporary folder renamed to dest."""
+    try:
+        zf = zipfile.ZipFile(archive)
+    except (zipfile.BadZipFile, OSError) as e:
+        os.remove(archive)
+        raise UserError(f"{archive} is not a zip archive ({e}); it was removed: run the command again to fetch it anew")
+    with zf:
+        names = set(zf.namelist())
+        roots = sorted(n[:-len("transforms_train.json")] for n in names if n.endswith(f"/{scene}/transforms_train.json")
+                       or n == f"{scene}/transforms_train.json")
+        if not roots:
+            held = sorted({n.split("/")[-2] for n in names if n.endswith("/transforms_train.json")})
+            raise UserError(f"{archive} holds no scene {scene!r} (it holds: {', '.join(held) or 'none'})")
+        prefix = next((r for r in roots if "nerf_synthetic/" in r), roots[0])
+        for split in SPLITS:
+            name = prefix + f"transforms_{split}.json"
+            try:
+                frames = json.loads(zf.read(name))["frames"]
+                wanted = [posixpath.normpath(prefix + fr["file_path"]) for fr in frames]
+            except (KeyError, TypeError, ValueError, zipfile.BadZipFile) as e:
+                raise UserError(f"{archive}: {name} is missing or not a transforms file ({type(e).__name__})")
+            for w in wanted:
+                if w not in names and w + ".png" not in names:
+                    raise UserError(f"{archive} is incomplete: {name} names {w} but the archive lacks it")
+        tmp = f"{dest}.tmp{os.getpid()}"
+        try:
+            for name in sorted(names):
+                rel = name[len(prefix):].split("/")
+                if not name.startswith(prefix) or name.endswith("/") or ".." in rel:
+                    continue
+                os.makedirs(os.path.join(tmp, *rel[:-1]), exist_ok=True)
+                with zf.open(name) as src, open(os.path.join(tmp, *rel), "wb") as out:
+                    shutil.copyfileobj(src, out)   # reading to the end checks the member's CRC
+            os.rename(tmp, dest)
+        except zipfile.BadZipFile as e:
+            raise UserError(f"{archive} is damaged ({e}): remove it and run the command again")
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    return dest
+
+
+def download_scene(scene, url):
+    """`download <scene>`: fetch the archive at url once (kept in DATA_DIR for later scenes)
+    and extract the scene to DATA_DIR/nerf_synthetic/<scene>."""
+    if not scene or scene != os.path.basename(scene) or scene in (".", ".."):
+        raise UserError(f"download needs a scene name such as lego, got {scene!r}")
+    dest = os.path.join(DATA_DIR, "nerf_synthetic", scene)
+    if os.path.isdir(dest):
+        print(f"{dest} is already there")
+        return dest
+    archive = os.path.join(DATA_DIR, posixpath.basename(urllib.parse.urlparse(url).path) or "download.zip")
+    if not os.path.isfile(archive):
+        fetch(url, archive)
+    os.makedirs(os.path.dirname(dest), exist_ok=True)
+    extract_scene(archive, scene, dest)
+    print(f"{scene} is in {dest}: train on it with --scene_dir {dest}")
+    return dest
+
+
 # ----------------------------------------------------------------------------- command line
 COMMANDS = {"train": {"--resume": str}, "eval": {"--checkpoint": str},
-            "render": {"--checkpoint": str, "--n_frames": int, "--fps": int}}
+            "render": {"--checkpoint": str, "--n_frames": int, "--fps": int}, "download": {}}
 
 
 def parse_value(name, text, typ):
@@ -996,6 +1118,10 @@ def parse_args(argv):
         raise UserError(f"unknown command {cmd!r}: use one of {', '.join(COMMANDS)}")
     types = {f.name: f.type for f in fields(Config)}
     opts, overrides = {}, {}
+    if cmd == "download":   # download [scene] [--data_url URL]
+        opts["scene"] = "lego"
+        if argv and not argv[0].startswith("-"):
+            opts["scene"], argv = argv[0], argv[1:]
     for k in range(0, len(argv), 2):
         key = argv[k]
         if not key.startswith("--"):
@@ -1025,6 +1151,8 @@ def main(argv=None):
             train(cfg, resume=opts.get("resume"))
         elif cmd == "eval":
             run_eval(opts["checkpoint"], overrides)
+        elif cmd == "download":
+            download_scene(opts["scene"], Config(**overrides).data_url)
         else:
             run_render(opts["checkpoint"], overrides, opts.get("n_frames", 120), opts.get("fps", 30))
     except UserError as e:

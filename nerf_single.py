@@ -278,13 +278,14 @@ def load_blender(scene_dir, split, res, white_bkgd=True, skip=1):
     if res > W0:
         raise UserError(f"res={res} is larger than the images' width {W0}: no upsampling")
     H = round(H0 * res / W0)
-    depth = torch.from_numpy(np.stack(depths))[..., None] if with_depth else torch.zeros_like(alpha)
+    depth = torch.from_numpy(np.stack(depths))[..., None] if with_depth else None
     if res != W0:
         # depth is averaged where the surface covers the pixel, as volume rendering weighs it
-        x = torch.cat([rgb, alpha, depth * alpha], -1).permute(0, 3, 1, 2)
+        x = torch.cat([rgb, alpha] + ([depth * alpha] if with_depth else []), -1).permute(0, 3, 1, 2)
         x = F.interpolate(x, size=(H, res), mode="area").permute(0, 2, 3, 1)
         rgb, alpha = x[..., :3], x[..., 3:4]
-        depth = x[..., 4:] / alpha.clamp(min=1e-6) * (alpha > 0)
+        if with_depth:
+            depth = x[..., 4:] / alpha.clamp(min=1e-6) * (alpha > 0)
     sx, sy = res / W0, H / H0   # the angle holds at any size: intrinsics scale with the image
     return Views(rgb.contiguous(), alpha[..., 0].contiguous(), torch.from_numpy(np.stack(poses)),
                  (fx * sx, fy * sy), (cx * sx, cy * sy), depth[..., 0].contiguous() if with_depth else None)
@@ -412,8 +413,9 @@ def cast_rays(rays_o, rays_d):
 
 def write_builtin_scene(root, W=100, H=None, center=None, seed=0, splits=None, camera_angle_x=0.6911):
     """Write the built-in scene to root: per split, transforms_<split>.json (camera_angle_x
-    like lego, and instant-ngp's fl_x, fl_y, cx, cy, w, h for non-square or off-centre
-    cameras) and per view an RGBA PNG plus its exact z-depth as .npy (0 where alpha is 0).
+    like lego, and instant-ngp's fl_x, fl_y, cx, cy, w, h, which also say where an
+    off-centre principal point lies) and per view an RGBA PNG plus its exact z-depth as
+    .npy (0 where alpha is 0).
     Cameras lie on the upper hemisphere at radius 4, looking at the origin, drawn from `seed`."""
     H = H or W
     cx, cy = center or (W / 2, H / 2)

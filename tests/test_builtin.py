@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import nerf_single as ns
-from conftest import tiny_config
+from conftest import tiny_config, write_scene
 from test_core import run_cli
 
 
@@ -150,3 +150,17 @@ def test_render_uses_the_scenes_intrinsics_and_aspect(tmp_path):
     ns.train(cfg)
     video = ns.run_render(str(tmp_path / "out" / "run" / "latest.pt"), {}, n_frames=2, fps=5)
     assert imageio.mimread(video)[0].shape == (12, 20, 3)
+
+
+def test_depth_error_is_reported_only_where_there_is_ground_truth(tmp_path):
+    write_scene(tmp_path / "plain", n=2)
+    root = ns.write_builtin_scene(str(tmp_path / "b"), 8, splits={"test": 2})
+    cfg = tiny_config(root, tmp_path / "out", testskip=1)
+    torch.manual_seed(0)
+    model = ns.make_model(cfg)
+    plain = ns.load_blender(str(tmp_path / "plain"), "test", 8)
+    assert plain.depths is None and "depth_mae" not in ns.evaluate(model, plain, cfg, torch.device("cpu"), None)
+    views = ns.load_blender(root, "test", 8)
+    r = ns.evaluate(model, views, cfg, torch.device("cpu"), None)
+    assert r["depth_mae"] == pytest.approx(np.mean([v["depth_mae"] for v in r["views"]]))
+    assert r["depth_mae"] > 0

@@ -9,8 +9,9 @@
     python nerf_single.py train --scene_dir builtin --res 100   # a built-in scene: no download
 
 Read top to bottom: Config, device and precision, data, rays, the built-in scene,
-positional encoding, the MLP, volume rendering, hierarchical sampling, render_rays, EMA and
-the LR schedule, metrics, files, train / eval / render, the download, and the command line.
+positional encoding, the MLP, volume rendering, hierarchical sampling, the occupancy grid,
+render_rays, EMA and the LR schedule, metrics, files, train / eval / render, the download,
+and the command line.
 """
 import http.client
 import json
@@ -107,6 +108,8 @@ def check_config(cfg):
         (0.0 <= cfg.ema_decay < 1.0, f"ema_decay must be in [0, 1), got {cfg.ema_decay}"),
         (0.0 < cfg.precrop_frac <= 1.0, f"precrop_frac must be in (0, 1], got {cfg.precrop_frac}"),
         (cfg.lr > 0 and cfg.lr_decay > 0, "lr and lr_decay must be positive"),
+        (cfg.n_iters >= 1 and cfg.warmup_iters >= 0 and cfg.occ_warmup >= 0,
+         "need n_iters >= 1, warmup_iters >= 0 and occ_warmup >= 0"),
         (min(cfg.i_print, cfg.i_test, cfg.i_video, cfg.i_save) >= 1, "i_print, i_test, i_video, i_save must be positive"),
         (cfg.device in ("auto", "cuda", "mps", "cpu"), f"device must be auto, cuda, mps or cpu, got {cfg.device!r}"),
         (cfg.precision in ("auto", "fp32", "bf16", "fp16"), f"precision must be auto, fp32, bf16 or fp16, got {cfg.precision!r}"),
@@ -139,6 +142,10 @@ def pick_precision(name, device):
     if name == "auto":
         name = "fp16" if device.type == "cuda" else "bf16"
     return {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[name]
+
+
+def precision_name(dtype):
+    return {None: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}[dtype]
 
 
 def autocast(device, dtype):
@@ -1047,10 +1054,11 @@ def train(cfg, resume=None):
             set_rng_state(state["rng"], device)
         except (KeyError, TypeError, ValueError, RuntimeError) as e:
             raise architecture_error(resume, e)
+    start_time = train_time
     # the PSNR of predicting only the background: a run stuck there has collapsed
     bg = 1.0 if cfg.white_bkgd else 0.0
     bg_psnr = psnr(torch.full_like(train_views.images, bg), train_views.images)
-    print(f"mini-NeRF | {device.type} {dtype or 'fp32'} | {len(train_views.poses)} train views "
+    print(f"mini-NeRF | {device.type} {precision_name(dtype)} | {cfg.sampler} sampler | {len(train_views.poses)} train views "
           f"{train_views.H}x{train_views.W} | {len(test_views.poses)} test views | run dir {out}")
 
     def checkpoint(it):
@@ -1082,12 +1090,15 @@ def train(cfg, resume=None):
         if it % cfg.i_print == 0 or last:
             mean_psnr = sum(recent) / len(recent)
             recent = []
-            rays_s = it * cfg.batch_rays / max(train_time, 1e-9) if start == 0 else None
-            pbar.set_postfix(loss=f"{loss.item():.4f}", train_psnr=f"{mean_psnr:.2f}", lr=f"{lr:.2e}")
+            rays_s = (it - start) * cfg.batch_rays / max(train_time - start_time, 1e-9)
+            pbar.set_postfix(loss=f"{loss.item():.4f}", train_psnr=f"{mean_psnr:.2f}", lr=f"{lr:.2e}",
+                             rays_s=f"{rays_s:.0f}")
+            occupied = {"occupied": grid.occupied.float().mean().item()} if grid is not None else {}
             tqdm.write(f"iter {it:06d} | loss {loss.item():.4f} | train-batch psnr {mean_psnr:.2f} dB | "
-                       f"lr {lr:.2e} | {train_time:.0f}s" + (f" | {rays_s:.0f} rays/s" if rays_s else ""))
+                       f"lr {lr:.2e} | {train_time:.0f}s" + f" | {rays_s:.0f} rays/s"
+                       + (f" | {occupied['occupied']:.1%} of cells occupied" if occupied else ""))
             append_metrics(metrics_path, {"iter": it, "time": train_time, "loss": loss.item(),
-                                          "train_psnr": mean_psnr, "lr": lr})
+                                          "train_psnr": mean_psnr, "lr": lr, **occupied})
             if start < cfg.collapse_check <= it < cfg.collapse_check + cfg.i_print and mean_psnr < bg_psnr + 1.0:
                 tqdm.write(f"warning: train PSNR {mean_psnr:.2f} dB after {it} iterations is at the "
                            f"background-only level ({bg_psnr:.2f} dB): the scene may have collapsed to empty "
@@ -1119,7 +1130,7 @@ def run_eval(path, overrides):
     out_dir = os.path.join(os.path.dirname(path) or ".", f"eval_{ckpt['iter']:06d}")
     os.makedirs(out_dir, exist_ok=True)
     r = evaluate(model.to(device), views, cfg, device, dtype, out_dir, grid_from_checkpoint(ckpt, cfg, device))
-    r.update(checkpoint=path, iter=ckpt["iter"], device=device.type, precision=str(dtype or "fp32"))
+    r.update(checkpoint=path, iter=ckpt["iter"], device=device.type, precision=precision_name(dtype))
     with open(os.path.join(out_dir, "results.json"), "w") as f:
         json.dump(r, f, indent=1)
     print(f"test PSNR {r['psnr']:.2f} dB | SSIM {r['ssim']:.4f}{depth_text(r)} | {r['seconds_per_image']:.2f} s/image | "
@@ -1307,8 +1318,13 @@ def parse_args(argv):
 
 
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    if "-h" in argv or "--help" in argv:
+        print(__doc__ + "\nSettings (--name value, after the command; defaults in brackets):\n" +
+              "\n".join(f"  --{f.name} [{f.default}]" for f in fields(Config)))
+        return 0
     try:
-        cmd, opts, overrides = parse_args(sys.argv[1:] if argv is None else argv)
+        cmd, opts, overrides = parse_args(argv)
         if cmd == "train":
             if "resume" in opts:    # a resumed run keeps its own config, plus any overrides
                 cfg = config_from_checkpoint(opts["resume"], load_checkpoint(opts["resume"]), overrides)

@@ -1,0 +1,447 @@
+"""The occupancy sampler: the ray-box clip, the occupancy grid, render_rays with a grid and
+early ray termination against analytic fields, training with the grid (schedule,
+checkpoints, exact resume), and the lean batch of rays made from (image, pixel) indices."""
+import math
+
+import imageio.v2 as imageio
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+
+import nerf_single as ns
+from conftest import tiny_config
+from test_core import run_cli
+
+INF = math.inf
+
+
+# ---------------------------------------------------------------- ray_box
+@pytest.mark.parametrize("o, d, t_in, t_out", [
+    ((-3, 0, 0), (1, 0, 0), 2, 4),            # along x; y and z are zero inside their slabs
+    ((-3, 0, 0), (2, 0, 0), 1, 2),            # t is in units of d, not of distance
+    ((3, 0.5, -0.5), (-1, 0, 0), 2, 4),       # negative direction
+    ((-2, -3, 0.5), (1, 1, 0), 2, 3),         # oblique: enters through y, leaves through x
+    ((0, 0, -3), (0.1, 0.2, 1), 2, 4),        # all components non-zero
+    ((0.5, 3, 0), (0, -1, 0.4), 2, 2.5),      # leaves through z
+    ((0, 0, 0), (1, 0, 0), -1, 1),            # starts inside: t_in < 0
+    ((0.2, -0.3, 0.9), (0, 0, 0), -INF, INF),  # no direction at all, inside: every t
+    ((-3, 1, 0), (1, 0, 0), 2, 4),            # on the boundary of the y slab counts as inside
+])
+def test_ray_box_entry_and_exit(o, d, t_in, t_out):
+    for dtype in (torch.float32, torch.float64):
+        a, b = ns.ray_box(torch.tensor([o], dtype=dtype), torch.tensor([d], dtype=dtype), 1.0)
+        assert a.item() == pytest.approx(t_in, rel=1e-6) and b.item() == pytest.approx(t_out, rel=1e-6), (a, b)
+
+
+@pytest.mark.parametrize("o, d", [
+    ((-3, 2, 0), (1, 0, 0)),        # parallel to y's slab, outside it
+    ((-3, 0, 1.01), (1, 0, 0)),
+    ((-2, -2, -2), (1, 2, 4)),      # oblique: the slabs' intervals [1,3], [.5,1.5], [.25,.75] do not meet
+    ((0, 0, -3), (1, 0, 0.2)),      # passes beside the box
+    ((3, 3, 3), (0, 0, 0)),         # no direction, outside
+])
+def test_ray_box_misses(o, d):
+    t_in, t_out = ns.ray_box(torch.tensor([o], dtype=torch.float32), torch.tensor([d], dtype=torch.float32), 1.0)
+    assert not torch.isnan(t_in).any() and not torch.isnan(t_out).any()
+    assert (t_in >= t_out).all(), (t_in, t_out)
+
+
+def test_ray_box_zero_component_outside_its_slab_is_an_infinite_miss():
+    t_in, t_out = ns.ray_box(torch.tensor([[-3.0, 2.0, 0.0]]), torch.tensor([[1.0, 0.0, 0.0]]), 1.0)
+    assert t_in.item() == INF and t_out.item() == -INF
+
+
+def test_ray_box_batch_with_negative_zero():
+    o = torch.tensor([[-3.0, 0.0, 0.0], [0.0, 0.0, 4.0]])
+    d = torch.tensor([[1.0, -0.0, -0.0], [-0.0, 0.0, -2.0]])
+    t_in, t_out = ns.ray_box(o, d, 1.5)
+    torch.testing.assert_close(t_in, torch.tensor([1.5, 1.25]))
+    torch.testing.assert_close(t_out, torch.tensor([4.5, 2.75]))
+
+
+# ---------------------------------------------------------------- analytic fields
+def ball_sigma(x, r=0.5, sigma=100.0):
+    return torch.where(x.norm(dim=-1) < r, torch.full_like(x[..., 0], sigma), torch.zeros_like(x[..., 0]))
+
+
+def logit(c):
+    return math.log(c / (1.0 - c))
+
+
+class Field(nn.Module):
+    """An analytic stand-in for NeRF: sigma(x) from `sigma_fn`, a constant colour, and a
+    count and record of the points it was evaluated on."""
+
+    def __init__(self, sigma_fn, colour=(0.2, 0.5, 0.8)):
+        super().__init__()
+        self.sigma_fn, self.logits = sigma_fn, torch.tensor([logit(c) for c in colour])
+        self.count, self.points = 0, []
+
+    def density(self, x):
+        return self.sigma_fn(x)
+
+    def forward(self, x, d):
+        assert x.shape[:-1] == torch.broadcast_shapes(x.shape[:-1], d.shape[:-1])
+        self.count += x.shape[:-1].numel()
+        self.points.append(x.detach().reshape(-1, 3).clone())
+        return torch.cat([self.logits.expand(*x.shape[:-1], 3), self.sigma_fn(x)[..., None]], -1)
+
+    def seen(self):
+        return torch.cat(self.points) if self.points else torch.zeros(0, 3)
+
+
+def camera_rays(H=16, W=16, theta=30.0, phi=-30.0, focal=24.0):
+    o, d = ns.get_rays(H, W, focal, ns.pose_spherical(theta, phi, 4.0))
+    return o.reshape(-1, 3), d.reshape(-1, 3)
+
+
+def ball_grid(sigma_fn, res=16, bound=1.5, updates=1):
+    torch.manual_seed(0)
+    g = ns.OccupancyGrid(bound, res, "cpu")
+    for _ in range(updates):
+        g.update(sigma_fn, torch.arange(res ** 3), decay=0.95, thresh=0.01)
+    return g
+
+
+# ---------------------------------------------------------------- OccupancyGrid
+def test_cell_indices_of_known_points():
+    g = ns.OccupancyGrid(1.0, 4, "cpu")      # cells of 0.5: index ((i * 4) + j) * 4 + k
+    pts = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [0.0, 0.0, 0.0], [-0.9, 0.1, 0.6],
+                        [0.99, -0.99, 0.49], [-1.0, 1.0, -1.0]])
+    assert g.cell(pts).tolist() == [0, 63, 42, 11, 50, 12]
+
+
+def test_lookup_is_false_outside_the_box_and_reads_the_cell():
+    g = ns.OccupancyGrid(1.0, 4, "cpu")
+    pts = torch.tensor([[0.99, 0, 0], [1.01, 0, 0], [0, -1.2, 0], [0, 0, 5], [0.1, 0.1, 0.1], [-0.1, 0.1, 0.1]])
+    assert g.lookup(pts).tolist() == [True, False, False, False, True, True]
+    g.occupied[42] = False                   # the cell of (0.1, 0.1, 0.1)
+    assert g.lookup(pts).tolist() == [True, False, False, False, False, True]
+
+
+def cell_corner_distances(res, bound):
+    """Per cell (flat index order), the least and greatest distance of its points to the origin."""
+    edges = np.linspace(-bound, bound, res + 1)
+    lo, hi = edges[:-1], edges[1:]
+    near = np.where((lo <= 0) & (hi >= 0), 0.0, np.minimum(abs(lo), abs(hi)))
+    far = np.maximum(abs(lo), abs(hi))
+    n = np.sqrt(near[:, None, None] ** 2 + near[None, :, None] ** 2 + near[None, None, :] ** 2).ravel()
+    f = np.sqrt(far[:, None, None] ** 2 + far[None, :, None] ** 2 + far[None, None, :] ** 2).ravel()
+    return torch.from_numpy(n), torch.from_numpy(f)
+
+
+def test_update_marks_the_cells_a_ball_covers():
+    torch.manual_seed(0)
+    res, bound = 16, 1.0
+    g = ns.OccupancyGrid(bound, res, "cpu")
+    g.update(ball_sigma, torch.arange(res ** 3), decay=0.95, thresh=0.01)
+    near, far = cell_corner_distances(res, bound)
+    inside, outside = far < 0.5, near > 0.5
+    assert inside.sum() >= 32 and outside.sum() > 3000
+    assert g.occupied[inside].all()
+    assert not g.occupied[outside].any()
+    assert (g.density[outside] == 0).all() and (g.density[inside] == 100).all()
+    # the boundary cells hold what their one random point saw
+    boundary = ~inside & ~outside
+    assert (g.occupied[boundary] == (g.density[boundary] > 0)).all()
+    assert 0 < g.occupied[boundary].sum() < boundary.sum()
+
+
+def test_update_keeps_a_decayed_running_maximum_of_the_cells_it_measures():
+    g = ns.OccupancyGrid(1.0, 2, "cpu")
+    cells = torch.tensor([0, 3, 5])
+    rest = torch.tensor([1, 2, 4, 6, 7])
+    g.update(lambda x: torch.full_like(x[..., 0], 10.0), cells, decay=0.9, thresh=0.01)
+    assert g.density[cells].tolist() == pytest.approx([10.0] * 3) and (g.density[rest] == 0).all()
+    g.update(lambda x: torch.zeros_like(x[..., 0]), cells, decay=0.9, thresh=0.01)
+    assert g.density[cells].tolist() == pytest.approx([9.0] * 3)
+    g.update(lambda x: torch.full_like(x[..., 0], 8.0), cells, decay=0.9, thresh=0.01)
+    assert g.density[cells].tolist() == pytest.approx([8.1] * 3)        # 0.9 * 9 beats 8
+    g.update(lambda x: torch.full_like(x[..., 0], -5.0), cells[:1], decay=0.5, thresh=0.01)
+    assert g.density[cells].tolist() == pytest.approx([4.05, 8.1, 8.1])  # negative density is zero
+    g.update(lambda x: torch.full_like(x[..., 0], 20.0), cells[1:], decay=0.5, thresh=0.01)
+    assert g.density[cells].tolist() == pytest.approx([4.05, 20.0, 20.0])
+    assert (g.density[rest] == 0).all()                                 # cells not measured do not decay
+    g.update(lambda x: torch.full_like(x[..., 0], -5.0), rest, decay=0.9, thresh=0.01)
+    assert (g.density[rest] == 0).all()
+    assert g.occupied.tolist() == [True, False, False, True, False, True, False, False]
+
+
+def test_low_density_keeps_the_densest_cells_occupied():
+    """While all density is far below the threshold, the cells above the mean stay."""
+    torch.manual_seed(0)
+    res = 16
+    g = ns.OccupancyGrid(1.0, res, "cpu")
+    g.update(lambda x: 1e-4 + 1e-3 * (x.norm(dim=-1) < 0.5), torch.arange(res ** 3), decay=0.95, thresh=0.01)
+    alpha_max = -math.expm1(-1.1e-3 * 2 / res)
+    assert alpha_max < 0.01                                   # every cell is below the threshold ...
+    near, far = cell_corner_distances(res, 1.0)
+    assert g.occupied[far < 0.5].all() and not g.occupied[near > 0.5].any()   # ... yet the ball stays
+
+
+def test_grid_state_dict_round_trip_and_mismatch(tmp_path):
+    torch.manual_seed(0)
+    a = ns.OccupancyGrid(1.5, 8, "cpu")
+    a.update(lambda x: ball_sigma(x, 0.8), torch.arange(8 ** 3), decay=0.95, thresh=0.01)
+    torch.save(a.state_dict(), tmp_path / "g.pt")
+    b = ns.OccupancyGrid(1.5, 8, "cpu")
+    b.load_state_dict(torch.load(tmp_path / "g.pt", weights_only=True))
+    assert torch.equal(a.density, b.density) and torch.equal(a.occupied, b.occupied)
+    assert not b.occupied.all() and b.occupied.any()
+    pts = torch.rand(1000, 3) * 4 - 2
+    assert torch.equal(a.lookup(pts), b.lookup(pts))
+    for bound, res in [(1.5, 16), (1.0, 8)]:
+        with pytest.raises(ValueError, match=r"8\^3 cells in \+-1.5"):
+            ns.OccupancyGrid(bound, res, "cpu").load_state_dict(a.state_dict())
+
+
+def test_update_grid_measures_every_cell_first_then_random_and_occupied_ones():
+    cfg = ns.Config(occ_res=16, occ_warmup=4)
+    n = cfg.occ_res ** 3
+    measured = []
+
+    def ball(x):
+        measured.append(x.clone())
+        return ball_sigma(x)
+    grid = ns.OccupancyGrid(cfg.bound, cfg.occ_res, "cpu")
+    torch.manual_seed(0)
+    ns.update_grid(grid, {"fine": Field(ball)}, cfg.occ_warmup, cfg)
+    pts = torch.cat(measured)
+    assert len(pts) == n and sorted(grid.cell(pts).tolist()) == list(range(n))
+    occupied = grid.occupied.clone()
+    assert 0 < occupied.sum() < n // 8            # few occupied cells: a random pick is rarely one
+    measured.clear()
+    ns.update_grid(grid, {"fine": Field(ball)}, cfg.occ_warmup + cfg.occ_every, cfg)
+    cells = grid.cell(torch.cat(measured))
+    assert len(cells) == 2 * (n // 64)
+    assert occupied[cells[n // 64:]].all() and not occupied[cells[:n // 64]].all()
+
+
+# ---------------------------------------------------------------- render_rays with a grid
+@pytest.mark.parametrize("white_bkgd", [True, False])
+def test_rays_that_miss_the_box_or_cross_only_empty_cells_are_not_evaluated(white_bkgd):
+    grid = ball_grid(ball_sigma)
+    rays_o = torch.tensor([[0.0, 0.0, 4.0], [1.2, 0.0, 4.0], [0.0, -1.0, 4.0], [3.0, 3.0, 3.0]])
+    rays_d = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 0.0, -1.0], [1.0, 1.0, 1.0]])
+    # misses the box | crosses it beside the ball | passes below the ball | points away
+    coarse, fine = Field(ball_sigma), Field(ball_sigma)
+    out = ns.render_rays(coarse, fine, rays_o, rays_d, 2.0, 6.0, 16, 16, perturb=False,
+                         white_bkgd=white_bkgd, grid=grid)
+    assert coarse.count == 0 and fine.count == 0
+    bg = 1.0 if white_bkgd else 0.0
+    for k in ("rgb", "rgb_c"):
+        assert torch.equal(out[k], torch.full((4, 3), bg))
+    assert torch.equal(out["acc"], torch.zeros(4)) and torch.equal(out["depth"], torch.zeros(4))
+    # and beside them, a ray through the ball is rendered
+    rays_o, rays_d = torch.cat([rays_o, torch.tensor([[0.0, 0.0, 4.0]])]), torch.cat([rays_d, torch.tensor([[0.0, 0.0, -1.0]])])
+    out = ns.render_rays(coarse, fine, rays_o, rays_d, 2.0, 6.0, 16, 16, perturb=False,
+                         white_bkgd=white_bkgd, grid=grid)
+    assert torch.equal(out["rgb"][:4], torch.full((4, 3), bg))
+    assert out["acc"][4] > 0.999 and out["depth"][4] == pytest.approx(3.5, abs=0.25)
+    torch.testing.assert_close(out["rgb"][4], torch.tensor([0.2, 0.5, 0.8]), atol=1e-3, rtol=0)
+
+
+def test_only_samples_in_occupied_cells_are_evaluated():
+    """The grid render equals the uniform render of the grid-masked field on the rays'
+    clipped segments, and evaluates exactly that render's samples in occupied cells."""
+    grid = ball_grid(ball_sigma)
+    rays_o, rays_d = camera_rays(32, 32, focal=16.0)    # wide: some rays miss the box
+    coarse, fine = Field(ball_sigma), Field(ball_sigma)
+    out = ns.render_rays(coarse, fine, rays_o, rays_d, 2.0, 6.0, 32, 32, perturb=False, grid=grid)
+
+    t_in, t_out = ns.ray_box(rays_o, rays_d, grid.bound)
+    near, far = t_in.clamp(min=2.0), t_out.clamp(max=6.0)
+    box = near < far
+    assert 0 < box.sum() < len(box)
+
+    def masked(x):
+        return ball_sigma(x) * grid.lookup(x)
+    ref_c, ref_f = Field(masked), Field(masked)
+    ref = ns.render_rays(ref_c, ref_f, rays_o[box], rays_d[box], near[box, None], far[box, None], 32, 32,
+                         perturb=False)
+    for net, ref_net in ((coarse, ref_c), (fine, ref_f)):
+        seen, all_samples = net.seen(), ref_net.seen()
+        assert grid.lookup(seen).all()
+        assert net.count == grid.lookup(all_samples).sum() > 0
+        assert net.count < 0.5 * ref_net.count
+    for k in ("rgb", "rgb_c", "acc", "depth"):
+        torch.testing.assert_close(out[k][box], ref[k], atol=1e-5, rtol=1e-5)
+    assert (out["rgb"][~box] == 1.0).all()
+    assert (out["acc"] > 0.99).sum() > 5
+
+
+def test_occupancy_render_agrees_with_the_uniform_render_and_the_closed_form():
+    """A ball of radius 0.6, density 100 and constant colour: a ray at distance b from its
+    centre has acc = 1 - exp(-100 * 2 sqrt(0.36 - b^2)). The grid is measured four times, as
+    training does, so that its running maximum also holds the cells the ball only grazes."""
+    def ball(x):
+        return ball_sigma(x, 0.6, 100.0)
+    rays_o, rays_d = camera_rays(24, 24, focal=30.0)
+    cfg = ns.Config(N_coarse=64, N_fine=128, sampler="occupancy", occ_res=64)
+    grid = ball_grid(ball, res=cfg.occ_res, updates=4)
+    assert 0.01 < grid.occupied.float().mean() < 0.1
+    renders, counts = {}, {}
+    for name, g in (("uniform", None), ("occupancy", grid)):
+        coarse, fine = Field(ball), Field(ball)
+        renders[name] = ns.render_rays(coarse, fine, rays_o, rays_d, **ns.render_kwargs(cfg, False, g))
+        counts[name] = coarse.count + fine.count
+    dirs = rays_d / rays_d.norm(dim=-1, keepdim=True)
+    b2 = (rays_o * rays_o).sum(-1) - (rays_o * dirs).sum(-1) ** 2
+    acc = 1 - torch.exp(-100 * 2 * (0.36 - b2).clamp(min=0).sqrt())
+    assert (acc > 0.5).sum() > 40 and (acc < 0.5).sum() > 400
+    exact = torch.tensor([0.2, 0.5, 0.8]) * acc[:, None] + (1 - acc[:, None])
+    uni, occ = renders["uniform"]["rgb"], renders["occupancy"]["rgb"]
+    assert ns.psnr(occ, uni) > 35 and ns.psnr(occ, exact) > 35 and ns.psnr(uni, exact) > 35, \
+        (ns.psnr(occ, uni), ns.psnr(occ, exact), ns.psnr(uni, exact))
+    assert (occ - uni).abs().max() < 0.02
+    assert counts["occupancy"] < 0.1 * counts["uniform"], counts
+
+
+def test_early_ray_termination_stops_behind_an_opaque_surface():
+    def opaque(x):
+        return ball_sigma(x, 0.5, 1000.0)
+    grid = ball_grid(opaque)
+    rays_o = torch.tensor([[0.0, 0.0, 4.0]]).expand(9, 3)
+    rays_d = torch.stack([torch.tensor([0.05 * a, 0.05 * b, -1.0]) for a in (-1, 0, 1) for b in (-1, 0, 1)])
+    runs = {}
+    for T_min in (0.0, 1e-4):
+        coarse, fine = Field(opaque), Field(opaque)
+        out = ns.render_rays(coarse, fine, rays_o, rays_d, 2.0, 6.0, 64, 128, perturb=False, grid=grid, T_min=T_min)
+        runs[T_min] = out, coarse, fine
+    (full, c0, f0), (early, c1, f1) = runs[0.0], runs[1e-4]
+    assert (full["acc"] > 0.999).all()
+    torch.testing.assert_close(early["rgb"], full["rgb"], atol=1e-3, rtol=0)
+    torch.testing.assert_close(early["depth"], full["depth"], atol=1e-2, rtol=0)
+    assert c1.count < c0.count and f1.count < f0.count
+    # every ray stops at the front of the ball: nothing is evaluated in its back half
+    for net in (c1, f1):
+        assert (net.seen()[:, 2] > -0.1).all()
+    for net in (c0, f0):
+        assert (net.seen()[:, 2] < -0.1).sum() > 9 * 3
+
+
+def test_early_ray_termination_without_a_grid_matches_the_full_render():
+    def opaque(x):
+        return ball_sigma(x, 0.5, 1000.0)
+    rays_o, rays_d = camera_rays(8, 8, focal=12.0)
+    outs, counts = [], []
+    for T_min in (0.0, 1e-4):
+        coarse, fine = Field(opaque), Field(opaque)
+        outs.append(ns.render_rays(coarse, fine, rays_o, rays_d, 2.0, 6.0, 32, 32, perturb=False, T_min=T_min))
+        counts.append(coarse.count + fine.count)
+    torch.testing.assert_close(outs[1]["rgb"], outs[0]["rgb"], atol=1e-3, rtol=0)
+    assert counts[1] < counts[0] == 64 * (32 + 64)   # coarse, then coarse and fine samples
+
+
+def test_render_kwargs_stop_early_only_when_rendering_with_a_grid():
+    cfg = ns.Config(T_min=1e-3)
+    grid = ns.OccupancyGrid(1.0, 2, "cpu")
+    assert ns.render_kwargs(cfg, False, grid)["T_min"] == 1e-3
+    assert ns.render_kwargs(cfg, True, grid)["T_min"] == 0.0
+    assert ns.render_kwargs(cfg, False)["T_min"] == 0.0 and ns.render_kwargs(cfg, False)["grid"] is None
+
+
+# ---------------------------------------------------------------- training with the grid
+def occ_config(root, out, **kw):
+    base = dict(res=8, sampler="occupancy", occ_res=16, occ_warmup=4, occ_every=2, batch_rays=128,
+                lr=5e-3, n_iters=8, i_save=1)
+    base.update(kw)
+    return tiny_config(root, out, **base)
+
+
+@pytest.fixture(scope="module")
+def builtin_root(tmp_path_factory):
+    return ns.write_builtin_scene(str(tmp_path_factory.mktemp("builtin")), 8, splits={"train": 6, "test": 2})
+
+
+def test_grid_schedule_and_checkpoints(builtin_root, tmp_path):
+    ns.train(occ_config(builtin_root, tmp_path))
+    grids = {it: torch.load(tmp_path / "run" / f"ckpt_{it:06d}.pt", weights_only=True)["grid"] for it in range(1, 9)}
+    for it in range(1, 4):                   # before occ_warmup: not measured, every cell occupied
+        assert grids[it]["occupied"].all() and (grids[it]["density"] == 0).all()
+    g4 = grids[4]
+    assert (g4["bound"], g4["res"]) == (1.5, 16)
+    assert (g4["density"] > 0).any() and not g4["occupied"].all() and g4["occupied"].any()
+    alpha = -torch.expm1(-g4["density"] * 3.0 / 16)
+    assert torch.equal(g4["occupied"], alpha > min(0.01, alpha.mean().item()))
+    for a, b, changed in ((4, 5, False), (5, 6, True), (6, 7, False), (7, 8, True)):   # every occ_every
+        assert torch.equal(grids[a]["density"], grids[b]["density"]) != changed, (a, b)
+
+
+def test_occupancy_resume_is_exact(builtin_root, tmp_path):
+    ns.train(occ_config(builtin_root, tmp_path / "a", i_save=8))
+    ns.train(occ_config(builtin_root, tmp_path / "b", n_iters=5, i_save=5))
+    ns.train(occ_config(builtin_root, tmp_path / "b", i_save=8), resume=str(tmp_path / "b" / "run" / "latest.pt"))
+    a = torch.load(tmp_path / "a" / "run" / "latest.pt", weights_only=True)
+    b = torch.load(tmp_path / "b" / "run" / "latest.pt", weights_only=True)
+    assert a["iter"] == b["iter"] == 8
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+        assert torch.equal(a["ema"]["shadow"][k], b["ema"]["shadow"][k]), k
+    assert torch.equal(a["grid"]["density"], b["grid"]["density"])
+    assert torch.equal(a["grid"]["occupied"], b["grid"]["occupied"])
+    five = torch.load(tmp_path / "b" / "run" / "ckpt_000005.pt", weights_only=True)
+    assert not torch.equal(five["grid"]["density"], b["grid"]["density"])   # updates after the resume
+
+
+def test_eval_and_render_from_an_occupancy_checkpoint(builtin_root, tmp_path):
+    ns.train(occ_config(builtin_root, tmp_path, i_save=8))
+    path = str(tmp_path / "run" / "latest.pt")
+    r = ns.run_eval(path, {})
+    cfg, model, ckpt = ns.model_from_checkpoint(path)
+    grid = ns.grid_from_checkpoint(ckpt, cfg, torch.device("cpu"))
+    assert torch.equal(grid.occupied, ckpt["grid"]["occupied"]) and not grid.occupied.all()
+    views = ns.load_blender(builtin_root, "test", 8, skip=cfg.testskip)
+    again = ns.evaluate(model, views, cfg, torch.device("cpu"), None, grid=grid)
+    assert r["psnr"] == pytest.approx(again["psnr"], abs=1e-6) and math.isfinite(r["psnr"])
+    assert "depth_mae" in r
+    frames = ns.run_render(path, {}, n_frames=2, fps=5)
+    assert frames.endswith("orbit_000008.mp4") and len(imageio.mimread(frames)) == 2
+    with pytest.raises(ns.UserError, match="occupancy grid"):
+        ns.run_eval(path, {"occ_res": 4})
+    del ckpt["grid"]
+    torch.save(ckpt, tmp_path / "nogrid.pt")
+    with pytest.raises(ns.UserError, match="occupancy grid"):
+        ns.run_eval(str(tmp_path / "nogrid.pt"), {})
+    assert ns.run_eval(str(tmp_path / "nogrid.pt"), {"sampler": "uniform"})["psnr"] > 0
+
+
+# ---------------------------------------------------------------- the lean batch
+def test_sample_batch_reads_half_precision_images_as_float32():
+    """Each pixel's colour names its (image, row, column), exactly in float16, beside a
+    random float16 value that the target must carry unchanged."""
+    N, H, W = 3, 8, 16
+    torch.manual_seed(0)
+    k, j, i = torch.meshgrid(torch.arange(N), torch.arange(H), torch.arange(W), indexing="ij")
+    images = torch.stack([k / 4 + j / 32, i / W, torch.rand(N, H, W)], -1).half()
+    poses = torch.stack([ns.pose_spherical(120.0 * n, -30.0, 4.0) for n in range(N)])
+    views = ns.Views(images, torch.ones(N, H, W), poses, (9.0, 11.0), (7.0, 4.5))
+    rays_o, rays_d, target = ns.sample_batch(views, 2000, torch.device("cpu"))
+    assert target.dtype == torch.float32 and rays_o.dtype == rays_d.dtype == torch.float32
+    kk, jj = (target[:, 0] * 4).floor().long(), ((target[:, 0] * 32) % 8).round().long()
+    ii = (target[:, 1] * W).round().long()
+    assert len(set(zip(kk.tolist(), jj.tolist(), ii.tolist()))) > 350
+    assert torch.equal(target, images[kk, jj, ii].float())
+    for n in range(N):
+        o, d = ns.get_rays(H, W, views.focal, poses[n], views.center)
+        m = kk == n
+        assert m.sum() > 100
+        torch.testing.assert_close(rays_d[m], d[jj[m], ii[m]])
+        torch.testing.assert_close(rays_o[m], o[jj[m], ii[m]])
+
+
+# ---------------------------------------------------------------- settings
+def test_bad_sampler_is_a_one_line_error(tmp_path):
+    p = run_cli("train", "--sampler", "grid", cwd=tmp_path)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and "sampler" in lines[0] and "'grid'" in lines[0], p.stderr
+
+
+@pytest.mark.parametrize("field, value", [("bound", 0.0), ("occ_res", 0), ("occ_every", 0), ("occ_decay", 1.5),
+                                          ("occ_thresh", -0.1), ("T_min", 1.0)])
+def test_bad_occupancy_settings_are_user_errors(field, value):
+    with pytest.raises(ns.UserError):
+        ns.check_config(ns.Config(**{field: value}))
+    ns.check_config(ns.Config(sampler="occupancy"))

@@ -102,8 +102,8 @@ def check_config(cfg):
         (cfg.batch_rays >= 1, f"batch_rays must be positive, got {cfg.batch_rays}"),
         (cfg.chunk >= 1, f"chunk must be positive, got {cfg.chunk}"),
         (cfg.testskip >= 1, f"testskip must be at least 1, got {cfg.testskip}"),
-        (cfg.D >= 1 and cfg.W >= 2, f"need D >= 1 and W >= 2, got D={cfg.D} W={cfg.W}"),
-        (0 <= cfg.skip < cfg.D, f"skip must be a layer index below D={cfg.D}, got {cfg.skip}"),
+        (cfg.D >= 2 and cfg.W >= 2, f"need D >= 2 and W >= 2, got D={cfg.D} W={cfg.W}"),
+        (0 <= cfg.skip < cfg.D - 1, f"skip must be a layer index below D-1={cfg.D - 1} (a layer must follow it), got {cfg.skip}"),
         (cfg.L_pos >= 0 and cfg.L_dir >= 0, "L_pos and L_dir must be non-negative"),
         (0.0 <= cfg.ema_decay < 1.0, f"ema_decay must be in [0, 1), got {cfg.ema_decay}"),
         (0.0 < cfg.precrop_frac <= 1.0, f"precrop_frac must be in (0, 1], got {cfg.precrop_frac}"),
@@ -386,7 +386,7 @@ def hit_box(o, d, lo, hi):
     return t, n
 
 
-def shade(look, p, n, d):
+def shade_builtin(look, p, n, d):
     """Colour of surface points p with normals n seen along d: a texture times diffuse light,
     plus a view-dependent Blinn-Phong highlight on the glossy sphere."""
     light = torch.tensor(BUILTIN_LIGHT, dtype=p.dtype)
@@ -427,7 +427,7 @@ def cast_rays(rays_o, rays_d):
     rgb = torch.zeros_like(o)
     for s, ((t_s, n_s), look) in enumerate(shapes):
         m = hit & (nearest == s)
-        rgb[m] = shade(look, o[m] + t[m, None] * d[m], n_s[m], d[m])
+        rgb[m] = shade_builtin(look, o[m] + t[m, None] * d[m], n_s[m], d[m])
     return torch.where(hit, t, torch.zeros_like(t)), rgb, hit
 
 
@@ -649,8 +649,9 @@ class OccupancyGrid:
         self.density[cells] = torch.maximum(self.density[cells] * decay, sigma)
         alpha = -torch.expm1(-self.density * (2 * self.bound / self.res))
         # below the mean too: early on, when all density is low, the grid still keeps the
-        # densest cells instead of declaring the whole scene empty
-        self.occupied = alpha > min(thresh, alpha.mean().item())
+        # densest cells instead of declaring the whole scene empty; and a grid that measured
+        # nothing at all (all alpha 0) stays fully occupied, so training can still recover
+        self.occupied = alpha >= min(thresh, alpha.mean().item())
 
     def state_dict(self):
         return {"bound": self.bound, "res": self.res, "density": self.density, "occupied": self.occupied}

@@ -221,6 +221,7 @@ def run_cli(*args, cwd=None):
     (["eval"], "--checkpoint"),
     (["train", "--near", "6", "--far", "2"], "near"),
     (["train", "--N_coarse", "0"], "N_coarse"),
+    (["train", "--D", "4", "--skip", "3"], "skip"),
     (["eval", "--checkpoint", "missing.pt"], "missing.pt"),
 ])
 def test_cli_errors_are_one_line_with_exit_code_2(tmp_path, args, word):

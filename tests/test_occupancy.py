@@ -180,6 +180,16 @@ def test_low_density_keeps_the_densest_cells_occupied():
     assert g.occupied[far < 0.5].all() and not g.occupied[near > 0.5].any()   # ... yet the ball stays
 
 
+def test_a_grid_that_measured_no_density_stays_fully_occupied():
+    """A network with zero density everywhere must not empty the grid: with every ray
+    skipped, nothing could ever be learnt again."""
+    g = ns.OccupancyGrid(1.0, 8, "cpu")
+    g.update(lambda x: torch.zeros_like(x[..., 0]), torch.arange(8 ** 3), decay=0.95, thresh=0.01)
+    assert g.occupied.all()
+    g.update(lambda x: 50.0 * (x.norm(dim=-1) < 0.5), torch.arange(8 ** 3), decay=0.95, thresh=0.01)
+    assert 0 < g.occupied.sum() < 8 ** 3                      # once density is seen, empty cells go
+
+
 def test_grid_state_dict_round_trip_and_mismatch(tmp_path):
     torch.manual_seed(0)
     a = ns.OccupancyGrid(1.5, 8, "cpu")

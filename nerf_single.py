@@ -719,8 +719,9 @@ def render_rays(coarse, fine, rays_o, rays_d, near, far, N_coarse, N_fine,
             mask = grid.lookup(pts) if grid is not None else torch.ones(z.shape, dtype=torch.bool, device=z.device)
             raw = pts.new_zeros(*z.shape, 4)   # unevaluated samples: sigma = 0, no contribution
             dirs = viewdirs.expand_as(pts)
-            delta = intervals(z, rays_d)
-            log_T = torch.zeros(z.shape[0], device=z.device)
+            if T_min > 0:
+                delta = intervals(z, rays_d)
+                log_T = torch.zeros(z.shape[0], device=z.device)
             step = 16 if T_min > 0 else z.shape[1]
             for k in range(0, z.shape[1], step):
                 m = mask[:, k:k + step]

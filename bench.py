@@ -41,7 +41,7 @@ def probe_memory(ckpt_path, batch_rays=4096, steps=2):
     views.images, views.poses = views.images.to(device, torch.float16), views.poses.to(device)
     model = ns.make_model(cfg).to(device)
     model.load_state_dict(state["model"])
-    grid = ns.grid_from_checkpoint(state, cfg, device)
+    grid = ns.grid_from_checkpoint(state, cfg, device, ckpt_path)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, eps=1e-7)
     scaler = torch.amp.GradScaler(device.type, enabled=dtype == torch.float16)
     it = state["iter"]

@@ -890,15 +890,24 @@ def model_from_checkpoint(path, overrides=None):
     return cfg, model, ckpt
 
 
-def grid_from_checkpoint(ckpt, cfg, device):
+def grid_from_checkpoint(ckpt, cfg, device, path="the checkpoint"):
     if cfg.sampler != "occupancy":
         return None
     grid = OccupancyGrid(cfg.bound, cfg.occ_res, device)
     try:
         grid.load_state_dict(ckpt["grid"])
     except (KeyError, ValueError) as e:
-        raise UserError(f"checkpoint holds no occupancy grid that fits its config ({e})")
+        raise UserError(f"{path} holds no occupancy grid that fits its config ({e})")
     return grid
+
+
+def restore_run(path, overrides):
+    """What eval and render start from: the run's config, its EMA networks and occupancy
+    grid on the run's device, the checkpoint, and the device and precision."""
+    cfg, model, ckpt = model_from_checkpoint(path, overrides)
+    device = pick_device(cfg.device)
+    dtype = pick_precision(cfg.precision, device)
+    return cfg, model.to(device), grid_from_checkpoint(ckpt, cfg, device, path), ckpt, device, dtype
 
 
 def to_uint8(img):
@@ -1125,13 +1134,11 @@ def train(cfg, resume=None):
 
 
 def run_eval(path, overrides):
-    cfg, model, ckpt = model_from_checkpoint(path, overrides)
-    device = pick_device(cfg.device)
-    dtype = pick_precision(cfg.precision, device)
+    cfg, model, grid, ckpt, device, dtype = restore_run(path, overrides)
     views = load_blender(cfg.scene_dir, "test", cfg.res, cfg.white_bkgd, skip=cfg.testskip)
     out_dir = os.path.join(os.path.dirname(path) or ".", f"eval_{ckpt['iter']:06d}")
     os.makedirs(out_dir, exist_ok=True)
-    r = evaluate(model.to(device), views, cfg, device, dtype, out_dir, grid_from_checkpoint(ckpt, cfg, device))
+    r = evaluate(model, views, cfg, device, dtype, out_dir, grid)
     r.update(checkpoint=path, iter=ckpt["iter"], device=device.type, precision=precision_name(dtype))
     with open(os.path.join(out_dir, "results.json"), "w") as f:
         json.dump(r, f, indent=1)
@@ -1143,13 +1150,10 @@ def run_eval(path, overrides):
 def run_render(path, overrides, n_frames=120, fps=30):
     if n_frames < 1 or fps < 1:
         raise UserError(f"--n_frames and --fps must be positive, got {n_frames} and {fps}")
-    cfg, model, ckpt = model_from_checkpoint(path, overrides)
-    device = pick_device(cfg.device)
-    dtype = pick_precision(cfg.precision, device)
+    cfg, model, grid, ckpt, device, dtype = restore_run(path, overrides)
     # the test cameras' intrinsics and image size at the run's resolution (one view read)
     views = load_blender(cfg.scene_dir, "test", cfg.res, cfg.white_bkgd, skip=sys.maxsize)
-    frames = orbit(model.to(device), cfg, views, device, dtype, n_frames,
-                   grid_from_checkpoint(ckpt, cfg, device))
+    frames = orbit(model, cfg, views, device, dtype, n_frames, grid)
     path_out = os.path.join(os.path.dirname(path) or ".", f"orbit_{ckpt['iter']:06d}.mp4")
     save_video(path_out, frames, fps)
     print(f"wrote {path_out} ({n_frames} frames at {fps} fps)")

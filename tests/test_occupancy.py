@@ -412,7 +412,7 @@ def test_eval_and_render_from_an_occupancy_checkpoint(builtin_root, tmp_path):
         ns.run_eval(path, {"occ_res": 4})
     del ckpt["grid"]
     torch.save(ckpt, tmp_path / "nogrid.pt")
-    with pytest.raises(ns.UserError, match="occupancy grid"):
+    with pytest.raises(ns.UserError, match="nogrid.pt holds no occupancy grid"):
         ns.run_eval(str(tmp_path / "nogrid.pt"), {})
     assert ns.run_eval(str(tmp_path / "nogrid.pt"), {"sampler": "uniform"})["psnr"] > 0
 

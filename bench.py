@@ -16,13 +16,18 @@ import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
-# the same network for every configuration; only the sampler and the precision change
+# the same network for every configuration; the sampler, the precision and the number of
+# samples change. The occupancy sampler puts its samples only into occupied space, which on
+# lego is a few per cent of the segment the uniform sampler spreads its samples over, so
+# half as many samples still lie several times denser there; the same-samples run shows
+# what skipping empty space alone gives.
 COMMON = dict(W=128, N_coarse=32, N_fine=64, batch_rays=1024, warmup_iters=100, precrop_iters=100,
               i_test=250, i_print=50, i_save=10 ** 9, i_video=10 ** 9, testskip=8, n_iters=10 ** 7)
 CONFIGS = {
     "uniform-fp32": dict(sampler="uniform", precision="fp32"),
     "uniform-bf16": dict(sampler="uniform", precision="bf16"),
-    "occupancy-bf16": dict(sampler="occupancy", precision="bf16"),
+    "occupancy-bf16": dict(sampler="occupancy", precision="bf16", N_coarse=16, N_fine=32),
+    "occupancy-bf16-32+64": dict(sampler="occupancy", precision="bf16"),
 }
 BASELINE = "uniform-fp32"
 
@@ -112,16 +117,17 @@ def write_report(results, args):
     with open(os.path.join(args.out, "bench.json"), "w") as f:
         json.dump({"scene_dir": args.scene_dir, "res": args.res, "budget_s": args.budget, "configs": results}, f, indent=1)
     base = results[BASELINE]
-    rows = ["| config | iterations | train rays/s | render s/image | step memory @4096 rays | test PSNR | SSIM |",
-            "|---|---|---|---|---|---|---|"]
+    rows = ["| config | samples | iterations | train rays/s | render s/image | step memory @4096 rays | test PSNR | SSIM |",
+            "|---|---|---|---|---|---|---|---|"]
     for name, r in results.items():
-        rows.append(f"| {name} | {r['iters']} | {r['rays_per_s']:.0f} ({r['rays_per_s'] / base['rays_per_s']:.2f}x) | "
+        samples = f"{r['overrides']['N_coarse']}+{r['overrides']['N_fine']}"
+        rows.append(f"| {name} | {samples} | {r['iters']} | {r['rays_per_s']:.0f} ({r['rays_per_s'] / base['rays_per_s']:.2f}x) | "
                     f"{r['render_s_per_image']:.2f} ({base['render_s_per_image'] / r['render_s_per_image']:.1f}x faster) | "
                     f"{r['peak_step_mem_mib_4096']:.0f} MiB ({r['peak_step_mem_mib_4096'] / base['peak_step_mem_mib_4096']:.2f}x) | "
                     f"{r['test_psnr']:.2f} dB | {r['test_ssim']:.3f} |")
     lines = [f"Lego at {args.res}px, {args.budget:.0f} s of training each, device {args.device}; "
              f"ratios are to {BASELINE}.", "", *rows, ""]
-    for a, b in (("occupancy-bf16", "uniform-bf16"),):
+    for a, b in (("occupancy-bf16", "uniform-bf16"), ("occupancy-bf16-32+64", "uniform-bf16")):
         if a in results and b in results:
             eq = equal_iteration(results, a, b)
             sa, sb = results[a]["rays_per_s"] / results[b]["rays_per_s"], \

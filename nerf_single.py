@@ -59,7 +59,7 @@ class Config:
     sampler: str = "uniform"
     bound: float = 1.5            # occupancy: the scene lies in [-bound, bound]^3
     occ_res: int = 128            # occupancy grid cells per side
-    occ_thresh: float = 0.01      # a cell is empty when alpha across it stays below this
+    occ_thresh: float = 0.05      # a cell is empty when alpha across it stays below this
     occ_warmup: int = 256         # iterations before the grid's first measurement
     occ_every: int = 16           # iterations between grid updates
     occ_decay: float = 0.95       # running-max decay of a cell's density per update
@@ -545,15 +545,18 @@ DELTA_INF = 1e10   # the last sample's interval reaches to infinity (it stays in
 SIGMA_MAX = 1e10   # sigma beyond this is opaque anyway; the cap keeps sigma*delta from inf*0 = NaN
 
 
-def intervals(z_vals, rays_d):
-    """delta_i = (t_{i+1} - t_i) |d| in world units. The last interval reaches to infinity
-    whatever |d| is, so the sentinel is appended after the scaling."""
+def intervals(z_vals, rays_d, end=None):
+    """delta_i = (t_{i+1} - t_i) |d| in world units. The last interval reaches `end` [R, 1]
+    if given, else to infinity whatever |d| is (the sentinel is appended after the scaling)."""
     rays_d = rays_d.to(torch.promote_types(rays_d.dtype, z_vals.dtype))
-    delta = (z_vals[..., 1:] - z_vals[..., :-1]).clamp(min=0.0) * rays_d.norm(dim=-1, keepdim=True)
+    norm = rays_d.norm(dim=-1, keepdim=True)
+    if end is not None:
+        return (torch.cat([z_vals[..., 1:], end.expand_as(z_vals[..., :1])], -1) - z_vals).clamp(min=0.0) * norm
+    delta = (z_vals[..., 1:] - z_vals[..., :-1]).clamp(min=0.0) * norm
     return torch.cat([delta, torch.full_like(delta[..., :1], DELTA_INF)], -1)
 
 
-def volume_render(raw, z_vals, rays_d, white_bkgd=False):
+def volume_render(raw, z_vals, rays_d, white_bkgd=False, delta=None):
     """The quadrature of the paper's Eq. 3 on samples z_vals [R, N] of rays r(t) = o + t d.
 
         delta_i = (t_{i+1} - t_i) |d|            world-space interval (the last one: infinite)
@@ -562,11 +565,14 @@ def volume_render(raw, z_vals, rays_d, white_bkgd=False):
         weights = T_i alpha_i,  C = sum_i weights_i c_i  (+ (1 - sum_i weights_i) * white)
 
     T_i is an exclusive cumulative sum in log space: exact, with no cumprod underflow and no
-    1e-10 fudge. Runs in fp32 whatever the autocast (float64 inputs stay float64).
-    Returns (rgb_map [R, 3], depth [R]: the weighted mean of z, weights [R, N])."""
+    1e-10 fudge. Runs in fp32 whatever the autocast (float64 inputs stay float64). `delta`
+    [R, N] replaces intervals(z_vals, rays_d) where samples are not contiguous (the occupancy
+    sampler skips empty space). Returns (rgb_map [R, 3], depth [R]: the weighted mean of z,
+    weights [R, N])."""
     with torch.autocast(raw.device.type, enabled=False):
         raw, z_vals = (x.to(torch.promote_types(x.dtype, torch.float32)) for x in (raw, z_vals))
-        sigma_delta = F.relu(raw[..., 3]).clamp(max=SIGMA_MAX) * intervals(z_vals, rays_d)
+        delta = intervals(z_vals, rays_d) if delta is None else delta.to(z_vals.dtype)
+        sigma_delta = F.relu(raw[..., 3]).clamp(max=SIGMA_MAX) * delta
         alpha = -torch.expm1(-sigma_delta)
         T = torch.exp(-torch.cat([torch.zeros_like(sigma_delta[..., :1]),
                                   torch.cumsum(sigma_delta[..., :-1], -1)], -1))
@@ -594,16 +600,21 @@ def sample_pdf(bins, weights, N, det=False, u=None):
         shape = (*cdf.shape[:-1], N)
         u = (torch.linspace(0.0, 1.0, N, device=cdf.device).expand(shape) if det
              else torch.rand(shape, device=cdf.device))
-    u = u.contiguous()
-    idx = torch.searchsorted(cdf.contiguous(), u, right=True)
-    below = (idx - 1).clamp(min=0)
-    above = idx.clamp(max=cdf.shape[-1] - 1)
-    cdf_b, cdf_a = cdf.gather(-1, below), cdf.gather(-1, above)
-    bins_b, bins_a = bins.gather(-1, below), bins.gather(-1, above)
-    denom = cdf_a - cdf_b
-    t = (u - cdf_b) / torch.where(denom < 1e-5, torch.ones_like(denom), denom)
-    samples = bins_b + t * (bins_a - bins_b)
-    return torch.minimum(torch.maximum(samples, bins[..., :1]), bins[..., -1:])
+    return interp(u, cdf, bins)
+
+
+def interp(x, xp, fp):
+    """Piecewise-linear interpolation through the points (xp, fp) at x, row by row, like
+    np.interp: xp [R, K] non-decreasing, fp [R, K], x [R, N]. Beyond the ends it holds the
+    end values; on a flat stretch of xp it takes the stretch's far end."""
+    K = xp.shape[-1]
+    idx = torch.searchsorted(xp.contiguous(), x.contiguous(), right=True)
+    below, above = (idx - 1).clamp(0, K - 1), idx.clamp(max=K - 1)
+    x_b, x_a = xp.gather(-1, below), xp.gather(-1, above)
+    f_b, f_a = fp.gather(-1, below), fp.gather(-1, above)
+    denom = x_a - x_b
+    t = ((x - x_b) / torch.where(denom > 0, denom, torch.ones_like(denom))).clamp(0.0, 1.0)
+    return f_b + t * (f_a - f_b)
 
 
 # ----------------------------------------------------------------------------- occupancy: model only what the scene needs
@@ -639,6 +650,18 @@ class OccupancyGrid:
 
     def lookup(self, pts):
         return self.occupied[self.cell(pts)] & (pts.abs() <= self.bound).all(-1)
+
+    def march(self, rays_o, rays_d, near, far):
+        """The occupied part of each ray's segment [near, far] ([R, 1]) inside the box, read
+        at res steps (about a cell each) by the cell of each step's midpoint. Returns the
+        steps' edges z [R, M+1] and the ray's occupied length up to each edge, s [R, M+1]:
+        a clock that runs only through occupied cells."""
+        M = self.res
+        z = near + (far - near) * torch.linspace(0.0, 1.0, M + 1, device=rays_o.device)
+        mid = 0.5 * (z[:, 1:] + z[:, :-1])
+        occ = self.occupied[self.cell(rays_o[:, None] + rays_d[:, None] * mid[..., None])]
+        s = torch.cumsum(occ * (z[:, 1:] - z[:, :-1]), -1)
+        return z, torch.cat([torch.zeros_like(s[:, :1]), s], -1)
 
     @torch.no_grad()
     def update(self, density_fn, cells, decay, thresh, chunk=65536):
@@ -680,73 +703,85 @@ def update_grid(grid, model, it, cfg):
 
 
 # ----------------------------------------------------------------------------- render_rays
+def packed(net, pts, viewdirs, flat, N):
+    """net at the points pts[flat] ([R * N, 3] flattened, N samples per ray), as one batch.
+    The batch is padded to a multiple of 1024 points: CPU matrix kernels are built for each
+    new shape, and a different count at every step would rebuild them every time (it made
+    training steps half again slower)."""
+    pad = torch.cat([flat, flat[-1:].expand(-len(flat) % 1024)])   # repeats of the last point
+    return net(pts[pad], viewdirs[pad // N])[:len(flat)]
+
+
 def render_rays(coarse, fine, rays_o, rays_d, near, far, N_coarse, N_fine,
                 perturb=True, white_bkgd=True, grid=None, T_min=0.0):
     """Coarse pass on stratified samples, inverse-CDF sampling of the coarse weights, fine
     pass on the union of both sample sets (paper section 5.2). rays_* are [R, 3].
 
-    With an OccupancyGrid, rays are first clipped to its box, rays that cross no occupied
-    cell are not rendered at all (background colour), and samples in empty cells are not
-    evaluated. With T_min > 0 samples are evaluated front to back in groups, and a ray
-    stops once its transmittance T_i is below T_min (early ray termination)."""
+    With an OccupancyGrid, rays are first clipped to its box, and rays that cross no
+    occupied cell are not rendered at all (background colour). The rest are sampled on the
+    clock s of OccupancyGrid.march, which skips empty space: the same stratified and
+    inverse-CDF sampling, on the ray's occupied length instead of [near, far], so every
+    sample lands where the scene is; density is zero elsewhere, so the intervals delta are
+    measured on s too. With T_min > 0 samples are evaluated front to back in groups, and a
+    ray stops once its transmittance T_i is below T_min (early ray termination)."""
     R = rays_o.shape[0]
-    bg = 1.0 if white_bkgd else 0.0
-    hit = None
     if grid is not None:
         t_in, t_out = ray_box(rays_o, rays_d, grid.bound)
-        near = t_in.clamp(min=near)[:, None]
-        far = t_out.clamp(max=far)[:, None]
-        # march at half a cell: does the segment cross any occupied cell?
-        n_march = 2 * grid.res
-        t = near + (far - near) * (torch.arange(n_march, device=rays_o.device) + 0.5) / n_march
-        hit = (near[:, 0] < far[:, 0]) & grid.lookup(rays_o[:, None] + rays_d[:, None] * t[..., None]).any(-1)
-        idx = hit.nonzero()[:, 0]
-        rays_o, rays_d, near, far = rays_o[idx], rays_d[idx], near[idx], far[idx]
-    viewdirs = (rays_d / rays_d.norm(dim=-1, keepdim=True))[:, None]
+        t_in, t_out = t_in.clamp(min=near), t_out.clamp(max=far)
+        idx = (t_in < t_out).nonzero()[:, 0]
+        z_edges, s_edges = grid.march(rays_o[idx], rays_d[idx], t_in[idx, None], t_out[idx, None])
+        crosses = s_edges[:, -1] > 0
+        idx, z_edges, s_edges = idx[crosses], z_edges[crosses], s_edges[crosses]
+        rays_o, rays_d = rays_o[idx], rays_d[idx]
+        near, far = 0.0, s_edges[:, -1:]
+    viewdirs = rays_d / rays_d.norm(dim=-1, keepdim=True)
     t = torch.linspace(0.0, 1.0, N_coarse, device=rays_o.device)
-    z_c = (near * (1.0 - t) + far * t).expand(rays_o.shape[0], N_coarse)
+    s_c = (near * (1.0 - t) + far * t).expand(rays_o.shape[0], N_coarse)
     if perturb:   # stratified: one uniform sample inside each of the N_coarse bins
-        mids = 0.5 * (z_c[:, 1:] + z_c[:, :-1])
-        lower = torch.cat([z_c[:, :1], mids], -1)
-        upper = torch.cat([mids, z_c[:, -1:]], -1)
-        z_c = lower + (upper - lower) * torch.rand_like(z_c)
+        mids = 0.5 * (s_c[:, 1:] + s_c[:, :-1])
+        lower = torch.cat([s_c[:, :1], mids], -1)
+        upper = torch.cat([mids, s_c[:, -1:]], -1)
+        s_c = lower + (upper - lower) * torch.rand_like(s_c)
 
-    def shade(net, z):
+    def shade(net, s):
+        """Evaluate net at the samples s of the rays and volume-render them."""
+        if grid is None:
+            z, delta = s, intervals(s, rays_d)
+        else:   # beyond the last occupied cell the density is zero: the last interval ends there
+            z, delta = interp(s, s_edges, z_edges), intervals(s, rays_d, end=far)
         pts = rays_o[:, None] + rays_d[:, None] * z[..., None]
         if grid is None and T_min <= 0:
-            raw = net(pts, viewdirs)
-        else:
+            raw = net(pts, viewdirs[:, None])
+        elif T_min <= 0:   # training: the occupied samples, packed into one batch for the MLP
+            flat = grid.lookup(pts).flatten().nonzero()[:, 0]
+            out = packed(net, pts.reshape(-1, 3), viewdirs, flat, z.shape[1])
+            raw = out.new_zeros(z.numel(), 4).index_copy(0, flat, out).view(*z.shape, 4)
+        else:   # rendering, without gradients: front to back, 8 samples at a time, only rays still visible
             mask = grid.lookup(pts) if grid is not None else torch.ones(z.shape, dtype=torch.bool, device=z.device)
             raw = pts.new_zeros(*z.shape, 4)   # unevaluated samples: sigma = 0, no contribution
-            dirs = viewdirs.expand_as(pts)
-            if T_min > 0:
-                delta = intervals(z, rays_d)
-                log_T = torch.zeros(z.shape[0], device=z.device)
-            step = 16 if T_min > 0 else z.shape[1]
-            for k in range(0, z.shape[1], step):
-                m = mask[:, k:k + step]
-                if T_min > 0:
-                    m = m & (log_T > math.log(T_min))[:, None]
-                if m.any():
-                    raw[:, k:k + step][m] = net(pts[:, k:k + step][m], dirs[:, k:k + step][m]).float()
-                if T_min > 0:
-                    log_T = log_T - (F.relu(raw[:, k:k + step, 3]) * delta[:, k:k + step]).sum(-1)
-        return volume_render(raw, z, rays_d, white_bkgd)
+            log_T = torch.zeros(z.shape[0], device=z.device)
+            for k in range(0, z.shape[1], 8):
+                m = mask[:, k:k + 8] & (log_T > math.log(T_min))[:, None]
+                flat = m.flatten().nonzero()[:, 0]
+                if len(flat):
+                    rows, cols = flat // m.shape[1], k + flat % m.shape[1]
+                    raw[rows, cols] = packed(net, pts[:, k:k + 8].reshape(-1, 3), viewdirs, flat, m.shape[1]).float()
+                log_T = log_T - (F.relu(raw[:, k:k + 8, 3]) * delta[:, k:k + 8]).sum(-1)
+        return volume_render(raw, z, rays_d, white_bkgd, delta=delta)
 
-    rgb_c, _, w_c = shade(coarse, z_c)
-    z_mid = 0.5 * (z_c[:, 1:] + z_c[:, :-1])
+    rgb_c, _, w_c = shade(coarse, s_c)
+    s_mid = 0.5 * (s_c[:, 1:] + s_c[:, :-1])
     # detach: the fine samples' placement is not a path for the coarse network's gradient
-    z_f = sample_pdf(z_mid, w_c[:, 1:-1].detach(), N_fine, det=not perturb)
-    z = torch.sort(torch.cat([z_c, z_f], -1), -1).values
-    rgb, depth, w = shade(fine, z)
+    s_f = sample_pdf(s_mid, w_c[:, 1:-1].detach(), N_fine, det=not perturb)
+    rgb, depth, w = shade(fine, torch.sort(torch.cat([s_c, s_f], -1), -1).values)
     out = {"rgb_c": rgb_c, "rgb": rgb, "depth": depth, "acc": w.sum(-1)}
-    if hit is None:
+    if grid is None:
         return out
-    full = {"rgb_c": torch.full((R, 3), bg, device=hit.device), "rgb": torch.full((R, 3), bg, device=hit.device),
-            "depth": torch.zeros(R, device=hit.device), "acc": torch.zeros(R, device=hit.device)}
-    for k, v in out.items():
-        full[k] = full[k].index_put((idx,), v.to(full[k].dtype))
-    return full
+    # the rays not rendered: background colour, nothing accumulated
+    bg = 1.0 if white_bkgd else 0.0
+    full = {"rgb_c": rgb.new_full((R, 3), bg), "rgb": rgb.new_full((R, 3), bg),
+            "depth": depth.new_zeros(R), "acc": depth.new_zeros(R)}
+    return {k: full[k].index_put((idx,), v.to(full[k].dtype)) for k, v in out.items()}
 
 
 def render_kwargs(cfg, perturb, grid=None):

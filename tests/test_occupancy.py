@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 import nerf_single as ns
 from conftest import tiny_config
@@ -71,24 +72,28 @@ def logit(c):
 
 class Field(nn.Module):
     """An analytic stand-in for NeRF: sigma(x) from `sigma_fn`, a constant colour, and a
-    count and record of the points it was evaluated on."""
+    record of the points it was evaluated on. `count` is the number of distinct points:
+    batches padded with repeats of a point (render_rays' packed) add nothing to it."""
 
     def __init__(self, sigma_fn, colour=(0.2, 0.5, 0.8)):
         super().__init__()
         self.sigma_fn, self.logits = sigma_fn, torch.tensor([logit(c) for c in colour])
-        self.count, self.points = 0, []
+        self.points = []
 
     def density(self, x):
         return self.sigma_fn(x)
 
     def forward(self, x, d):
         assert x.shape[:-1] == torch.broadcast_shapes(x.shape[:-1], d.shape[:-1])
-        self.count += x.shape[:-1].numel()
         self.points.append(x.detach().reshape(-1, 3).clone())
         return torch.cat([self.logits.expand(*x.shape[:-1], 3), self.sigma_fn(x)[..., None]], -1)
 
     def seen(self):
-        return torch.cat(self.points) if self.points else torch.zeros(0, 3)
+        return torch.unique(torch.cat(self.points), dim=0) if self.points else torch.zeros(0, 3)
+
+    @property
+    def count(self):
+        return len(self.seen())
 
 
 def camera_rays(H=16, W=16, theta=30.0, phi=-30.0, focal=24.0):
@@ -252,9 +257,86 @@ def test_rays_that_miss_the_box_or_cross_only_empty_cells_are_not_evaluated(whit
     torch.testing.assert_close(out["rgb"][4], torch.tensor([0.2, 0.5, 0.8]), atol=1e-3, rtol=0)
 
 
-def test_only_samples_in_occupied_cells_are_evaluated():
-    """The grid render equals the uniform render of the grid-masked field on the rays'
-    clipped segments, and evaluates exactly that render's samples in occupied cells."""
+def test_march_measures_the_occupied_length_of_each_ray():
+    """A 2^3 grid over [-1, 1]^3 with only the cell x, y, z > 0 occupied: a ray along x at
+    y = z = 0.5 spends exactly 1 of its 2 units inside it, a ray at y = -0.5 none."""
+    grid = ns.OccupancyGrid(1.0, 2, "cpu")
+    grid.occupied = grid.cell(torch.tensor([[0.5, 0.5, 0.5]])) == torch.arange(8)
+    rays_o = torch.tensor([[-3.0, 0.5, 0.5], [-3.0, -0.5, 0.5]])
+    rays_d = torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    z, s = grid.march(rays_o, rays_d, torch.full((2, 1), 2.0), torch.full((2, 1), 4.0))
+    assert z.shape == s.shape == (2, grid.res + 1)
+    torch.testing.assert_close(z[:, [0, -1]], torch.tensor([[2.0, 4.0], [2.0, 4.0]]))
+    torch.testing.assert_close(s[:, -1], torch.tensor([1.0, 0.0]))
+    # the clock stands still over the empty half (z < 3) and runs at z's pace over the other
+    torch.testing.assert_close(s[0], (z[0] - 3.0).clamp(min=0.0))
+
+
+def test_interp_is_linear_on_each_segment_and_holds_the_ends():
+    torch.manual_seed(0)
+    xp = torch.cumsum(torch.rand(3, 9) * (torch.rand(3, 9) > 0.3), -1).double()   # with flat stretches
+    fp = torch.cumsum(torch.rand(3, 9), -1).double()
+    x = torch.rand(3, 50).double() * (xp[:, -1:] + 1.0) - 0.5                     # beyond both ends too
+    got = ns.interp(x, xp, fp)
+    for r in range(3):
+        for n in range(50):
+            v, a, f = x[r, n].item(), xp[r].tolist(), fp[r].tolist()
+            if v < a[0]:
+                ref = f[0]
+            elif v >= a[-1]:
+                ref = f[-1]
+            else:   # the segment a[i] <= v < a[i+1]; a flat stretch is never one
+                i = max(k for k in range(8) if a[k] <= v < a[k + 1])
+                ref = f[i] + (v - a[i]) / (a[i + 1] - a[i]) * (f[i + 1] - f[i])
+            assert got[r, n].item() == pytest.approx(ref, abs=1e-12)
+    # exactly on a flat stretch: its far end
+    xp = torch.tensor([[0.0, 1.0, 1.0, 1.0, 2.0]])
+    fp = torch.tensor([[0.0, 1.0, 5.0, 7.0, 8.0]])
+    assert ns.interp(torch.tensor([[1.0]]), xp, fp).item() == 7.0
+
+
+def test_volume_render_skips_the_gaps_between_given_intervals():
+    """Two dense samples with empty space between them: rendering them with the intervals
+    the occupancy clock gives (the gap left out) equals rendering them side by side."""
+    raw = torch.tensor([[[2.0, -1.0, 0.0, 3.0], [0.0, 1.0, -2.0, 5.0], [0.0, 0.0, 0.0, 0.0]]])
+    d = torch.tensor([[0.0, 0.0, -2.0]])
+    side_by_side = torch.tensor([[2.0, 2.1, 2.3]])
+    gap = torch.tensor([[2.0, 3.5, 3.7]])          # the second sample 1.4 further, behind empty space
+    delta = torch.tensor([[0.1, 0.2, 0.0]]) * 2.0   # occupied length after each sample, world units
+    ref = ns.volume_render(raw, side_by_side, d, white_bkgd=True, delta=ns.intervals(side_by_side, d, end=torch.tensor([[2.3]])))
+    got = ns.volume_render(raw, gap, d, white_bkgd=True, delta=delta)
+    torch.testing.assert_close(got[0], ref[0])
+    torch.testing.assert_close(got[2], ref[2])
+    # the depth is still where the samples are
+    assert got[1].item() == pytest.approx(((ref[2] * gap).sum() / ref[2].sum()).item())
+    # and without the given intervals the gap would count as dense: a different colour
+    assert not torch.allclose(ns.volume_render(raw, gap, d, white_bkgd=True)[0], ref[0], atol=1e-3)
+
+
+def test_packed_evaluates_exactly_the_selected_points_in_padded_batches():
+    torch.manual_seed(0)
+    net = ns.NeRF(ns.Config(W=16, D=3, skip=0, L_pos=2, L_dir=1))
+    R, N = 37, 11
+    pts, viewdirs = torch.randn(R * N, 3), F.normalize(torch.randn(R, 3), dim=-1)
+    flat = torch.randperm(R * N)[:300].sort().values
+    sizes = []
+    hook = net.register_forward_pre_hook(lambda m, a: sizes.append(a[0].shape[0]))
+    got = ns.packed(net, pts, viewdirs, flat, N)
+    hook.remove()
+    assert sizes == [1024]
+    torch.testing.assert_close(got, net(pts[flat], viewdirs[flat // N]))
+
+
+def test_intervals_end_at_a_given_point_instead_of_infinity():
+    z = torch.tensor([[0.0, 0.5, 1.5]])
+    d = torch.tensor([[0.0, 2.0, 0.0]])
+    torch.testing.assert_close(ns.intervals(z, d, end=torch.tensor([[2.0]])), torch.tensor([[1.0, 2.0, 1.0]]))
+    assert ns.intervals(z, d)[0, -1] == ns.DELTA_INF
+
+
+def test_samples_lie_only_in_occupied_cells_and_match_the_masked_field():
+    """Every coarse sample of a ray that crosses the ball's cells lies in an occupied cell;
+    the render equals a dense uniform render of the grid-masked field on the clipped rays."""
     grid = ball_grid(ball_sigma)
     rays_o, rays_d = camera_rays(32, 32, focal=16.0)    # wide: some rays miss the box
     coarse, fine = Field(ball_sigma), Field(ball_sigma)
@@ -264,21 +346,32 @@ def test_only_samples_in_occupied_cells_are_evaluated():
     near, far = t_in.clamp(min=2.0), t_out.clamp(max=6.0)
     box = near < far
     assert 0 < box.sum() < len(box)
+    crosses = torch.zeros_like(box)
+    crosses[box] = grid.march(rays_o[box], rays_d[box], near[box, None], far[box, None])[1][:, -1] > 0
+    assert 0 < crosses.sum() < box.sum()
+    for net in (coarse, fine):
+        assert grid.lookup(net.seen()).all()
+    # the clock is read at about a cell per step, so a step's ends may reach into an empty
+    # cell (here cells are large beside the ball): most samples are in occupied space, and
+    # none outside it is evaluated
+    assert 0.7 * 32 * crosses.sum() < coarse.count <= 32 * crosses.sum()
+    assert 0.7 * (32 + 32) * crosses.sum() < fine.count <= (32 + 32) * crosses.sum()
 
     def masked(x):
         return ball_sigma(x) * grid.lookup(x)
-    ref_c, ref_f = Field(masked), Field(masked)
-    ref = ns.render_rays(ref_c, ref_f, rays_o[box], rays_d[box], near[box, None], far[box, None], 32, 32,
-                         perturb=False)
-    for net, ref_net in ((coarse, ref_c), (fine, ref_f)):
-        seen, all_samples = net.seen(), ref_net.seen()
-        assert grid.lookup(seen).all()
-        assert net.count == grid.lookup(all_samples).sum() > 0
-        assert net.count < 0.5 * ref_net.count
-    for k in ("rgb", "rgb_c", "acc", "depth"):
-        torch.testing.assert_close(out[k][box], ref[k], atol=1e-5, rtol=1e-5)
-    assert (out["rgb"][~box] == 1.0).all()
-    assert (out["acc"] > 0.99).sum() > 5
+    def uniform(n):
+        return ns.render_rays(Field(masked), Field(masked), rays_o[box], rays_d[box], near[box, None],
+                              far[box, None], n, n, perturb=False)
+    ref, same_counts = uniform(512), uniform(32)
+    assert (ref["acc"] > 0.99).sum() > 5
+    for k in ("rgb", "acc"):
+        torch.testing.assert_close(out[k][box], ref[k], atol=2e-3, rtol=0)
+    # depth, where a surface is hit: as close to the dense render as the uniform sampler with
+    # the same sample counts gets
+    on = ref["acc"] > 0.99
+    err = (out["depth"][box][on] - ref["depth"][on]).abs().max()
+    assert err <= (same_counts["depth"][on] - ref["depth"][on]).abs().max() + 0.01
+    assert (out["rgb"][~crosses] == 1.0).all() and (out["acc"][~crosses] == 0).all()
 
 
 def test_occupancy_render_agrees_with_the_uniform_render_and_the_closed_form():
@@ -366,7 +459,8 @@ def builtin_root(tmp_path_factory):
 
 
 def test_grid_schedule_and_checkpoints(builtin_root, tmp_path):
-    ns.train(occ_config(builtin_root, tmp_path))
+    cfg = occ_config(builtin_root, tmp_path)
+    ns.train(cfg)
     grids = {it: torch.load(tmp_path / "run" / f"ckpt_{it:06d}.pt", weights_only=True)["grid"] for it in range(1, 9)}
     for it in range(1, 4):                   # before occ_warmup: not measured, every cell occupied
         assert grids[it]["occupied"].all() and (grids[it]["density"] == 0).all()
@@ -374,7 +468,7 @@ def test_grid_schedule_and_checkpoints(builtin_root, tmp_path):
     assert (g4["bound"], g4["res"]) == (1.5, 16)
     assert (g4["density"] > 0).any() and not g4["occupied"].all() and g4["occupied"].any()
     alpha = -torch.expm1(-g4["density"] * 3.0 / 16)
-    assert torch.equal(g4["occupied"], alpha > min(0.01, alpha.mean().item()))
+    assert torch.equal(g4["occupied"], alpha > min(cfg.occ_thresh, alpha.mean().item()))
     for a, b, changed in ((4, 5, False), (5, 6, True), (6, 7, False), (7, 8, True)):   # every occ_every
         assert torch.equal(grids[a]["density"], grids[b]["density"]) != changed, (a, b)
 

@@ -17,10 +17,10 @@ import sys
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 # the same network for every configuration; the sampler, the precision and the number of
-# samples change. The occupancy sampler puts its samples only into occupied space, which on
-# lego is a few per cent of the segment the uniform sampler spreads its samples over, so
-# half as many samples still lie several times denser there; the same-samples run shows
-# what skipping empty space alone gives.
+# samples change. The occupancy sampler puts its samples only into occupied space, a small
+# part of the segment [near, far] the uniform sampler spreads its samples over, so half as
+# many samples still lie denser there; the same-samples run shows what skipping empty space
+# alone gives.
 COMMON = dict(W=128, N_coarse=32, N_fine=64, batch_rays=1024, warmup_iters=100, precrop_iters=100,
               i_test=250, i_print=50, i_save=10 ** 9, i_video=10 ** 9, testskip=8, n_iters=10 ** 7)
 CONFIGS = {

@@ -55,8 +55,9 @@ class Config:
     skip: int = 4                 # gamma(x) is concatenated again after this layer
     N_coarse: int = 64            # stratified samples per ray
     N_fine: int = 128             # extra importance samples per ray
-    # sampler: "uniform" is the paper's; "occupancy" evaluates the MLP only where the scene is
-    sampler: str = "uniform"
+    # sampler: "occupancy" evaluates the MLP only where the scene is (the benchmark's choice);
+    # "uniform" is the paper's
+    sampler: str = "occupancy"
     bound: float = 1.5            # occupancy: the scene lies in [-bound, bound]^3
     occ_res: int = 128            # occupancy grid cells per side
     occ_thresh: float = 0.05      # a cell is empty when alpha across it stays below this

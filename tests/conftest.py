@@ -39,11 +39,12 @@ def write_scene(root, n=4, H=8, W=8, camera_angle_x=0.8, seed=0, splits=("train"
 
 
 def tiny_config(scene_dir, out_dir, **kw):
-    """A network and sampler small enough to train in seconds on a CPU."""
+    """A network and sampler small enough to train in seconds on a CPU: the paper's uniform
+    sampler, which these tests pin down (tests/test_occupancy.py has its own)."""
     import nerf_single as ns
     base = dict(scene_dir=str(scene_dir), out_dir=str(out_dir), run_name="run", res=8, W=16, D=2, skip=0,
                 L_pos=4, L_dir=2, N_coarse=8, N_fine=8, batch_rays=64, n_iters=10, warmup_iters=2,
                 precrop_iters=0, testskip=2, i_print=5, i_test=1000, i_video=1000, i_save=5, precision="fp32",
-                device="cpu", chunk=256)
+                device="cpu", chunk=256, sampler="uniform")
     base.update(kw)
     return ns.Config(**base)

@@ -112,7 +112,7 @@ def test_builtin_end_to_end_train_eval_render(tmp_path):
     opts = ["--scene_dir", "builtin", "--res", "32", "--W", "32", "--D", "2", "--skip", "0", "--N_coarse", "16",
             "--N_fine", "16", "--batch_rays", "512", "--lr", "2e-3", "--n_iters", "400", "--warmup_iters", "50",
             "--precrop_iters", "0", "--i_test", "10000", "--i_video", "10000", "--i_save", "10000",
-            "--device", "cpu", "--precision", "fp32"]
+            "--device", "cpu", "--precision", "fp32", "--sampler", "uniform"]
     p = run_cli("train", *opts, cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-2000:]
     ckpt = tmp_path / "checkpoints" / "builtin" / "latest.pt"

@@ -14,7 +14,7 @@ def lego_config(out_dir, precision):
     return ns.Config(scene_dir=LEGO, out_dir=str(out_dir), res=25, W=64, D=4, skip=2, N_coarse=16,
                      N_fine=16, batch_rays=512, n_iters=400, warmup_iters=50, precrop_iters=0,
                      testskip=20, i_print=100, i_test=10_000, i_video=10_000, i_save=10_000,
-                     device="cpu", precision=precision)
+                     device="cpu", precision=precision, sampler="uniform")
 
 
 @pytest.fixture(scope="module")

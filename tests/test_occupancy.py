@@ -303,7 +303,8 @@ def test_volume_render_skips_the_gaps_between_given_intervals():
     side_by_side = torch.tensor([[2.0, 2.1, 2.3]])
     gap = torch.tensor([[2.0, 3.5, 3.7]])          # the second sample 1.4 further, behind empty space
     delta = torch.tensor([[0.1, 0.2, 0.0]]) * 2.0   # occupied length after each sample, world units
-    ref = ns.volume_render(raw, side_by_side, d, white_bkgd=True, delta=ns.intervals(side_by_side, d, end=torch.tensor([[2.3]])))
+    contiguous = ns.intervals(side_by_side, d, end=torch.tensor([[2.3]]))
+    ref = ns.volume_render(raw, side_by_side, d, white_bkgd=True, delta=contiguous)
     got = ns.volume_render(raw, gap, d, white_bkgd=True, delta=delta)
     torch.testing.assert_close(got[0], ref[0])
     torch.testing.assert_close(got[2], ref[2])

@@ -551,10 +551,10 @@ def intervals(z_vals, rays_d, end=None):
     if given, else to infinity whatever |d| is (the sentinel is appended after the scaling)."""
     rays_d = rays_d.to(torch.promote_types(rays_d.dtype, z_vals.dtype))
     norm = rays_d.norm(dim=-1, keepdim=True)
-    if end is not None:
-        return (torch.cat([z_vals[..., 1:], end.expand_as(z_vals[..., :1])], -1) - z_vals).clamp(min=0.0) * norm
     delta = (z_vals[..., 1:] - z_vals[..., :-1]).clamp(min=0.0) * norm
-    return torch.cat([delta, torch.full_like(delta[..., :1], DELTA_INF)], -1)
+    last = (torch.full_like(delta[..., :1], DELTA_INF) if end is None
+            else (end - z_vals[..., -1:]).clamp(min=0.0) * norm)
+    return torch.cat([delta, last], -1)
 
 
 def volume_render(raw, z_vals, rays_d, white_bkgd=False, delta=None):
@@ -1142,7 +1142,7 @@ def train(cfg, resume=None):
                              rays_s=f"{rays_s:.0f}")
             occupied = {"occupied": grid.occupied.float().mean().item()} if grid is not None else {}
             tqdm.write(f"iter {it:06d} | loss {loss.item():.4f} | train-batch psnr {mean_psnr:.2f} dB | "
-                       f"lr {lr:.2e} | {train_time:.0f}s" + f" | {rays_s:.0f} rays/s"
+                       f"lr {lr:.2e} | {train_time:.0f}s | {rays_s:.0f} rays/s"
                        + (f" | {occupied['occupied']:.1%} of cells occupied" if occupied else ""))
             append_metrics(metrics_path, {"iter": it, "time": train_time, "loss": loss.item(),
                                           "train_psnr": mean_psnr, "lr": lr, **occupied})

@@ -346,6 +346,21 @@ def pose_spherical(theta, phi, radius):
     return blender @ rot_theta @ rot_phi @ trans
 
 
+def slab(rays_o, rays_d, lo, hi):
+    """The slab method for the axis-aligned box [lo, hi]: per axis, the t at which rays
+    o + t d enter and leave that axis's slab ([R, 3] each). A zero direction component
+    either spans its slab (-inf, inf) or misses it whole (inf, -inf), rather than
+    dividing 0 by 0."""
+    zero = rays_d == 0
+    d = torch.where(zero, torch.ones_like(rays_d), rays_d)
+    t1, t2 = (lo - rays_o) / d, (hi - rays_o) / d
+    inf = torch.full_like(rays_d, float("inf"))
+    inside = (rays_o >= lo) & (rays_o <= hi)
+    t_lo = torch.where(zero, torch.where(inside, -inf, inf), torch.minimum(t1, t2))
+    t_hi = torch.where(zero, torch.where(inside, inf, -inf), torch.maximum(t1, t2))
+    return t_lo, t_hi
+
+
 # ----------------------------------------------------------------------------- the built-in scene
 # A small scene in the Blender format, ray-cast against analytic shapes, so the program runs
 # (and is tested) with no download and with exact ground truth: alpha is whether a pixel's
@@ -376,12 +391,11 @@ def hit_sphere(o, d, c, r):
 
 
 def hit_box(o, d, lo, hi):
-    """The slab method: entry t of the axis-aligned box (inf where the ray misses), and the
-    normal of the face it enters through."""
-    t1 = (torch.tensor(lo, dtype=o.dtype) - o) / d
-    t2 = (torch.tensor(hi, dtype=o.dtype) - o) / d
-    t_in, axis = torch.minimum(t1, t2).max(-1)
-    t_out = torch.maximum(t1, t2).min(-1).values
+    """Entry t of the axis-aligned box (inf where the ray misses), and the normal of the
+    face it enters through."""
+    t_lo, t_hi = slab(o, d, torch.tensor(lo, dtype=o.dtype), torch.tensor(hi, dtype=o.dtype))
+    t_in, axis = t_lo.max(-1)
+    t_out = t_hi.min(-1).values
     t = torch.where((t_in <= t_out) & (t_in > 0), t_in, torch.full_like(t_in, math.inf))
     n = -F.one_hot(axis, 3).to(o.dtype) * torch.sign(d)
     return t, n
@@ -620,16 +634,9 @@ def interp(x, xp, fp):
 
 # ----------------------------------------------------------------------------- occupancy: model only what the scene needs
 def ray_box(rays_o, rays_d, bound):
-    """Entry and exit t of rays o + t d through the box [-bound, bound]^3 (slab method);
-    t_in >= t_out where a ray misses it. A zero direction component either spans its slab
-    or misses it whole, rather than dividing 0 by 0."""
-    zero = rays_d == 0
-    d = torch.where(zero, torch.ones_like(rays_d), rays_d)
-    t1, t2 = (-bound - rays_o) / d, (bound - rays_o) / d
-    inf = torch.full_like(rays_d, float("inf"))
-    inside = rays_o.abs() <= bound
-    t_lo = torch.where(zero, torch.where(inside, -inf, inf), torch.minimum(t1, t2))
-    t_hi = torch.where(zero, torch.where(inside, inf, -inf), torch.maximum(t1, t2))
+    """Entry and exit t of rays o + t d through the box [-bound, bound]^3; t_in >= t_out
+    where a ray misses it."""
+    t_lo, t_hi = slab(rays_o, rays_d, -bound, bound)
     return t_lo.amax(-1), t_hi.amin(-1)
 
 

@@ -18,15 +18,15 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 # the same network for every configuration; the sampler, the precision and the number of
 # samples change. The occupancy sampler puts its samples only into occupied space, a small
-# part of the segment [near, far] the uniform sampler spreads its samples over, so half as
-# many samples still lie denser there; the same-samples run shows what skipping empty space
-# alone gives.
+# part of the segment [near, far] the uniform sampler spreads its samples over, so 12+24
+# samples still lie denser there than 32+64 do; the same-samples run shows what skipping
+# empty space alone gives.
 COMMON = dict(W=128, N_coarse=32, N_fine=64, batch_rays=1024, warmup_iters=100, precrop_iters=100,
               i_test=250, i_print=50, i_save=10 ** 9, i_video=10 ** 9, testskip=8, n_iters=10 ** 7)
 CONFIGS = {
     "uniform-fp32": dict(sampler="uniform", precision="fp32"),
     "uniform-bf16": dict(sampler="uniform", precision="bf16"),
-    "occupancy-bf16": dict(sampler="occupancy", precision="bf16", N_coarse=16, N_fine=32),
+    "occupancy-bf16": dict(sampler="occupancy", precision="bf16", N_coarse=12, N_fine=24),
     "occupancy-bf16-32+64": dict(sampler="occupancy", precision="bf16"),
 }
 BASELINE = "uniform-fp32"

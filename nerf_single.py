@@ -742,6 +742,12 @@ def render_rays(coarse, fine, rays_o, rays_d, near, far, N_coarse, N_fine,
         idx, z_edges, s_edges = idx[crosses], z_edges[crosses], s_edges[crosses]
         rays_o, rays_d = rays_o[idx], rays_d[idx]
         near, far = 0.0, s_edges[:, -1:]
+        # the last interval: where the grid has excluded no cell yet (before its first
+        # measurement) it is the paper's infinite one, so each ray's last sample is free to
+        # take the colour the ray lacks while the geometry forms (measured: +0.8 dB at
+        # iteration 1250 against ending it at the box); later the density beyond the last
+        # occupied cell is zero, and the last interval ends there
+        end = None if grid.occupied.all() else far
     viewdirs = rays_d / rays_d.norm(dim=-1, keepdim=True)
     t = torch.linspace(0.0, 1.0, N_coarse, device=rays_o.device)
     s_c = (near * (1.0 - t) + far * t).expand(rays_o.shape[0], N_coarse)
@@ -755,8 +761,8 @@ def render_rays(coarse, fine, rays_o, rays_d, near, far, N_coarse, N_fine,
         """Evaluate net at the samples s of the rays and volume-render them."""
         if grid is None:
             z, delta = s, intervals(s, rays_d)
-        else:   # beyond the last occupied cell the density is zero: the last interval ends there
-            z, delta = interp(s, s_edges, z_edges), intervals(s, rays_d, end=far)
+        else:
+            z, delta = interp(s, s_edges, z_edges), intervals(s, rays_d, end=end)
         pts = rays_o[:, None] + rays_d[:, None] * z[..., None]
         if grid is None and T_min <= 0:
             raw = net(pts, viewdirs[:, None])

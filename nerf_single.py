@@ -891,11 +891,16 @@ def append_metrics(path, record):
         f.write(json.dumps(record) + "\n")
 
 
-def save_checkpoint(path, state):
-    """Atomic: write a temporary file, then rename, so a crash never leaves a half file."""
+def save_checkpoint(state, path, *copies):
+    """Serialize state once to path, and copy the file to each of `copies`. Atomic: each
+    file is written under a temporary name, then renamed, so a crash never leaves a half
+    file."""
     tmp = path + ".tmp"
     torch.save(state, tmp)
     os.replace(tmp, path)
+    for copy in copies:
+        shutil.copyfile(path, copy + ".tmp")
+        os.replace(copy + ".tmp", copy)
 
 
 def load_checkpoint(path):
@@ -1128,8 +1133,7 @@ def train(cfg, resume=None):
         state = {"iter": it, "train_time": train_time, "config": asdict(cfg), "model": model.state_dict(),
                  "ema": ema.state_dict(), "optimizer": opt.state_dict(), "scaler": scaler.state_dict(),
                  "rng": rng_state(device), **({"grid": grid.state_dict()} if grid is not None else {})}
-        save_checkpoint(os.path.join(out, f"ckpt_{it:06d}.pt"), state)
-        save_checkpoint(os.path.join(out, "latest.pt"), state)
+        save_checkpoint(state, os.path.join(out, f"ckpt_{it:06d}.pt"), os.path.join(out, "latest.pt"))
 
     recent = []
     pbar = tqdm(range(start, cfg.n_iters), initial=start, total=cfg.n_iters, dynamic_ncols=True)

@@ -159,8 +159,10 @@ def test_checkpoint_round_trip_and_exact_resume(tmp_path):
     ckpt = torch.load(tmp_path / "b" / "run" / "latest.pt", weights_only=True)
     assert ckpt["iter"] == 5 and ckpt["config"]["n_iters"] == 5
     assert set(ckpt) >= {"model", "ema", "optimizer", "scaler", "rng", "config", "train_time"}
-    assert os.path.isfile(tmp_path / "b" / "run" / "ckpt_000005.pt")
-    assert not any(p.endswith(".tmp") for p in os.listdir(tmp_path / "b" / "run"))
+    # latest.pt is a copy of the newest numbered checkpoint
+    run = tmp_path / "b" / "run"
+    assert (run / "ckpt_000005.pt").read_bytes() == (run / "latest.pt").read_bytes()
+    assert not any(p.endswith(".tmp") for p in os.listdir(run))
     second = tiny_config(tmp_path / "scene", tmp_path / "b", n_iters=10)
     ns.train(second, resume=str(tmp_path / "b" / "run" / "latest.pt"))
     a = torch.load(tmp_path / "a" / "run" / "latest.pt", weights_only=True)

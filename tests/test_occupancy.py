@@ -335,6 +335,27 @@ def test_intervals_end_at_a_given_point_instead_of_infinity():
     assert ns.intervals(z, d)[0, -1] == ns.DELTA_INF
 
 
+def test_last_interval_is_infinite_until_the_grid_excludes_a_cell():
+    """Fog of density 0.2 fills the box. A grid that holds only the cube [-0.75, 0.75]^3 of
+    its 16^3 cells ends the last interval at the cube's back face: rays along z through the
+    cube have acc = 1 - exp(-0.2 * 1.5), up to the stretch before the first (stratified)
+    sample. A grid not yet measured excludes nothing: the last interval is the paper's
+    infinite one, and the fog makes every ray opaque."""
+    def fog(x):
+        return torch.where((x.abs() <= 1.5).all(-1), 0.2, 0.0)
+    rays_o = torch.tensor([[0.1, 0.2, 4.0], [-0.5, 0.3, 4.0], [0.6, -0.6, 4.0]])
+    rays_d = torch.tensor([[0.0, 0.0, -1.0]]).expand(3, 3)
+    fresh, cube = ns.OccupancyGrid(1.5, 16, "cpu"), ns.OccupancyGrid(1.5, 16, "cpu")
+    inside = (torch.arange(16) >= 4) & (torch.arange(16) < 12)
+    cube.occupied = (inside[:, None, None] & inside[None, :, None] & inside[None, None, :]).flatten()
+    torch.manual_seed(0)
+    for grid, acc, atol in ((cube, 1 - math.exp(-0.2 * 1.5), 1e-2), (fresh, 1.0, 1e-6)):
+        out = ns.render_rays(Field(fog), Field(fog), rays_o, rays_d, 2.0, 6.0, 16, 32, perturb=True, grid=grid)
+        torch.testing.assert_close(out["acc"], torch.full((3,), acc), atol=atol, rtol=0)
+        torch.testing.assert_close(out["rgb"], torch.tensor([0.2, 0.5, 0.8]) * out["acc"][:, None]
+                                   + (1 - out["acc"][:, None]), atol=1e-5, rtol=0)
+
+
 def test_samples_lie_only_in_occupied_cells_and_match_the_masked_field():
     """Every coarse sample of a ray that crosses the ball's cells lies in an occupied cell;
     the render equals a dense uniform render of the grid-masked field on the clipped rays."""

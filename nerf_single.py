@@ -745,8 +745,8 @@ def render_rays(coarse, fine, rays_o, rays_d, near, far, N_coarse, N_fine,
         # the last interval: where the grid has excluded no cell yet (before its first
         # measurement) it is the paper's infinite one, so each ray's last sample is free to
         # take the colour the ray lacks while the geometry forms (measured: +0.8 dB at
-        # iteration 1250 against ending it at the box); later the density beyond the last
-        # occupied cell is zero, and the last interval ends there
+        # iteration 1250 against ending it at the box's far side); later the density
+        # beyond the last occupied cell is zero, and the last interval ends there
         end = None if grid.occupied.all() else far
     viewdirs = rays_d / rays_d.norm(dim=-1, keepdim=True)
     t = torch.linspace(0.0, 1.0, N_coarse, device=rays_o.device)

@@ -17,6 +17,12 @@ needs_lego = pytest.mark.skipif(not os.path.isfile(os.path.join(LEGO, "transform
                                 reason=f"lego scene not found at {LEGO} (set NERF_LEGO_DIR)")
 
 
+def builtin():
+    """data/builtin/prepare.py, as nerf_single.py loads it."""
+    import nerf_single as ns
+    return ns.data_script("builtin/prepare.py")
+
+
 def write_scene(root, n=4, H=8, W=8, camera_angle_x=0.8, seed=0, splits=("train", "val", "test")):
     """A tiny Blender-format scene of random RGBA images on cameras of radius 4 around the
     origin. Returns {split: [uint8 RGBA arrays]} for checking what the loader made of them."""
@@ -48,3 +54,32 @@ def tiny_config(scene_dir, out_dir, **kw):
                 device="cpu", chunk=256, sampler="uniform")
     base.update(kw)
     return ns.Config(**base)
+
+
+def step_config(scene_dir, out_dir, sampler, **kw):
+    """The tiny run of the distributed tests: both samplers, fp32, a batch that halves."""
+    return tiny_config(scene_dir, out_dir, sampler=sampler, batch_rays=256, occ_res=16, occ_warmup=2, occ_every=2,
+                       res=16, **kw)
+
+
+def fixed_grid(cfg):
+    """An occupancy mask of the cells within radius 1 of the origin: the same in every process."""
+    import nerf_single as ns
+    grid = ns.OccupancyGrid(cfg.bound, cfg.occ_res, "cpu")
+    centres = (torch_cells(cfg.occ_res) + 0.5) * (2 * cfg.bound / cfg.occ_res) - cfg.bound
+    return grid.lookup(centres) & (centres.norm(dim=-1) < 1.0)
+
+
+def torch_cells(n):
+    import torch
+    i = torch.arange(n ** 3)
+    return torch.stack([i // n ** 2, i // n % n, i % n], -1).float()
+
+
+def deterministic_samples():
+    """Make training's stratified and inverse-CDF samples the evenly spaced ones, so that a
+    step's result depends on its rays alone (not on which process drew which random numbers)."""
+    import nerf_single as ns
+    stratified, sample_pdf = ns.stratified, ns.sample_pdf
+    ns.stratified = lambda near, far, R, N, perturb, device: stratified(near, far, R, N, False, device)
+    ns.sample_pdf = lambda bins, weights, N, det=False, u=None: sample_pdf(bins, weights, N, det=True)

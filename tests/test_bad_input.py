@@ -69,6 +69,11 @@ def edit_json(scene, fn):
         json.dump(meta, open(p, "w"))
 
 
+def edit_pose(scene, fn):
+    """fn changes frame 2's transform_matrix (a list of rows) in both splits."""
+    edit_json(scene, lambda m: fn(m["frames"][2]["transform_matrix"]))
+
+
 def write_text(path, text):
     with open(path, "w") as f:
         f.write(text)
@@ -111,6 +116,17 @@ BAD_SCENES = {   # name: (how to break a copy of the scene, words the message mu
     "float pixels": (float_tiff, ["r_2.tif", "float32"]),
     "escapes": (lambda s: edit_json(s, escape), ["../../x", "outside the scene directory"]),
     "intrinsics disagree": (lambda s: edit_json(s, lambda m: m.update(w=16, h=8)), ["transforms_", "16x8", "8x8"]),
+    # cameras
+    "pose not finite": (lambda s: edit_pose(s, lambda P: P[0].__setitem__(3, float("nan"))), ["frame 2", "NaN or inf"]),
+    "pose scaled": (lambda s: edit_pose(s, lambda P: [row.__setitem__(c, 1.1 * row[c]) for row in P[:3] for c in range(3)]),
+                    ["frame 2", "not orthonormal"]),
+    "pose mirrored": (lambda s: edit_pose(s, lambda P: [row.__setitem__(0, -row[0]) for row in P[:3]]),
+                      ["frame 2", "determinant -1", "mirrored"]),
+    "pose bottom row": (lambda s: edit_pose(s, lambda P: P.__setitem__(3, [0, 0, 1, 1])), ["frame 2", "bottom row"]),
+    "angle zero": (lambda s: edit_json(s, lambda m: m.update(camera_angle_x=0)), ["transforms_", "camera_angle_x", "(0, pi)"]),
+    "angle in degrees": (lambda s: edit_json(s, lambda m: m.update(camera_angle_x=39.6)), ["camera_angle_x", "in degrees?"]),
+    "principal point NaN": (lambda s: edit_json(s, lambda m: m.update(cx=float("nan"))), ["transforms_", "principal point"]),
+    "focal negative": (lambda s: edit_json(s, lambda m: m.update(fl_x=-5.0)), ["transforms_", "focal length must be positive"]),
 }
 
 
@@ -195,12 +211,12 @@ def test_instant_ngp_intrinsics_are_used(tmp_path):
     meta.update(fl_x=7.0, fl_y=9.0, cx=3.25, cy=2.5, w=8, h=6)
     json.dump(meta, open(p, "w"))
     v = ns.load_blender(str(tmp_path), "train", 8)
-    assert (v.H, v.W) == (6, 8) and v.focal == (7.0, 9.0) and v.center == (3.25, 2.5)
+    assert v.camera == ns.Camera(6, 8, (7.0, 9.0), (3.25, 2.5))
     half = ns.load_blender(str(tmp_path), "train", 4)
-    assert half.focal == (3.5, 4.5) and half.center == (3.25 / 2, 1.25)
+    assert half.camera.focal == (3.5, 4.5) and half.camera.center == (3.25 / 2, 1.25)
     meta.pop("fl_y")    # one focal length: square pixels
     json.dump(meta, open(p, "w"))
-    assert ns.load_blender(str(tmp_path), "train", 8).focal == (7.0, 7.0)
+    assert ns.load_blender(str(tmp_path), "train", 8).camera.focal == (7.0, 7.0)
     write_scene(tmp_path / "blender", n=1, H=6, W=8, camera_angle_x=0.9, splits=("train",))
     v = ns.load_blender(str(tmp_path / "blender"), "train", 8)
-    assert v.focal == pytest.approx((4 / math.tan(0.45),) * 2) and v.center == (4.0, 3.0)
+    assert v.camera.focal == pytest.approx((4 / math.tan(0.45),) * 2) and v.camera.center == (4.0, 3.0)

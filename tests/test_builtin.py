@@ -9,16 +9,16 @@ import pytest
 import torch
 
 import nerf_single as ns
-from conftest import tiny_config, write_scene
+from conftest import builtin, tiny_config, write_scene
 from test_core import run_cli
 
 
 def scene_sdf(x):
     """Signed distance to the built-in shapes, written from their parameters alone."""
     d = []
-    for c, r, _ in ns.BUILTIN_SPHERES:
+    for c, r, _ in builtin().SPHERES:
         d.append((x - torch.tensor(c, dtype=x.dtype)).norm(dim=-1) - r)
-    for lo, hi, _ in ns.BUILTIN_BOXES:
+    for lo, hi, _ in builtin().BOXES:
         lo, hi = torch.tensor(lo, dtype=x.dtype), torch.tensor(hi, dtype=x.dtype)
         q = (x - (lo + hi) / 2).abs() - (hi - lo) / 2
         d.append(q.clamp(min=0).norm(dim=-1) + q.max(-1).values.clamp(max=0))
@@ -35,9 +35,9 @@ def first_hit(rays_o, rays_d, near=2.0, far=6.0, n=2000):
 
 def test_builtin_scene_is_deterministic_and_exact(tmp_path):
     splits = {"train": 3, "test": 2}
-    a = ns.write_builtin_scene(str(tmp_path / "a"), 24, splits=splits, seed=1)
-    b = ns.write_builtin_scene(str(tmp_path / "b"), 24, splits=splits, seed=1)
-    c = ns.write_builtin_scene(str(tmp_path / "c"), 24, splits=splits, seed=2)
+    a = builtin().write_scene(str(tmp_path / "a"), 24, splits=splits, seed=1)
+    b = builtin().write_scene(str(tmp_path / "b"), 24, splits=splits, seed=1)
+    c = builtin().write_scene(str(tmp_path / "c"), 24, splits=splits, seed=2)
     for name in ("train/r_0.png", "train/r_2_depth.npy", "test/r_1.png", "transforms_train.json"):
         assert open(os.path.join(a, name), "rb").read() == open(os.path.join(b, name), "rb").read(), name
     meta, other = (json.load(open(os.path.join(s, "transforms_train.json"))) for s in (a, c))
@@ -55,12 +55,12 @@ def test_builtin_scene_is_deterministic_and_exact(tmp_path):
 
 def test_rays_of_a_non_square_off_centre_scene_hit_the_shapes_at_the_gt_depth(tmp_path):
     W, H, cx, cy = 40, 26, 23.0, 10.5
-    root = ns.write_builtin_scene(str(tmp_path / "s"), W, H=H, center=(cx, cy), splits={"train": 2})
+    root = builtin().write_scene(str(tmp_path / "s"), W, height=H, center=(cx, cy), splits={"train": 2})
     v = ns.load_blender(root, "train", W)
-    assert (v.H, v.W) == (H, W) and v.center == (cx, cy)
+    assert (v.camera.height, v.camera.width) == (H, W) and v.camera.center == (cx, cy)
     meta = json.load(open(os.path.join(root, "transforms_train.json")))
     for k in range(2):
-        rays_o, rays_d = ns.get_rays(v.H, v.W, v.focal, v.poses[k], v.center)
+        rays_o, rays_d = ns.get_rays(H, W, v.camera.focal, v.poses[k], v.camera.center)
         # the pinhole model, written out: pixel (i, j) centre, x right, y up, looking down -z
         j, i = 26 - 1, 40 - 1
         cam = torch.tensor([(i + 0.5 - meta["cx"]) / meta["fl_x"], -(j + 0.5 - meta["cy"]) / meta["fl_y"], -1.0])
@@ -69,13 +69,19 @@ def test_rays_of_a_non_square_off_centre_scene_hit_the_shapes_at_the_gt_depth(tm
         opaque = v.alphas[k] > 0.5
         assert opaque.float().mean() > 0.2
         assert torch.all(torch.isinf(t[~opaque]))              # background rays miss every shape
-        err = (t[opaque] - v.depths[k][opaque].double()).abs()
+        found = opaque & torch.isfinite(t)
+        err = (t[found] - v.depths[k][found].double()).abs()
         assert err.max() < 2 * 4.0 / 2000                      # the march's step: z-depth, not distance
+        # a ray the march misses only grazes a shape: at its exact depth it is within a step of the surface
+        grazing = opaque & ~found
+        assert grazing.sum() <= 0.01 * opaque.sum()
+        at = rays_o[grazing].double() + rays_d[grazing].double() * v.depths[k][grazing].double()[:, None]
+        assert (scene_sdf(at).abs() < 1e-4).all()
     # downsampled 2x: each pixel's ray is the mean of its four, its depth their alpha-weighted mean
     half = ns.load_blender(root, "train", W // 2)
-    assert half.center == (cx / 2, cy / 2)
-    _, d_half = ns.get_rays(half.H, half.W, half.focal, half.poses[0], half.center)
-    _, d_full = ns.get_rays(v.H, v.W, v.focal, v.poses[0], v.center)
+    assert half.camera.center == (cx / 2, cy / 2)
+    _, d_half = ns.get_rays(H // 2, W // 2, half.camera.focal, half.poses[0], half.camera.center)
+    _, d_full = ns.get_rays(H, W, v.camera.focal, v.poses[0], v.camera.center)
     torch.testing.assert_close(d_half, d_full.reshape(H // 2, 2, W // 2, 2, 3).mean((1, 3)))
     a4 = v.alphas[0].reshape(H // 2, 2, W // 2, 2)
     d4 = v.depths[0].reshape(H // 2, 2, W // 2, 2)
@@ -88,22 +94,23 @@ def test_rays_of_a_non_square_off_centre_scene_hit_the_shapes_at_the_gt_depth(tm
 
 def test_builtin_is_written_once_and_atomically(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    real = ns.write_builtin_scene
+    prepare = builtin()
+    real = prepare.write_scene
 
     def crash(root, W):
         real(root, W, splits={"train": 1})
         raise KeyboardInterrupt
-    monkeypatch.setattr(ns, "write_builtin_scene", crash)
+    monkeypatch.setattr(prepare, "write_scene", crash)
     with pytest.raises(KeyboardInterrupt):
         ns.load_blender("builtin", "train", 16)
-    assert os.listdir(tmp_path / "data") == []                     # no scene that looks complete
-    monkeypatch.setattr(ns, "write_builtin_scene", real)
+    assert os.listdir(tmp_path / "data" / "builtin") == []         # no scene that looks complete
+    monkeypatch.setattr(prepare, "write_scene", real)
     v = ns.load_blender("builtin", "train", 16)
-    assert len(v.poses) == ns.BUILTIN_SPLITS["train"] and v.depths is not None
-    stamp = os.path.getmtime(tmp_path / "data" / "builtin_16" / "train" / "r_0.png")
+    assert len(v.poses) == prepare.SPLITS["train"] and v.depths is not None
+    stamp = os.path.getmtime(tmp_path / "data" / "builtin" / "16" / "train" / "r_0.png")
     ns.load_blender("builtin", "test", 16)
-    assert os.path.getmtime(tmp_path / "data" / "builtin_16" / "train" / "r_0.png") == stamp
-    assert os.listdir(tmp_path / "data") == ["builtin_16"]
+    assert os.path.getmtime(tmp_path / "data" / "builtin" / "16" / "train" / "r_0.png") == stamp
+    assert os.listdir(tmp_path / "data" / "builtin") == ["16"]
 
 
 def test_builtin_end_to_end_train_eval_render(tmp_path):
@@ -121,18 +128,18 @@ def test_builtin_end_to_end_train_eval_render(tmp_path):
     assert "depth error" in p.stdout
     r = json.load(open(tmp_path / "checkpoints" / "builtin" / "eval_000400" / "results.json"))
 
-    cfg, model, _ = ns.model_from_checkpoint(str(ckpt))
-    views = ns.load_blender(str(tmp_path / "data" / "builtin_32"), "test", 32, skip=cfg.testskip)
+    run = ns.restore(str(ckpt))
+    cfg, model = run.cfg, run.model
+    views = ns.load_blender(str(tmp_path / "data" / "builtin" / "32"), "test", 32, skip=cfg.testskip)
     torch.manual_seed(0)
-    untrained = ns.evaluate(ns.make_model(cfg), views, cfg, torch.device("cpu"), None)
+    untrained = ns.evaluate(ns.make_model(cfg), views, cfg, None)
     background = ns.psnr(torch.ones_like(views.images), views.images)
     assert r["psnr"] > untrained["psnr"] + 5 and r["psnr"] > background + 5, (r["psnr"], untrained["psnr"], background)
     assert r["depth_mae"] < 0.5 * untrained["depth_mae"], (r["depth_mae"], untrained["depth_mae"])
     # the depth error is over the pixels the ground truth marks opaque, and only those
     errs = []
     for k in range(len(views.poses)):
-        _, depth, _ = ns.render_image(model, views.H, views.W, views.focal, views.poses[k], views.center,
-                                      cfg.chunk, None, **ns.render_kwargs(cfg, False))
+        _, depth, _ = ns.render_image(model, views.camera, views.poses[k], cfg, None)
         m = views.alphas[k] > 0.5
         errs.append((depth[m] - views.depths[k][m]).abs().mean().item())
     assert r["depth_mae"] == pytest.approx(np.mean(errs), rel=1e-4)
@@ -145,7 +152,7 @@ def test_builtin_end_to_end_train_eval_render(tmp_path):
 
 
 def test_render_uses_the_scenes_intrinsics_and_aspect(tmp_path):
-    root = ns.write_builtin_scene(str(tmp_path / "s"), 20, H=12, center=(8.0, 7.0), splits={"train": 2, "test": 2})
+    root = builtin().write_scene(str(tmp_path / "s"), 20, height=12, center=(8.0, 7.0), splits={"train": 2, "val": 2, "test": 2})
     cfg = tiny_config(root, tmp_path / "out", res=20, n_iters=2, i_save=2)
     ns.train(cfg)
     video = ns.run_render(str(tmp_path / "out" / "run" / "latest.pt"), {}, n_frames=2, fps=5)
@@ -154,13 +161,13 @@ def test_render_uses_the_scenes_intrinsics_and_aspect(tmp_path):
 
 def test_depth_error_is_reported_only_where_there_is_ground_truth(tmp_path):
     write_scene(tmp_path / "plain", n=2)
-    root = ns.write_builtin_scene(str(tmp_path / "b"), 8, splits={"test": 2})
+    root = builtin().write_scene(str(tmp_path / "b"), 8, splits={"test": 2})
     cfg = tiny_config(root, tmp_path / "out", testskip=1)
     torch.manual_seed(0)
     model = ns.make_model(cfg)
     plain = ns.load_blender(str(tmp_path / "plain"), "test", 8)
-    assert plain.depths is None and "depth_mae" not in ns.evaluate(model, plain, cfg, torch.device("cpu"), None)
+    assert plain.depths is None and "depth_mae" not in ns.evaluate(model, plain, cfg, None)
     views = ns.load_blender(root, "test", 8)
-    r = ns.evaluate(model, views, cfg, torch.device("cpu"), None)
+    r = ns.evaluate(model, views, cfg, None)
     assert r["depth_mae"] == pytest.approx(np.mean([v["depth_mae"] for v in r["views"]]))
     assert r["depth_mae"] > 0

@@ -57,14 +57,20 @@ def test_rays_rotate_and_translate_with_c2w():
     torch.testing.assert_close(d[1, 1], -R[:, 2])
 
 
-def test_pixel_rays_match_get_rays_for_batched_cameras():
-    c2w = torch.stack([ns.pose_spherical(t, -30.0, 4.0) for t in (0.0, 90.0)])
-    i, j = torch.tensor([1.0, 4.0]), torch.tensor([2.0, 0.0])
-    o, d = ns.pixel_rays(i, j, (3.0, 3.0), (3.0, 2.5), c2w)
-    for k in range(2):
-        o_full, d_full = ns.get_rays(5, 6, 3.0, c2w[k])
-        torch.testing.assert_close(d[k], d_full[int(j[k]), int(i[k])])
-        torch.testing.assert_close(o[k], o_full[int(j[k]), int(i[k])])
+def test_pixel_rays_of_batched_cameras_project_to_their_pixel_centres():
+    """Each ray of a batch, with its own camera, goes through its pixel's centre: the point
+    o + d, taken back into that camera's frame, lies at depth 1 and projects to
+    (i + 0.5, j + 0.5) through fx, fy, cx, cy."""
+    c2w = torch.stack([ns.pose_spherical(t, p, r) for t, p, r in ((0.0, -30.0, 4.0), (90.0, -60.0, 2.5), (200.0, 10.0, 3.0))])
+    i, j = torch.tensor([1.0, 4.0, 0.0]), torch.tensor([2.0, 0.0, 7.0])
+    (fx, fy), (cx, cy) = (3.0, 4.5), (3.2, 2.5)
+    o, d = ns.pixel_rays(i, j, (fx, fy), (cx, cy), c2w)
+    for k in range(3):
+        R, t = c2w[k, :3, :3].double(), c2w[k, :3, 3].double()
+        assert torch.equal(o[k], c2w[k, :3, 3])
+        x, y, z = (R.T @ (o[k].double() + d[k].double() - t)).tolist()
+        assert z == pytest.approx(-1.0, abs=1e-6)
+        assert (cx + fx * x, cy - fy * y) == pytest.approx((i[k].item() + 0.5, j[k].item() + 0.5), abs=1e-5)
 
 
 # ---------------------------------------------------------------- data
@@ -75,8 +81,8 @@ def test_loader_composites_on_white_and_keeps_size(tmp_path):
     want = rgba[..., :3] * rgba[..., 3:] + (1 - rgba[..., 3:])
     np.testing.assert_allclose(v.images.numpy(), want, atol=1e-6)
     np.testing.assert_allclose(v.alphas.numpy(), rgba[..., 3], atol=1e-6)
-    assert v.focal == pytest.approx((0.5 * 8 / math.tan(0.45),) * 2)
-    assert v.center == (4.0, 4.0)
+    assert v.camera.focal == pytest.approx((0.5 * 8 / math.tan(0.45),) * 2)
+    assert v.camera.center == (4.0, 4.0)
     black = ns.load_blender(str(tmp_path), "train", 8, white_bkgd=False)
     np.testing.assert_allclose(black.images.numpy(), rgba[..., :3] * rgba[..., 3:], atol=1e-6)
 
@@ -89,8 +95,8 @@ def test_loader_area_downsamples_and_scales_focal(tmp_path):
     want = comp.reshape(2, 4, 2, 4, 2, 3).mean((2, 4))         # 2x2 box average
     np.testing.assert_allclose(v.images.numpy(), want, atol=1e-5)
     full = ns.load_blender(str(tmp_path), "train", 8)
-    assert v.focal[0] == pytest.approx(full.focal[0] / 2)
-    assert (v.H, v.W) == (4, 4)
+    assert v.camera.focal[0] == pytest.approx(full.camera.focal[0] / 2)
+    assert (v.camera.height, v.camera.width) == (4, 4)
     with pytest.raises(ns.UserError, match="larger"):
         ns.load_blender(str(tmp_path), "train", 16)
 
@@ -204,7 +210,7 @@ def test_eval_matches_its_pngs_and_render_writes_frames(tmp_path):
 def test_parse_args_types_every_config_field_kind():
     cmd, opts, over = ns.parse_args(["render", "--checkpoint", "x.pt", "--n_frames", "7", "--res", "50",
                                      "--lr", "1e-3", "--white_bkgd", "false", "--run_name", "r"])
-    assert (cmd, opts) == ("render", {"checkpoint": "x.pt", "n_frames": 7})
+    assert (cmd, opts) == ("render", {"checkpoint": "x.pt", "n_frames": 7, "fps": 30})
     assert over == {"res": 50, "lr": 1e-3, "white_bkgd": False, "run_name": "r"}
     assert ns.parse_args([]) == ("train", {}, {})
 
@@ -238,3 +244,55 @@ def test_default_run_without_data_says_how_to_get_it(tmp_path):
     assert p.returncode == 2
     assert "data/nerf_synthetic/lego" in p.stderr and "data/README.md" in p.stderr
     assert not os.path.exists(tmp_path / "checkpoints")
+
+
+@pytest.mark.parametrize("field, value", [("occ_res", "100000"), ("W", "1000000"), ("D", "500"), ("res", "100000"),
+                                          ("N_coarse", "5000"), ("N_fine", "100000"), ("chunk", "10000000"),
+                                          ("batch_rays", "10000000"), ("lr", "nan"), ("time_budget", "-1")])
+def test_a_setting_that_would_exhaust_memory_is_refused_before_anything_is_read(tmp_path, monkeypatch, capsys, field, value):
+    monkeypatch.chdir(tmp_path)                # no scene here: reading it would be the error instead
+    assert ns.main(["train", f"--{field}", value]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {field} must be"), err
+    assert not os.path.exists(tmp_path / "checkpoints")
+
+
+@pytest.mark.parametrize("field, value, words", [("W", "16", "W must be int, got '16'"), ("occ_res", 100000, "occ_res must be in"),
+                                                 ("white_bkgd", 1, "white_bkgd must be bool"), ("lr", None, "lr must be float")])
+def test_a_checkpoint_config_of_the_wrong_type_or_size_is_refused(tmp_path, capsys, field, value, words):
+    write_scene(tmp_path / "scene")
+    run = ns.train(tiny_config(tmp_path / "scene", tmp_path / "out", n_iters=2, i_save=2))
+    state = torch.load(os.path.join(run, "latest.pt"), weights_only=True)
+    state["config"][field] = value
+    torch.save(state, tmp_path / "edited.pt")
+    for argv in (["eval", "--checkpoint", str(tmp_path / "edited.pt")], ["train", "--resume", str(tmp_path / "edited.pt")]):
+        assert ns.main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and words in err[0], err
+
+
+def test_help_lists_every_config_field_with_its_comment(capsys):
+    with pytest.raises(SystemExit):
+        ns.main(["train", "--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
+    source = open(os.path.join(ROOT, "nerf_single.py")).read()
+    for f in ns.fields(ns.Config):
+        line = next(l for l in source.splitlines() if l.strip().startswith(f"{f.name}: "))
+        comment = line.split("#", 1)[1].strip()
+        assert f"--{f.name}" in help_text and f"{comment} [{f.default!r}]" in help_text, f.name
+
+
+def test_a_preset_sets_its_fields_under_the_ones_given(monkeypatch):
+    seen = []
+    monkeypatch.setattr(ns, "train", lambda cfg, resume=None: seen.append(cfg))
+    assert ns.main(["--preset", "demo", "--n_iters", "7"]) == 0
+    want = ns.Config(**{**ns.PRESETS["demo"], "n_iters": 7})
+    assert seen == [want] and want.scene_dir == "builtin" and want.n_iters == 7
+    assert ns.main(["train", "--preset", "cpu"]) == 0 and seen[-1] == ns.Config(**ns.PRESETS["cpu"])
+    assert ns.main([]) == 0 and seen[-1] == ns.Config()           # no preset: the paper's settings
+    assert ns.main(["--preset", "nope"]) == 2
+
+
+def test_a_preset_with_resume_is_refused(tmp_path, capsys):
+    assert ns.main(["train", "--resume", "x.pt", "--preset", "demo"]) == 2
+    assert "--preset is for a new run" in capsys.readouterr().err

@@ -1,11 +1,12 @@
-"""`download`: against a local HTTP server serving a small archive built here. The
-transfer is cut part-way and resumed with a Range request; the scene is verified,
+"""data/nerf_synthetic/prepare.py: against a local HTTP server serving a small archive built
+here. The transfer is cut part-way and resumed with a Range request; the scene is verified,
 extracted alone and atomically, and trains."""
 import io
 import os
 import socket
 import threading
 import zipfile
+import zlib
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
@@ -14,28 +15,41 @@ import torch
 import nerf_single as ns
 from conftest import tiny_config, write_scene
 
+prepare = ns.data_script("nerf_synthetic/prepare.py")
+TRIES = prepare.TRIES
+
 
 class Archive(BaseHTTPRequestHandler):
-    """Serves server.data at any path, honouring `Range: bytes=N-` (when server.ranges);
-    the first server.drops connections are cut after server.cut bytes of body."""
+    """Serves server.data at any path with an ETag of its content, honouring `Range: bytes=N-`
+    (when server.ranges) under `If-Range` as RFC 9110 says: the whole file with 200 when the
+    validator does not match. The first server.drops connections are cut after server.cut
+    bytes of body; server.skew shifts the start a 206 reply announces and sends;
+    server.length False leaves out Content-Length; every reply ends server.short bytes early."""
 
     def do_GET(self):
         s = self.server
         s.requests.append(self.headers.get("Range"))
-        start = int(self.headers["Range"][len("bytes="):-1]) if s.ranges and self.headers.get("Range") else 0
+        etag = f'"{zlib.crc32(s.data):08x}"'
+        ranged = s.ranges and self.headers.get("Range") and self.headers.get("If-Range") == etag
+        start = int(self.headers["Range"][len("bytes="):-1]) + s.skew if ranged else 0
         if start >= len(s.data):
-            self.send_error(416)
+            self.send_response(416)
+            self.send_header("Content-Range", f"bytes */{len(s.data)}")
+            self.end_headers()
             return
         body = s.data[start:]
-        self.send_response(206 if start else 200)
-        if start:
+        self.send_response(206 if ranged else 200)
+        self.send_header("ETag", etag)
+        if ranged:
             self.send_header("Content-Range", f"bytes {start}-{len(s.data) - 1}/{len(s.data)}")
-        self.send_header("Content-Length", str(len(body)))
+        if s.length:
+            self.send_header("Content-Length", str(len(body)))
         self.end_headers()
         if s.drops > 0:
             s.drops -= 1
             body = body[:s.cut]
-        self.wfile.write(body)
+        self.wfile.write(body[:max(0, len(body) - s.short)])
+        self.close_connection = True
 
     def log_message(self, *args):
         pass
@@ -46,7 +60,7 @@ def server(monkeypatch):
     for k in ("http_proxy", "HTTP_PROXY", "all_proxy", "ALL_PROXY"):
         monkeypatch.delenv(k, raising=False)
     s = ThreadingHTTPServer(("127.0.0.1", 0), Archive)
-    s.data, s.requests, s.ranges, s.drops, s.cut = b"", [], True, 0, 0
+    s.data, s.requests, s.ranges, s.drops, s.cut, s.skew, s.length, s.short = b"", [], True, 0, 0, 0, True, 0
     s.url = f"http://127.0.0.1:{s.server_address[1]}/nerf_example_data.zip"
     t = threading.Thread(target=s.serve_forever, daemon=True)
     t.start()
@@ -55,10 +69,10 @@ def server(monkeypatch):
     s.server_close()
 
 
-def make_archive(tmp_path, drop=None):
+def make_archive(tmp_path, drop=None, seed=0):
     """A zip laid out like the NeRF example data: nerf_synthetic/lego beside another scene."""
     src = tmp_path / "src"
-    write_scene(src / "nerf_synthetic" / "lego", n=3)
+    write_scene(src / "nerf_synthetic" / "lego", n=3, seed=seed)
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as zf:
         for d, _, files in os.walk(src):
@@ -78,7 +92,7 @@ def tree(root):
 
 def download(capsys, url):
     """Exit code and the error lines (stderr also carries the progress bar)."""
-    rc = ns.main(["download", "lego", "--data_url", url])
+    rc = prepare.main(["lego", "--data_url", url])
     lines = capsys.readouterr().err.strip().splitlines()
     errors = [l for l in lines if "error" in l]
     assert errors == lines[-1:] or not errors, lines   # an error is the last line, alone
@@ -111,16 +125,16 @@ def test_download_resumes_verifies_extracts_the_scene_alone_and_it_trains(tmp_pa
 
 def test_download_cut_every_time_keeps_the_part_and_resumes_on_the_next_run(tmp_path, monkeypatch, capsys, server):
     server.data, lego = make_archive(tmp_path)
-    server.drops, server.cut = ns.DOWNLOAD_TRIES, 1000
+    server.drops, server.cut = TRIES, 1000
     monkeypatch.chdir(tmp_path)
     rc, err = download(capsys, server.url)
     assert rc == 2 and len(err) == 1 and "run the same command again to resume" in err[0], err
     assert "data/nerf_example_data.zip.part" in err[0]
-    assert os.path.getsize("data/nerf_example_data.zip.part") == 1000 * ns.DOWNLOAD_TRIES
+    assert os.path.getsize("data/nerf_example_data.zip.part") == 1000 * TRIES
     assert not os.path.exists("data/nerf_synthetic/lego") and not os.path.exists("data/nerf_example_data.zip")
     rc, err = download(capsys, server.url)
     assert rc == 0, err
-    assert server.requests[ns.DOWNLOAD_TRIES] == f"bytes={1000 * ns.DOWNLOAD_TRIES}-"
+    assert server.requests[TRIES] == f"bytes={1000 * TRIES}-"
     assert open("data/nerf_example_data.zip", "rb").read() == server.data
     assert tree("data/nerf_synthetic/lego") == tree(lego)
 
@@ -173,9 +187,67 @@ def test_no_network_says_so_in_one_sentence(tmp_path, monkeypatch, capsys):
     assert not os.path.exists("data")
 
 
-def test_download_option_parsing():
-    assert ns.parse_args(["download"]) == ("download", {"scene": "lego"}, {})
-    assert ns.parse_args(["download", "ship", "--data_url", "http://x/y.zip"]) == \
-        ("download", {"scene": "ship"}, {"data_url": "http://x/y.zip"})
-    with pytest.raises(ns.UserError, match="scene name"):
-        ns.download_scene("../lego", "http://x/y.zip")
+@pytest.mark.parametrize("scene", ["../lego", "", ".."])
+def test_a_scene_name_that_is_a_path_is_refused(tmp_path, monkeypatch, scene):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(prepare.DataError, match="scene name"):
+        prepare.download(scene, "http://127.0.0.1:9/x.zip")
+    assert not os.path.exists("data")
+
+
+def test_a_resume_at_the_wrong_offset_starts_over(tmp_path, monkeypatch, capsys, server):
+    """The server answers the Range request from another byte than asked (its
+    Content-Range says so): appending that would splice the file, so it starts over."""
+    server.data, lego = make_archive(tmp_path)
+    server.drops, server.cut, server.skew = 1, 5000, 7
+    monkeypatch.chdir(tmp_path)
+    rc, err = download(capsys, server.url)
+    assert rc == 0, err
+    assert server.requests == [None, "bytes=5000-", None]
+    assert open("data/nerf_example_data.zip", "rb").read() == server.data
+    assert tree("data/nerf_synthetic/lego") == tree(lego)
+
+
+def test_a_file_that_changed_between_tries_is_fetched_anew_not_spliced(tmp_path, monkeypatch, capsys, server):
+    old, _ = make_archive(tmp_path / "old")
+    new, lego = make_archive(tmp_path / "new", seed=1)
+    assert old != new
+    server.data, server.drops, server.cut = old, TRIES, 1000
+    monkeypatch.chdir(tmp_path)
+    rc, _ = download(capsys, server.url)          # cut every time: the part holds old bytes
+    assert rc == 2 and os.path.getsize("data/nerf_example_data.zip.part") == 1000 * TRIES
+    server.data = new                             # the file changes on the server
+    rc, err = download(capsys, server.url)
+    assert rc == 0, err
+    assert server.requests[-1] == f"bytes={1000 * TRIES}-"   # asked to resume, under If-Range ...
+    assert open("data/nerf_example_data.zip", "rb").read() == new   # ... and got the new file whole
+    assert tree("data/nerf_synthetic/lego") == tree(lego)
+
+
+@pytest.mark.parametrize("case", ["short body", "no Content-Length"])
+def test_a_body_that_ends_early_is_kept_as_part_never_renamed(tmp_path, monkeypatch, capsys, server, case):
+    server.data, _ = make_archive(tmp_path)
+    server.short = 100                            # every reply ends 100 bytes before its end ...
+    server.length = case == "short body"          # ... which Content-Length says, or nothing does
+    monkeypatch.chdir(tmp_path)
+    rc, err = download(capsys, server.url)
+    assert rc == 2 and "run the same command again to resume" in err[0], err
+    assert os.path.exists("data/nerf_example_data.zip.part")
+    assert not os.path.exists("data/nerf_example_data.zip") and not os.path.exists("data/nerf_synthetic/lego")
+
+
+@pytest.mark.parametrize("url", ["notaurl", "ftp://host/x.zip", "http:///x.zip"])
+def test_a_malformed_data_url_is_exit_2(tmp_path, monkeypatch, capsys, url):
+    monkeypatch.chdir(tmp_path)
+    rc, err = download(capsys, url)
+    assert rc == 2 and len(err) == 1 and "--data_url" in err[0] and repr(url) in err[0], err
+    assert not os.path.exists("data")
+
+
+def test_a_member_above_the_size_limit_is_refused(tmp_path, monkeypatch, capsys, server):
+    server.data, _ = make_archive(tmp_path)
+    monkeypatch.setattr(prepare, "MAX_MEMBER", 500)   # the scene's PNGs are larger than this
+    monkeypatch.chdir(tmp_path)
+    rc, err = download(capsys, server.url)
+    assert rc == 2 and "would unpack to" in err[0] and "refused" in err[0], err
+    assert os.listdir("data/nerf_synthetic") == []

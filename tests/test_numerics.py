@@ -143,6 +143,26 @@ def hard_ray(case):
     return torch.tensor(s).expand(2, 5), z.expand(2, 5), d.expand(2, 3)
 
 
+def quadrature_float64(raw, z, d, white_bkgd):
+    """Eq. 3's quadrature written out sample by sample in float64, with the conventions the
+    renderer documents (the last interval 1e10 long, density ReLU(raw) capped at 1e10) and
+    T_i as the running product of (1 - alpha_j): the reference the renderer is held to."""
+    raw, z, d = (x.detach().cpu().double().numpy() for x in (raw, z, d))
+    R, N = z.shape
+    rgb, depth, weights = np.zeros((R, 3)), np.zeros(R), np.zeros((R, N))
+    for r in range(R):
+        T = 1.0
+        for i in range(N):
+            delta = max(z[r, i + 1] - z[r, i], 0.0) * np.linalg.norm(d[r]) if i + 1 < N else 1e10
+            alpha = 1.0 - math.exp(-min(max(raw[r, i, 3], 0.0), 1e10) * delta)
+            weights[r, i] = T * alpha
+            T *= 1.0 - alpha
+        acc = weights[r].sum()
+        rgb[r] = weights[r] @ (1.0 / (1.0 + np.exp(-raw[r, :, :3]))) + (1.0 - acc) * white_bkgd
+        depth[r] = (weights[r] * z[r]).sum() / max(acc, 1e-10)
+    return tuple(torch.from_numpy(x) for x in (rgb, depth, weights))
+
+
 HARD = ["empty", "negative", "dense_1e4", "dense_1e8", "one_opaque", "only_last", "duplicate_z",
         "dense_1e8_duplicate_z", "short_d", "long_d"]
 
@@ -151,8 +171,8 @@ HARD = ["empty", "negative", "dense_1e4", "dense_1e8", "one_opaque", "only_last"
 @pytest.mark.parametrize("case", HARD)
 def test_volume_render_hard_cases_finite_and_exact(case, precision):
     """Every input in the autocast dtype (the network's output is; z and d are the worst
-    case): outputs and gradients are finite, and equal the float64 render of the same
-    (rounded) inputs, because the rendering itself always runs in fp32."""
+    case): outputs and gradients are finite, and equal a float64 quadrature of the same
+    (rounded) inputs written independently, because the rendering always runs in fp32."""
     device, dtype = precision
     sigma, z, d = hard_ray(case)
     g = torch.Generator().manual_seed(1)
@@ -165,9 +185,9 @@ def test_volume_render_hard_cases_finite_and_exact(case, precision):
     (rgb.sum() + depth.sum() + w.sum()).backward()
     for x in (rgb, depth, w, raw.grad):
         assert torch.isfinite(x).all(), (case, x)
-    ref = ns.volume_render(*(x.detach().double() for x in (raw, z, d)), white_bkgd=True)
+    ref = quadrature_float64(raw, z, d, white_bkgd=True)
     for got, want in zip((rgb, depth, w), ref):
-        torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(got.double().cpu(), want, rtol=1e-5, atol=1e-5)
     acc = w.sum(-1)
     expected_acc = {"empty": 0.0, "negative": 0.0}.get(case, 1.0)   # the others end opaque
     torch.testing.assert_close(acc.double().cpu(), torch.full((2,), expected_acc, dtype=torch.float64),
@@ -185,11 +205,12 @@ def test_mixed_precision_render_agrees_with_fp32(precision):
     with torch.no_grad():
         for p in model.parameters():
             p.mul_(2.0)
-    kw = ns.render_kwargs(cfg, False)
+    cfg.chunk, cfg.sampler = 256, "uniform"
+    camera = ns.Camera(12, 12, (15.0, 15.0), (6.0, 6.0))
     for theta in (30.0, 200.0):
         c2w = ns.pose_spherical(theta, -30.0, 4.0).to(device)
-        ref, ref_depth, ref_acc = ns.render_image(model, 12, 12, (15.0, 15.0), c2w, None, 256, None, **kw)
-        rgb, depth, acc = ns.render_image(model, 12, 12, (15.0, 15.0), c2w, None, 256, dtype, **kw)
+        ref, ref_depth, ref_acc = ns.render_image(model, camera, c2w, cfg, None)
+        rgb, depth, acc = ns.render_image(model, camera, c2w, cfg, dtype)
         assert ref.std() > 0.05 and ref_acc.max() > 0.5          # a real image, not a constant
         if dtype is None:
             assert torch.equal(rgb, ref)
@@ -369,7 +390,7 @@ def test_smallest_valid_sample_counts_render():
     ns.check_config(cfg)
     torch.manual_seed(0)
     m = ns.make_model(cfg)
-    out = ns.render_rays(m["coarse"], m["fine"], torch.zeros(4, 3), torch.randn(4, 3), 2.0, 6.0, 3, 1)
+    out = ns.render_rays(m["coarse"], m["fine"], ns.Segments(torch.zeros(4, 3), torch.randn(4, 3), 2.0, 6.0), 3, 1)
     assert torch.isfinite(out["rgb"]).all() and ((out["acc"] >= 0) & (out["acc"] <= 1 + 1e-6)).all()
 
 
@@ -510,14 +531,14 @@ def test_precrop_samples_only_the_centre():
     j, i = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
     images = torch.stack([torch.stack([j / H, i / W, torch.full((H, W), k / N)], -1) for k in range(N)]).float()
     poses = torch.stack([ns.pose_spherical(120.0 * k, -30.0, 4.0) for k in range(N)])
-    views = ns.Views(images, torch.ones(N, H, W), poses, (7.0, 7.0), (W / 2, H / 2))
+    views = ns.Views(images, torch.ones(N, H, W), poses, ns.Camera(H, W, (7.0, 7.0), (W / 2, H / 2)))
     torch.manual_seed(0)
     for frac, rows, cols in [(0.5, range(2, 4), range(3, 7)), (None, range(H), range(W))]:
         rays_o, rays_d, target = ns.sample_batch(views, 3000, torch.device("cpu"), frac)
         jj, ii, kk = (target[:, 0] * H).round().long(), (target[:, 1] * W).round().long(), (target[:, 2] * N).round().long()
         assert set(zip(jj.tolist(), ii.tolist())) == {(a, b) for a in rows for b in cols}
         for k in range(N):                                      # and each ray is its pixel's ray
-            o, d = ns.get_rays(H, W, views.focal, poses[k])
+            o, d = ns.get_rays(H, W, views.camera.focal, poses[k])
             m = kk == k
             torch.testing.assert_close(rays_d[m], d[jj[m], ii[m]])
             torch.testing.assert_close(rays_o[m], o[jj[m], ii[m]])

@@ -11,10 +11,16 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import nerf_single as ns
-from conftest import tiny_config
+from conftest import builtin, tiny_config
 from test_core import run_cli
 
 INF = math.inf
+
+
+def render(coarse, fine, rays_o, rays_d, N_coarse, N_fine, grid, train=False, **settings):
+    """render_batch with these networks and settings: the occupancy sampler where grid is given."""
+    cfg = ns.Config(N_coarse=N_coarse, N_fine=N_fine, sampler="occupancy" if grid else "uniform", **settings)
+    return ns.render_batch({"coarse": coarse, "fine": fine}, rays_o, rays_d, cfg, grid, train)
 
 
 # ---------------------------------------------------------------- ray_box
@@ -221,13 +227,13 @@ def test_update_grid_measures_every_cell_first_then_random_and_occupied_ones():
         return ball_sigma(x)
     grid = ns.OccupancyGrid(cfg.bound, cfg.occ_res, "cpu")
     torch.manual_seed(0)
-    ns.update_grid(grid, {"fine": Field(ball)}, cfg.occ_warmup, cfg)
+    ns.update_grid(grid, ball, cfg.occ_warmup, cfg)
     pts = torch.cat(measured)
     assert len(pts) == n and sorted(grid.cell(pts).tolist()) == list(range(n))
     occupied = grid.occupied.clone()
     assert 0 < occupied.sum() < n // 8            # few occupied cells: a random pick is rarely one
     measured.clear()
-    ns.update_grid(grid, {"fine": Field(ball)}, cfg.occ_warmup + cfg.occ_every, cfg)
+    ns.update_grid(grid, ball, cfg.occ_warmup + cfg.occ_every, cfg)
     cells = grid.cell(torch.cat(measured))
     assert len(cells) == 2 * (n // 64)
     assert occupied[cells[n // 64:]].all() and not occupied[cells[:n // 64]].all()
@@ -241,8 +247,7 @@ def test_rays_that_miss_the_box_or_cross_only_empty_cells_are_not_evaluated(whit
     rays_d = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 0.0, -1.0], [1.0, 1.0, 1.0]])
     # misses the box | crosses it beside the ball | passes below the ball | points away
     coarse, fine = Field(ball_sigma), Field(ball_sigma)
-    out = ns.render_rays(coarse, fine, rays_o, rays_d, 2.0, 6.0, 16, 16, perturb=False,
-                         white_bkgd=white_bkgd, grid=grid)
+    out = render(coarse, fine, rays_o, rays_d, 16, 16, grid, white_bkgd=white_bkgd)
     assert coarse.count == 0 and fine.count == 0
     bg = 1.0 if white_bkgd else 0.0
     for k in ("rgb", "rgb_c"):
@@ -250,8 +255,7 @@ def test_rays_that_miss_the_box_or_cross_only_empty_cells_are_not_evaluated(whit
     assert torch.equal(out["acc"], torch.zeros(4)) and torch.equal(out["depth"], torch.zeros(4))
     # and beside them, a ray through the ball is rendered
     rays_o, rays_d = torch.cat([rays_o, torch.tensor([[0.0, 0.0, 4.0]])]), torch.cat([rays_d, torch.tensor([[0.0, 0.0, -1.0]])])
-    out = ns.render_rays(coarse, fine, rays_o, rays_d, 2.0, 6.0, 16, 16, perturb=False,
-                         white_bkgd=white_bkgd, grid=grid)
+    out = render(coarse, fine, rays_o, rays_d, 16, 16, grid, white_bkgd=white_bkgd)
     assert torch.equal(out["rgb"][:4], torch.full((4, 3), bg))
     assert out["acc"][4] > 0.999 and out["depth"][4] == pytest.approx(3.5, abs=0.25)
     torch.testing.assert_close(out["rgb"][4], torch.tensor([0.2, 0.5, 0.8]), atol=1e-3, rtol=0)
@@ -265,7 +269,7 @@ def test_march_measures_the_occupied_length_of_each_ray():
     rays_o = torch.tensor([[-3.0, 0.5, 0.5], [-3.0, -0.5, 0.5]])
     rays_d = torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     z, s = grid.march(rays_o, rays_d, torch.full((2, 1), 2.0), torch.full((2, 1), 4.0))
-    assert z.shape == s.shape == (2, grid.res + 1)
+    assert z.shape == s.shape == (2, grid.cells + 1)
     torch.testing.assert_close(z[:, [0, -1]], torch.tensor([[2.0, 4.0], [2.0, 4.0]]))
     torch.testing.assert_close(s[:, -1], torch.tensor([1.0, 0.0]))
     # the clock stands still over the empty half (z < 3) and runs at z's pace over the other
@@ -350,7 +354,7 @@ def test_last_interval_is_infinite_until_the_grid_excludes_a_cell():
     cube.occupied = (inside[:, None, None] & inside[None, :, None] & inside[None, None, :]).flatten()
     torch.manual_seed(0)
     for grid, acc, atol in ((cube, 1 - math.exp(-0.2 * 1.5), 1e-2), (fresh, 1.0, 1e-6)):
-        out = ns.render_rays(Field(fog), Field(fog), rays_o, rays_d, 2.0, 6.0, 16, 32, perturb=True, grid=grid)
+        out = render(Field(fog), Field(fog), rays_o, rays_d, 16, 32, grid, train=True)
         torch.testing.assert_close(out["acc"], torch.full((3,), acc), atol=atol, rtol=0)
         torch.testing.assert_close(out["rgb"], torch.tensor([0.2, 0.5, 0.8]) * out["acc"][:, None]
                                    + (1 - out["acc"][:, None]), atol=1e-5, rtol=0)
@@ -362,7 +366,7 @@ def test_samples_lie_only_in_occupied_cells_and_match_the_masked_field():
     grid = ball_grid(ball_sigma)
     rays_o, rays_d = camera_rays(32, 32, focal=16.0)    # wide: some rays miss the box
     coarse, fine = Field(ball_sigma), Field(ball_sigma)
-    out = ns.render_rays(coarse, fine, rays_o, rays_d, 2.0, 6.0, 32, 32, perturb=False, grid=grid)
+    out = render(coarse, fine, rays_o, rays_d, 32, 32, grid, T_min=0.0)
 
     t_in, t_out = ns.ray_box(rays_o, rays_d, grid.bound)
     near, far = t_in.clamp(min=2.0), t_out.clamp(max=6.0)
@@ -382,8 +386,8 @@ def test_samples_lie_only_in_occupied_cells_and_match_the_masked_field():
     def masked(x):
         return ball_sigma(x) * grid.lookup(x)
     def uniform(n):
-        return ns.render_rays(Field(masked), Field(masked), rays_o[box], rays_d[box], near[box, None],
-                              far[box, None], n, n, perturb=False)
+        seg = ns.Segments(rays_o[box], rays_d[box], near[box, None], far[box, None])
+        return ns.render_rays(Field(masked), Field(masked), seg, n, n, perturb=False)
     ref, same_counts = uniform(512), uniform(32)
     assert (ref["acc"] > 0.99).sum() > 5
     for k in ("rgb", "acc"):
@@ -409,7 +413,7 @@ def test_occupancy_render_agrees_with_the_uniform_render_and_the_closed_form():
     renders, counts = {}, {}
     for name, g in (("uniform", None), ("occupancy", grid)):
         coarse, fine = Field(ball), Field(ball)
-        renders[name] = ns.render_rays(coarse, fine, rays_o, rays_d, **ns.render_kwargs(cfg, False, g))
+        renders[name] = ns.render_batch({"coarse": coarse, "fine": fine}, rays_o, rays_d, cfg, g)
         counts[name] = coarse.count + fine.count
     dirs = rays_d / rays_d.norm(dim=-1, keepdim=True)
     b2 = (rays_o * rays_o).sum(-1) - (rays_o * dirs).sum(-1) ** 2
@@ -423,48 +427,29 @@ def test_occupancy_render_agrees_with_the_uniform_render_and_the_closed_form():
     assert counts["occupancy"] < 0.1 * counts["uniform"], counts
 
 
-def test_early_ray_termination_stops_behind_an_opaque_surface():
+def test_rendering_stops_rays_behind_an_opaque_surface_and_training_does_not():
+    """Rendering (T_min > 0) stops each ray at the front of an opaque ball, with the colour
+    and depth of the full render; T_min = 0 renders it whole, and training (stratified
+    samples, gradients) queries every occupied sample whatever T_min says."""
     def opaque(x):
         return ball_sigma(x, 0.5, 1000.0)
     grid = ball_grid(opaque)
     rays_o = torch.tensor([[0.0, 0.0, 4.0]]).expand(9, 3)
     rays_d = torch.stack([torch.tensor([0.05 * a, 0.05 * b, -1.0]) for a in (-1, 0, 1) for b in (-1, 0, 1)])
     runs = {}
-    for T_min in (0.0, 1e-4):
+    for name, T_min, train in (("full", 0.0, False), ("early", 1e-4, False), ("train", 1e-4, True)):
         coarse, fine = Field(opaque), Field(opaque)
-        out = ns.render_rays(coarse, fine, rays_o, rays_d, 2.0, 6.0, 64, 128, perturb=False, grid=grid, T_min=T_min)
-        runs[T_min] = out, coarse, fine
-    (full, c0, f0), (early, c1, f1) = runs[0.0], runs[1e-4]
+        runs[name] = render(coarse, fine, rays_o, rays_d, 64, 128, grid, train=train, T_min=T_min), coarse, fine
+    (full, c0, f0), (early, c1, f1), (_, c2, f2) = runs["full"], runs["early"], runs["train"]
     assert (full["acc"] > 0.999).all()
     torch.testing.assert_close(early["rgb"], full["rgb"], atol=1e-3, rtol=0)
     torch.testing.assert_close(early["depth"], full["depth"], atol=1e-2, rtol=0)
     assert c1.count < c0.count and f1.count < f0.count
-    # every ray stops at the front of the ball: nothing is evaluated in its back half
+    # every ray stops at the front of the ball: nothing is queried in its back half
     for net in (c1, f1):
         assert (net.seen()[:, 2] > -0.1).all()
-    for net in (c0, f0):
+    for net in (c0, f0, c2, f2):
         assert (net.seen()[:, 2] < -0.1).sum() > 9 * 3
-
-
-def test_early_ray_termination_without_a_grid_matches_the_full_render():
-    def opaque(x):
-        return ball_sigma(x, 0.5, 1000.0)
-    rays_o, rays_d = camera_rays(8, 8, focal=12.0)
-    outs, counts = [], []
-    for T_min in (0.0, 1e-4):
-        coarse, fine = Field(opaque), Field(opaque)
-        outs.append(ns.render_rays(coarse, fine, rays_o, rays_d, 2.0, 6.0, 32, 32, perturb=False, T_min=T_min))
-        counts.append(coarse.count + fine.count)
-    torch.testing.assert_close(outs[1]["rgb"], outs[0]["rgb"], atol=1e-3, rtol=0)
-    assert counts[1] < counts[0] == 64 * (32 + 64)   # coarse, then coarse and fine samples
-
-
-def test_render_kwargs_stop_early_only_when_rendering_with_a_grid():
-    cfg = ns.Config(T_min=1e-3)
-    grid = ns.OccupancyGrid(1.0, 2, "cpu")
-    assert ns.render_kwargs(cfg, False, grid)["T_min"] == 1e-3
-    assert ns.render_kwargs(cfg, True, grid)["T_min"] == 0.0
-    assert ns.render_kwargs(cfg, False)["T_min"] == 0.0 and ns.render_kwargs(cfg, False)["grid"] is None
 
 
 # ---------------------------------------------------------------- training with the grid
@@ -477,7 +462,7 @@ def occ_config(root, out, **kw):
 
 @pytest.fixture(scope="module")
 def builtin_root(tmp_path_factory):
-    return ns.write_builtin_scene(str(tmp_path_factory.mktemp("builtin")), 8, splits={"train": 6, "test": 2})
+    return builtin().write_scene(str(tmp_path_factory.mktemp("builtin")), 8, splits={"train": 6, "val": 2, "test": 2})
 
 
 def test_grid_schedule_and_checkpoints(builtin_root, tmp_path):
@@ -487,7 +472,7 @@ def test_grid_schedule_and_checkpoints(builtin_root, tmp_path):
     for it in range(1, 4):                   # before occ_warmup: not measured, every cell occupied
         assert grids[it]["occupied"].all() and (grids[it]["density"] == 0).all()
     g4 = grids[4]
-    assert (g4["bound"], g4["res"]) == (1.5, 16)
+    assert (g4["bound"], g4["cells"]) == (1.5, 16)
     assert (g4["density"] > 0).any() and not g4["occupied"].all() and g4["occupied"].any()
     alpha = -torch.expm1(-g4["density"] * 3.0 / 16)
     assert torch.equal(g4["occupied"], alpha > min(cfg.occ_thresh, alpha.mean().item()))
@@ -515,11 +500,11 @@ def test_eval_and_render_from_an_occupancy_checkpoint(builtin_root, tmp_path):
     ns.train(occ_config(builtin_root, tmp_path, i_save=8))
     path = str(tmp_path / "run" / "latest.pt")
     r = ns.run_eval(path, {})
-    cfg, model, ckpt = ns.model_from_checkpoint(path)
-    grid = ns.grid_from_checkpoint(ckpt, cfg, torch.device("cpu"))
+    restored, ckpt = ns.restore(path), torch.load(path, weights_only=True)
+    cfg, grid = restored.cfg, restored.grid
     assert torch.equal(grid.occupied, ckpt["grid"]["occupied"]) and not grid.occupied.all()
     views = ns.load_blender(builtin_root, "test", 8, skip=cfg.testskip)
-    again = ns.evaluate(model, views, cfg, torch.device("cpu"), None, grid=grid)
+    again = ns.evaluate(restored.model, views, cfg, None, grid=grid)
     assert r["psnr"] == pytest.approx(again["psnr"], abs=1e-6) and math.isfinite(r["psnr"])
     assert "depth_mae" in r
     frames = ns.run_render(path, {}, n_frames=2, fps=5)
@@ -530,7 +515,13 @@ def test_eval_and_render_from_an_occupancy_checkpoint(builtin_root, tmp_path):
     torch.save(ckpt, tmp_path / "nogrid.pt")
     with pytest.raises(ns.UserError, match="nogrid.pt holds no occupancy grid"):
         ns.run_eval(str(tmp_path / "nogrid.pt"), {})
-    assert ns.run_eval(str(tmp_path / "nogrid.pt"), {"sampler": "uniform"})["psnr"] > 0
+    # the uniform sampler reads the same weights without a grid: its score is that of its
+    # own renders, as the written images show, and not the occupancy sampler's
+    uniform = ns.run_eval(str(tmp_path / "nogrid.pt"), {"sampler": "uniform"})
+    gt = views.images[0].numpy()
+    side = imageio.imread(tmp_path / "eval_000008" / "r_000.png").astype(np.float32) / 255
+    assert uniform["views"][0]["psnr"] == pytest.approx(-10 * np.log10(((side[:, :8] - gt) ** 2).mean()), abs=0.1)
+    assert abs(uniform["psnr"] - r["psnr"]) > 0.01
 
 
 # ---------------------------------------------------------------- the lean batch
@@ -542,7 +533,7 @@ def test_sample_batch_reads_half_precision_images_as_float32():
     k, j, i = torch.meshgrid(torch.arange(N), torch.arange(H), torch.arange(W), indexing="ij")
     images = torch.stack([k / 4 + j / 32, i / W, torch.rand(N, H, W)], -1).half()
     poses = torch.stack([ns.pose_spherical(120.0 * n, -30.0, 4.0) for n in range(N)])
-    views = ns.Views(images, torch.ones(N, H, W), poses, (9.0, 11.0), (7.0, 4.5))
+    views = ns.Views(images, torch.ones(N, H, W), poses, ns.Camera(H, W, (9.0, 11.0), (7.0, 4.5)))
     rays_o, rays_d, target = ns.sample_batch(views, 2000, torch.device("cpu"))
     assert target.dtype == torch.float32 and rays_o.dtype == rays_d.dtype == torch.float32
     kk, jj = (target[:, 0] * 4).floor().long(), ((target[:, 0] * 32) % 8).round().long()
@@ -550,7 +541,7 @@ def test_sample_batch_reads_half_precision_images_as_float32():
     assert len(set(zip(kk.tolist(), jj.tolist(), ii.tolist()))) > 350
     assert torch.equal(target, images[kk, jj, ii].float())
     for n in range(N):
-        o, d = ns.get_rays(H, W, views.focal, poses[n], views.center)
+        o, d = ns.get_rays(H, W, views.camera.focal, poses[n], views.camera.center)
         m = kk == n
         assert m.sum() > 100
         torch.testing.assert_close(rays_d[m], d[jj[m], ii[m]])
@@ -571,3 +562,21 @@ def test_bad_occupancy_settings_are_user_errors(field, value):
     with pytest.raises(ns.UserError):
         ns.check_config(ns.Config(**{field: value}))
     ns.check_config(ns.Config(sampler="occupancy"))
+
+
+def test_without_a_warm_up_the_first_update_still_measures_every_cell():
+    """occ_warmup 0: the first update (at occ_every) is the full sweep, not a sample of 1/64
+    that would leave every other cell empty."""
+    cfg = ns.Config(occ_res=8, occ_warmup=0, occ_every=4)
+    grid, measured = ns.OccupancyGrid(cfg.bound, cfg.occ_res, "cpu"), []
+
+    def ball(x):
+        measured.append(x.clone())
+        return ball_sigma(x, 1.0)
+    for it in range(1, 4):
+        ns.update_grid(grid, ball, it, cfg)
+    assert not measured and grid.occupied.all()
+    ns.update_grid(grid, ball, 4, cfg)
+    assert sorted(grid.cell(torch.cat(measured)).tolist()) == list(range(8 ** 3))
+    near, far = cell_corner_distances(8, 1.5)
+    assert grid.occupied[far < 1.0].all() and not grid.occupied[near > 1.0].any()

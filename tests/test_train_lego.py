@@ -7,8 +7,6 @@ import torch
 import nerf_single as ns
 from conftest import LEGO, needs_lego
 
-DEVICE = torch.device("cpu")
-
 
 def lego_config(out_dir, precision):
     return ns.Config(scene_dir=LEGO, out_dir=str(out_dir), res=25, W=64, D=4, skip=2, N_coarse=16,
@@ -25,10 +23,9 @@ def lego_runs(tmp_path_factory):
     runs = {"test_views": test_views}
     for precision in ("bf16", "fp32"):
         cfg = lego_config(tmp_path_factory.mktemp(precision), precision)
-        _, model, _ = ns.model_from_checkpoint(f"{ns.train(cfg)}/latest.pt")
-        runs[precision] = {"cfg": cfg, "model": model,
-                           "bf16": ns.evaluate(model, test_views, cfg, DEVICE, torch.bfloat16)}
-    runs["fp32"]["fp32"] = ns.evaluate(runs["fp32"]["model"], test_views, runs["fp32"]["cfg"], DEVICE, None)
+        model = ns.restore(f"{ns.train(cfg)}/latest.pt").model
+        runs[precision] = {"cfg": cfg, "model": model, "bf16": ns.evaluate(model, test_views, cfg, torch.bfloat16)}
+    runs["fp32"]["fp32"] = ns.evaluate(runs["fp32"]["model"], test_views, runs["fp32"]["cfg"], None)
     return runs
 
 
@@ -36,7 +33,7 @@ def lego_runs(tmp_path_factory):
 def test_tiny_network_learns_lego_test_views(lego_runs):
     cfg, test_views = lego_runs["bf16"]["cfg"], lego_runs["test_views"]
     torch.manual_seed(cfg.seed)
-    untrained = ns.evaluate(ns.make_model(cfg), test_views, cfg, DEVICE, torch.bfloat16)["psnr"]
+    untrained = ns.evaluate(ns.make_model(cfg), test_views, cfg, torch.bfloat16)["psnr"]
     background = ns.psnr(torch.ones_like(test_views.images), test_views.images)
     trained = lego_runs["bf16"]["bf16"]
     assert trained["psnr"] > untrained + 8, (trained["psnr"], untrained)

@@ -1,0 +1,194 @@
+"""The built-in scene: analytic shapes ray-cast into the NeRF Blender format, with exact alpha
+and depth, so that mini-NeRF runs (and is tested) with no download.
+
+    python data/builtin/prepare.py --res 100      # writes data/builtin/100 (run from the project root)
+
+`--scene_dir builtin` in nerf_single.py calls prepare(res) on first use. Per split it writes
+transforms_<split>.json (lego's camera_angle_x, and instant-ngp's fl_x, fl_y, cx, cy, w, h,
+which also say where an off-centre principal point lies) and per view an RGBA PNG plus its
+z-depth as .npy. Alpha is whether the ray through a pixel's centre hits a shape; depth is
+the hit's t along that ray's direction d, whose component along the viewing axis is 1 (0
+where alpha is 0): the z-depth that volume rendering estimates. The cameras are written
+here from their definition (a pinhole looking at the origin, OpenGL axes), not taken from
+nerf_single.py, so the scene checks the renderer's cameras rather than repeating them.
+"""
+import argparse
+import json
+import math
+import os
+import shutil
+
+import imageio.v2 as imageio
+import numpy as np
+import torch
+
+# every shape lies within radius 1.9 of the origin: seen from radius 4, each hit is inside
+# the default near = 2, far = 6
+SPHERES = [   # centre, radius, look
+    ((-0.45, -0.3, -0.15), 0.5, "checker"),
+    ((0.5, 0.4, -0.25), 0.4, "glossy"),       # a highlight that moves with the view direction
+]
+BOXES = [     # min corner, max corner, look
+    ((-1.0, -1.0, -0.95), (1.0, 1.0, -0.65), "tiles"),
+    ((0.15, -0.85, -0.65), (0.75, -0.25, 0.05), "stripes"),
+    ((-0.04, 0.55, -0.65), (0.04, 0.63, 0.95), "pole"),    # thin: about 3 pixels wide at 100x100
+]
+LIGHT = (0.4, -0.3, 0.85)
+SPLITS = {"train": 100, "val": 40, "test": 40}
+CAMERA_ANGLE_X = 0.6911   # lego's
+RADIUS = 4.0
+
+
+def look_at(eye):
+    """Camera-to-world [4, 4] of a camera at `eye` looking at the origin, with the world's z
+    up: the camera's -z axis is the viewing direction, x points right, y up."""
+    eye = torch.tensor(eye, dtype=torch.float64)
+    back = eye / eye.norm()
+    right = torch.linalg.cross(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), back)
+    right = right / right.norm()
+    up = torch.linalg.cross(back, right)
+    c2w = torch.eye(4, dtype=torch.float64)
+    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, up, back, eye
+    return c2w
+
+
+def pinhole_rays(c2w, width, height, focal, center):
+    """Rays through the pixel centres (column i + 0.5, row j + 0.5; row 0 at the top) with
+    direction components (x, y, -1) in camera space: [height * width, 3] each."""
+    j, i = torch.meshgrid(torch.arange(height, dtype=torch.float64), torch.arange(width, dtype=torch.float64),
+                          indexing="ij")
+    cam = torch.stack([(i + 0.5 - center[0]) / focal, -(j + 0.5 - center[1]) / focal, -torch.ones_like(i)], -1)
+    rays_d = cam.reshape(-1, 3) @ c2w[:3, :3].T
+    return c2w[:3, 3].expand_as(rays_d), rays_d
+
+
+def hit_sphere(o, d, c, r):
+    """Smallest t > 0 with |o + t d - c| = r (inf where the ray misses), and the normal."""
+    oc = o - torch.tensor(c, dtype=o.dtype)
+    a, b, q = (d * d).sum(-1), 2 * (d * oc).sum(-1), (oc * oc).sum(-1) - r * r
+    disc = b * b - 4 * a * q
+    t = (-b - disc.clamp(min=0).sqrt()) / (2 * a)
+    t = torch.where((disc >= 0) & (t > 0), t, torch.full_like(t, math.inf))
+    return t, (o + t[:, None] * d - torch.tensor(c, dtype=o.dtype)) / r
+
+
+def hit_box(o, d, lo, hi):
+    """Entry t of the axis-aligned box [lo, hi] (inf where the ray misses), and the normal of
+    the face it enters through. Per axis the ray is inside the slab between its two planes
+    for t in [min(t1, t2), max(t1, t2)]; a zero direction component is inside for every t
+    or for none."""
+    lo, hi = torch.tensor(lo, dtype=o.dtype), torch.tensor(hi, dtype=o.dtype)
+    zero = d == 0
+    safe = torch.where(zero, torch.ones_like(d), d)
+    t1, t2 = (lo - o) / safe, (hi - o) / safe
+    inside = (o >= lo) & (o <= hi)
+    inf = torch.full_like(d, math.inf)
+    t_lo = torch.where(zero, torch.where(inside, -inf, inf), torch.minimum(t1, t2))
+    t_hi = torch.where(zero, torch.where(inside, inf, -inf), torch.maximum(t1, t2))
+    t_in, axis = t_lo.max(-1)
+    t = torch.where((t_in <= t_hi.min(-1).values) & (t_in > 0), t_in, torch.full_like(t_in, math.inf))
+    normal = -torch.nn.functional.one_hot(axis, 3).to(o.dtype) * torch.sign(d)
+    return t, normal
+
+
+def shade(look, p, n, d):
+    """Colour of surface points p with normals n seen along d: a texture times diffuse light,
+    plus a view-dependent Blinn-Phong highlight on the glossy sphere."""
+    light = torch.tensor(LIGHT, dtype=p.dtype)
+    light = light / light.norm()
+    diffuse = 0.35 + 0.65 * (n @ light).clamp(min=0)[:, None]
+
+    def two(mask, a, b):
+        return torch.where(mask[:, None], torch.tensor(a, dtype=p.dtype), torch.tensor(b, dtype=p.dtype))
+    if look == "checker":   # 8 x 4 squares in longitude and latitude
+        lon, lat = torch.atan2(n[:, 1], n[:, 0]), torch.asin(n[:, 2].clamp(-1, 1))
+        odd = (torch.floor(lon / (math.pi / 4)) + torch.floor(lat / (math.pi / 4))) % 2 == 1
+        base = two(odd, (0.95, 0.55, 0.1), (0.35, 0.12, 0.05))
+    elif look == "tiles":
+        base = two((torch.floor(p[:, 0] / 0.25) + torch.floor(p[:, 1] / 0.25)) % 2 == 1,
+                   (0.8, 0.78, 0.7), (0.3, 0.55, 0.35))
+    elif look == "stripes":
+        base = two(torch.sin(2 * math.pi * p[:, 2] / 0.2) > 0, (0.85, 0.15, 0.15), (0.95, 0.85, 0.3))
+    elif look == "pole":
+        base = torch.tensor((0.12, 0.12, 0.15), dtype=p.dtype).expand_as(p)
+    else:                   # glossy
+        base = torch.tensor((0.15, 0.3, 0.85), dtype=p.dtype).expand_as(p)
+    rgb = base * diffuse
+    if look == "glossy":
+        h = light - d / d.norm(dim=-1, keepdim=True)
+        h = h / h.norm(dim=-1, keepdim=True)
+        rgb = rgb + 0.9 * ((n * h).sum(-1).clamp(min=0) ** 40)[:, None]
+    return rgb.clamp(0, 1)
+
+
+def cast(rays_o, rays_d):
+    """Nearest hit among the shapes: (t [R], rgb [R, 3], hit [R]), in float64."""
+    shapes = ([(hit_sphere(rays_o, rays_d, c, r), look) for c, r, look in SPHERES] +
+              [(hit_box(rays_o, rays_d, lo, hi), look) for lo, hi, look in BOXES])
+    t, nearest = torch.stack([t for (t, _), _ in shapes]).min(0)
+    hit = torch.isfinite(t)
+    rgb = torch.zeros_like(rays_o)
+    for s, ((_, normal), look) in enumerate(shapes):
+        m = hit & (nearest == s)
+        rgb[m] = shade(look, rays_o[m] + t[m, None] * rays_d[m], normal[m], rays_d[m])
+    return torch.where(hit, t, torch.zeros_like(t)), rgb, hit
+
+
+def write_scene(root, width=100, height=None, center=None, seed=0, splits=None):
+    """Write the scene to root. Cameras lie on the upper hemisphere at RADIUS, drawn from
+    `seed`, evenly in area, looking at the origin."""
+    height = height or width
+    cx, cy = center or (width / 2, height / 2)
+    f = 0.5 * width / math.tan(0.5 * CAMERA_ANGLE_X)
+    rng = np.random.default_rng(seed)
+    for split, n in (splits or SPLITS).items():
+        os.makedirs(os.path.join(root, split), exist_ok=True)
+        frames = []
+        for k in range(n):
+            azimuth, z = rng.uniform(-math.pi, math.pi), rng.uniform(0.1, 0.95)
+            eye = RADIUS * np.array([math.sqrt(1 - z * z) * math.cos(azimuth), math.sqrt(1 - z * z) * math.sin(azimuth), z])
+            c2w = look_at(eye.tolist())
+            t, rgb, hit = cast(*pinhole_rays(c2w, width, height, f, (cx, cy)))
+            rgba = torch.cat([rgb, hit[:, None].double()], -1).reshape(height, width, 4)
+            name = f"{split}/r_{k}"
+            imageio.imwrite(os.path.join(root, name + ".png"), (rgba.numpy() * 255 + 0.5).astype(np.uint8))
+            np.save(os.path.join(root, name + "_depth.npy"), t.reshape(height, width).float().numpy())
+            frames.append({"file_path": "./" + name, "depth_file_path": f"./{name}_depth.npy",
+                           "transform_matrix": c2w.tolist()})
+        with open(os.path.join(root, f"transforms_{split}.json"), "w") as fh:
+            json.dump({"camera_angle_x": CAMERA_ANGLE_X, "fl_x": f, "fl_y": f, "cx": cx, "cy": cy,
+                       "w": width, "h": height, "frames": frames}, fh, indent=1)
+    return root
+
+
+def prepare(res, data_dir="data"):
+    """The scene at width res in data_dir/builtin/<res>, written if it is not there yet: into
+    a temporary folder that is then renamed, so a crash never leaves a scene that looks
+    complete. Returns its folder."""
+    root = os.path.join(data_dir, "builtin", str(res))
+    if not os.path.isdir(root):
+        tmp = f"{root}.tmp{os.getpid()}"
+        print(f"writing the built-in scene to {root}")
+        try:
+            write_scene(tmp, res)
+            os.rename(tmp, root)
+        except OSError:
+            if not os.path.isdir(root):   # another process may have renamed its copy first
+                raise
+        finally:                          # also when interrupted
+            shutil.rmtree(tmp, ignore_errors=True)
+    return root
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--res", type=int, default=100, help="image width and height in pixels")
+    p.add_argument("--data_dir", default="data", help="the scene goes to DATA_DIR/builtin/RES")
+    args = p.parse_args(argv)
+    if not 1 <= args.res <= 4096:
+        p.error(f"--res must be in 1..4096, got {args.res}")
+    prepare(args.res, args.data_dir)
+
+
+if __name__ == "__main__":
+    main()

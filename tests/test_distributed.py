@@ -1,0 +1,159 @@
+"""Training on several processes with torchrun and DistributedDataParallel, run here as 2 CPU
+processes with gloo: the gradients of a step equal one process's on the whole batch, the
+occupancy grids stay identical, checkpoints move between 1 and 2 processes, and nothing
+hangs (every launch has a timeout)."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+import nerf_single as ns
+from conftest import ROOT, builtin, deterministic_samples, fixed_grid, step_config
+
+TORCHRUN = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
+
+
+def torchrun(*args, cwd, timeout=120):
+    return subprocess.run([*TORCHRUN, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+
+
+def worker(mode, out, scene):
+    p = torchrun(os.path.join(ROOT, "tests", "ddp_worker.py"), mode, str(out), str(scene), cwd=out)
+    assert p.returncode == 0, p.stderr[-3000:]
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return builtin().write_scene(str(tmp_path_factory.mktemp("scene")), 16, splits={"train": 4, "val": 2, "test": 2})
+
+
+@pytest.fixture(scope="module")
+def steps(scene, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ddp")
+    worker("step", out, scene)
+    return out
+
+
+def single_process_step(scene, out, sampler, monkeypatch):
+    """The same step on one process, given the whole batch."""
+    monkeypatch.setattr(ns, "stratified", ns.stratified)    # undone after the test
+    monkeypatch.setattr(ns, "sample_pdf", ns.sample_pdf)
+    deterministic_samples()
+    cfg = step_config(scene, out, sampler)
+    run = ns.start_run(cfg)
+    if run.grid is not None:
+        run.grid.occupied = fixed_grid(cfg)
+    torch.manual_seed(123)
+    batch = ns.sample_batch(run.train_views, cfg.batch_rays, run.device)
+    sample = ns.sample_batch
+    ns.sample_batch = lambda *a, **k: batch
+    try:
+        ns.train_step(run, 0)
+    finally:
+        ns.sample_batch = sample
+    return run
+
+
+@pytest.mark.parametrize("sampler", ["uniform", "occupancy"])
+def test_two_processes_with_half_a_batch_each_step_like_one_with_all_of_it(steps, scene, tmp_path, monkeypatch, sampler):
+    run = single_process_step(scene, tmp_path, sampler, monkeypatch)
+    ranks = [torch.load(steps / f"{sampler}_rank{r}.pt", weights_only=True) for r in range(2)]
+    assert ranks[0]["loss"] != ranks[1]["loss"]                    # each process saw other rays ...
+    for name, p in run.model.named_parameters():
+        for r in ranks:                                            # ... yet the averaged gradient is the whole batch's
+            torch.testing.assert_close(r["grads"][name], p.grad, rtol=1e-5, atol=1e-9)
+            torch.testing.assert_close(r["params"][name], p.detach(), rtol=1e-6, atol=1e-9)
+        assert torch.equal(ranks[0]["grads"][name], ranks[1]["grads"][name])
+    assert any(p.grad.abs().max() > 1e-4 for p in run.model.parameters())
+
+
+def test_the_grids_of_the_processes_are_identical_after_several_updates(scene, tmp_path):
+    worker("grid", tmp_path, scene)
+    a, b = (torch.load(tmp_path / f"grid_rank{r}.pt", weights_only=True) for r in range(2))
+    assert torch.equal(a["density"], b["density"]) and torch.equal(a["occupied"], b["occupied"])
+    assert (a["density"] > 0).any() and not a["occupied"].all()
+
+
+def test_a_process_with_no_occupied_sample_still_takes_part(scene, tmp_path):
+    worker("empty", tmp_path, scene)
+    a, b = (torch.load(tmp_path / f"occupancy_rank{r}.pt", weights_only=True) for r in range(2))
+    for name in a["grads"]:
+        assert torch.equal(a["grads"][name], b["grads"][name]) and torch.isfinite(a["grads"][name]).all()
+
+
+def iterations_logged(run):
+    return [r["iter"] for r in map(json.loads, open(os.path.join(run, "metrics.jsonl"))) if "loss" in r]
+
+
+def tiny_flags(**kw):
+    cfg = dict(scene_dir="builtin", res=16, W=16, D=2, skip=0, L_pos=4, L_dir=2, N_coarse=8, N_fine=8, batch_rays=128,
+               warmup_iters=2, precrop_iters=0, testskip=20, i_print=1, i_test=1000, i_video=1000, i_save=4,
+               occ_res=16, occ_warmup=2, occ_every=2, device="cpu", precision="fp32", **kw)
+    return [a for k, v in cfg.items() for a in (f"--{k}", str(v))]
+
+
+def test_torchrun_trains_saves_once_and_checkpoints_move_between_process_counts(tmp_path):
+    p = torchrun(os.path.join(ROOT, "nerf_single.py"), "train", *tiny_flags(n_iters=8, run_name="two"), cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-3000:]
+    two = tmp_path / "checkpoints" / "two"
+    assert sorted(os.listdir(two)) == ["ckpt_000004.pt", "ckpt_000008.pt", "latest.pt", "metrics.jsonl",
+                                       "video_000008.mp4"]
+    assert iterations_logged(two) == list(range(1, 9))
+    assert [l[:11] for l in p.stdout.splitlines() if l.startswith("iter ") and "| VAL" not in l] == \
+        [f"iter {k:06d}" for k in range(1, 9)]                    # one log, not one per process
+    assert len(torch.load(two / "latest.pt", weights_only=True)["rng"]) == 2
+    # the 2-process checkpoint resumes on 1 process, and evaluates alike on 1 and on 2
+    one = subprocess.run([sys.executable, os.path.join(ROOT, "nerf_single.py"), "train", "--resume",
+                          str(two / "latest.pt"), "--n_iters", "10"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert one.returncode == 0, one.stderr[-3000:]
+    assert torch.load(two / "latest.pt", weights_only=True)["iter"] == 10 and iterations_logged(two) == list(range(1, 11))
+    r1 = ns.run_eval(str(two / "latest.pt"))
+    p = torchrun(os.path.join(ROOT, "nerf_single.py"), "eval", "--checkpoint", str(two / "latest.pt"), cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-3000:]
+    r2 = json.load(open(two / "eval_000010" / "results.json"))
+    assert [v["view"] for v in r2["views"]] == [v["view"] for v in r1["views"]]
+    assert r2["psnr"] == pytest.approx(r1["psnr"], abs=1e-4)
+    # and a 1-process checkpoint resumes on 2
+    p = subprocess.run([sys.executable, os.path.join(ROOT, "nerf_single.py"), "train",
+                        *tiny_flags(n_iters=4, run_name="one")], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-3000:]
+    p = torchrun(os.path.join(ROOT, "nerf_single.py"), "train", "--resume",
+                 str(tmp_path / "checkpoints" / "one" / "latest.pt"), "--n_iters", "8", cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert torch.load(tmp_path / "checkpoints" / "one" / "latest.pt", weights_only=True)["iter"] == 8
+
+
+def test_a_non_finite_loss_on_one_process_stops_both(scene, tmp_path):
+    t0 = time.time()
+    p = torchrun(os.path.join(ROOT, "tests", "ddp_worker.py"), "nonfinite", str(tmp_path), str(scene), cwd=tmp_path)
+    assert p.returncode != 0 and time.time() - t0 < 60
+    errors = [l for l in p.stderr.splitlines() if l.startswith("error:")]
+    assert errors == ["error: training stopped: iteration 3: the loss of another process is not finite; the network's "
+                      "output overflowed (try --precision fp32 or a lower --lr); the last checkpoint on disk is finite"]
+    assert torch.load(tmp_path / "run" / "latest.pt", weights_only=True)["iter"] == 2
+
+
+def test_sigterm_to_the_launcher_stops_every_process_with_a_checkpoint(tmp_path):
+    proc = subprocess.Popen([*TORCHRUN, os.path.join(ROOT, "nerf_single.py"), "train", *tiny_flags(n_iters=10 ** 6)],
+                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    seen, deadline = 0, time.time() + 90
+    while seen < 3 and time.time() < deadline:
+        line = proc.stdout.readline()
+        assert line, proc.stderr.read()[-3000:]
+        seen += line.startswith("iter ")
+    t0 = time.time()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert time.time() - t0 < 30, "the processes took too long to stop"
+    run = tmp_path / "checkpoints" / "builtin"
+    reached = torch.load(run / "latest.pt", weights_only=True)["iter"]
+    assert reached >= 3 and f"stopped: SIGTERM at iteration {reached}" in err, err[-3000:]
+    assert iterations_logged(run) == list(range(1, reached + 1))
+    assert not [f for f in os.listdir(run) if f.endswith(".tmp")]

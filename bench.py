@@ -1,57 +1,96 @@
-"""Speed against error: train several configurations side by side, each for the same
-wall-clock budget on the same scene and resolution, then measure and compare them.
+"""Speed against error: configurations trained side by side, each for the same wall-clock
+budget on the same scene and resolution, then measured and compared.
 
-    python bench.py --scene_dir data/nerf_synthetic/lego --res 100 --budget 600 --out bench
+    python bench.py --scene_dir data/nerf_synthetic/lego --out bench            # the CPU comparison
+    python bench.py --configs paper-uniform,paper-occupancy --budget 1200        # the paper's network
+    python bench.py --growth --out bench/growth                                 # cost against size
+    python bench.py --processes --out bench/processes                           # 1 process against 2
+    python bench.py --device cuda --res 400 --configs paper-uniform,paper-occupancy --budget 600
+    python bench.py --configs occupancy-bf16 --set lr=2e-3 --no_test --out bench/choose   # a variant
 
-Each configuration trains in its own process (`nerf_single.py train`), and a second
-process measures the peak memory of one training step at the paper's 4096-ray batch from
-its final checkpoint. Writes bench.json, bench.md and psnr_vs_time.png (the plot needs
-matplotlib, an optional dependency of this script alone) into --out.
+Each configuration is a plain `nerf_single.py train` in its own process, scoring the views
+of --holdout during training (val, where settings are chosen; test for a run that only
+reports); after training, `eval` scores the test views once, for the final table
+(--no_test leaves that out, for choosing). A second process measures the peak memory of a
+training step at 4096 rays from the final checkpoint. Writes bench.json, bench.md and
+psnr_vs_time.png (the plot needs matplotlib, an optional dependency of this script alone)
+into --out. On CUDA and MPS the training clock is read after synchronising the device.
 """
 import argparse
 import json
 import os
 import subprocess
 import sys
+import tempfile
+import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+import nerf_single as ns  # noqa: E402
 
-# the same network for every configuration; the sampler, the precision and the number of
-# samples change. The occupancy sampler puts its samples only into occupied space, a small
-# part of the segment [near, far] the uniform sampler spreads its samples over, so 12+24
-# samples still lie denser there than 32+64 do; the same-samples run shows what skipping
-# empty space alone gives.
-COMMON = dict(W=128, N_coarse=32, N_fine=64, batch_rays=1024, warmup_iters=100, precrop_iters=100,
-              i_test=250, i_print=50, i_save=10 ** 9, i_video=10 ** 9, testskip=8, n_iters=10 ** 7)
-CONFIGS = {
-    "uniform-fp32": dict(sampler="uniform", precision="fp32"),
-    "uniform-bf16": dict(sampler="uniform", precision="bf16"),
-    "occupancy-bf16": dict(sampler="occupancy", precision="bf16", N_coarse=12, N_fine=24),
-    "occupancy-bf16-32+64": dict(sampler="occupancy", precision="bf16"),
+SMALL = dict(W=128, N_coarse=32, N_fine=64, batch_rays=1024, warmup_iters=100, precrop_iters=100)
+CONFIGS = {   # name: Config overrides; every run also gets the scene, resolution, budget and device
+    "uniform-fp32": dict(SMALL, sampler="uniform", precision="fp32"),
+    "uniform-bf16": dict(SMALL, sampler="uniform", precision="bf16"),
+    # the sampler alone changed: the occupancy sampler puts its 12 + 24 samples into occupied space only
+    "occupancy-bf16": dict(SMALL, sampler="occupancy", precision="bf16", N_coarse=12, N_fine=24),
+    "cpu-preset": {k: v for k, v in ns.PRESETS["cpu"].items() if k not in ("time_budget", "res", "device", "n_iters")
+                   and not k.startswith("i_")},    # --preset cpu: the settings chosen on val
+    "paper-uniform": dict(sampler="uniform", precision="bf16"),      # python nerf_single.py, with the paper's sampler
+    "paper-occupancy": dict(sampler="occupancy", precision="bf16"),  # python nerf_single.py
 }
-BASELINE = "uniform-fp32"
+DEFAULT = ["uniform-fp32", "uniform-bf16", "occupancy-bf16", "cpu-preset"]
+RUN = dict(i_print=50, i_save=10 ** 9, i_video=10 ** 9, testskip=8, n_iters=10 ** 7)
 
 
-def probe_memory(ckpt_path, batch_rays=4096, steps=2):
-    """Peak memory (MiB) that training steps add on top of the loaded model and data."""
+def run_config(name, overrides, args):
+    """Train one configuration, then score its final checkpoint on the test views."""
+    settings = {**overrides, **RUN, "i_test": args.every, "scene_dir": args.scene_dir, "res": args.res,
+                "time_budget": args.budget, "out_dir": args.out, "run_name": name, "device": args.device,
+                "holdout": args.holdout}
+    run = os.path.join(args.out, name)
+    if os.path.exists(os.path.join(run, "latest.pt")):
+        raise SystemExit(f"{run} holds a run already: give another --out")
+    os.makedirs(run, exist_ok=True)
+    cmd = [sys.executable, os.path.join(HERE, "nerf_single.py"), "train", *flags(settings)]
+    print(f"== {name}: {' '.join(cmd[2:])}", flush=True)
+    with open(os.path.join(run, "train.log"), "w") as log:
+        subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=True)
+    records = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
+    train = [r for r in records if "loss" in r]
+    curve = [r for r in records if f"{args.holdout}_psnr" in r]
+    result = {"overrides": overrides, "device": args.device, "iters": train[-1]["iter"],
+              "train_seconds": train[-1]["time"], "rays_per_s": train[-1]["iter"] * settings.get("batch_rays", 4096)
+              / train[-1]["time"], "holdout": args.holdout,
+              "curve": [[r["time"], r[f"{args.holdout}_psnr"]] for r in curve],
+              "curve_iters": [[r["iter"], r[f"{args.holdout}_psnr"]] for r in curve]}
+    ckpt = os.path.join(run, "latest.pt")
+    mem = subprocess.run([sys.executable, __file__, "--probe", ckpt], capture_output=True, text=True, check=True)
+    result["peak_step_mem_mib_4096"] = float(mem.stdout.strip().splitlines()[-1])
+    if not args.no_test:
+        test = ns.run_eval(ckpt)
+        result.update(test_psnr=test["psnr"], test_ssim=test["ssim"], render_s_per_image=test["seconds_per_image"])
+    print(f"   {result['iters']} iterations, {result['rays_per_s']:.0f} rays/s, final {args.holdout} PSNR "
+          f"{curve[-1][f'{args.holdout}_psnr']:.2f} dB" + (f", test PSNR {result['test_psnr']:.2f} dB, "
+          f"{result['render_s_per_image']:.2f} s/image" if not args.no_test else ""), flush=True)
+    return result
+
+
+def flags(settings):
+    return [a for k, v in settings.items() for a in (f"--{k}", str(v))]
+
+
+def probe_memory(path, batch_rays=4096, steps=2):
+    """Peak memory (MiB) that training steps at `batch_rays` add on top of the loaded run."""
     import torch
-    sys.path.insert(0, HERE)
-    import nerf_single as ns
-    state = torch.load(ckpt_path, map_location="cpu", weights_only=True)
-    cfg = ns.Config(**state["config"])
-    cfg.batch_rays = batch_rays
-    device = ns.pick_device(cfg.device)
-    dtype = ns.pick_precision(cfg.precision, device)
-    views = ns.load_blender(cfg.scene_dir, "train", cfg.res, cfg.white_bkgd)
-    views.images, views.poses = views.images.to(device, torch.float16), views.poses.to(device)
-    model = ns.make_model(cfg).to(device)
-    model.load_state_dict(state["model"])
-    grid = ns.grid_from_checkpoint(state, cfg, device, ckpt_path)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, eps=1e-7)
-    scaler = torch.amp.GradScaler(device.type, enabled=dtype == torch.float16)
-    it = state["iter"]
-    ns.train_step(model, opt, scaler, views, cfg, it, device, dtype, grid)   # allocate Adam's state
-    if device.type == "cuda":
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    cfg = ns.Config(**{**state["config"], "batch_rays": batch_rays, "out_dir": tempfile.mkdtemp(), "run_name": "probe"})
+    run = ns.start_run(cfg)
+    run.model.load_state_dict(state["model"])
+    if run.grid is not None:
+        run.grid.load_state_dict(state["grid"])
+    ns.train_step(run, state["iter"])   # allocates Adam's state
+    if run.device.type == "cuda":
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
         base = torch.cuda.memory_allocated()
@@ -60,8 +99,8 @@ def probe_memory(ckpt_path, batch_rays=4096, steps=2):
             f.write("5")
         base = vm("VmRSS")
     for k in range(steps):
-        ns.train_step(model, opt, scaler, views, cfg, it + 1 + k, device, dtype, grid)
-    peak = torch.cuda.max_memory_allocated() if device.type == "cuda" else vm("VmHWM")
+        ns.train_step(run, state["iter"] + 1 + k)
+    peak = torch.cuda.max_memory_allocated() if run.device.type == "cuda" else vm("VmHWM")
     return (peak - base) / 2 ** 20
 
 
@@ -73,89 +112,143 @@ def vm(field):
     raise RuntimeError(f"{field} not in /proc/self/status")
 
 
-def run_config(name, overrides, args):
-    run = os.path.join(args.out, name)
-    os.makedirs(run, exist_ok=True)
-    settings = {**COMMON, **overrides, "scene_dir": args.scene_dir, "res": args.res,
-                "time_budget": args.budget, "out_dir": args.out, "run_name": name, "device": args.device}
-    cmd = [sys.executable, os.path.join(HERE, "nerf_single.py"), "train"]
-    for k, v in settings.items():
-        cmd += [f"--{k}", str(v)]
-    print(f"== {name}: {' '.join(cmd[2:])}", flush=True)
-    with open(os.path.join(run, "train.log"), "w") as log:
-        subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=True)
-    ckpt = os.path.join(run, "latest.pt")
-    mem = subprocess.run([sys.executable, __file__, "--probe", ckpt], capture_output=True, text=True, check=True)
-    records = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
-    train = [r for r in records if "loss" in r]
-    tests = [r for r in records if "test_psnr" in r]
-    last = train[-1]
-    result = {
-        "overrides": {**COMMON, **overrides}, "device": args.device, "precision": overrides["precision"],
-        "iters": last["iter"], "train_seconds": last["time"],
-        "rays_per_s": last["iter"] * COMMON["batch_rays"] / last["time"],
-        "render_s_per_image": tests[-1]["seconds_per_image"],
-        "peak_step_mem_mib_4096": float(mem.stdout.strip().splitlines()[-1]),
-        "curve": [[r["time"], r["test_psnr"]] for r in tests],
-        "curve_iters": [[r["iter"], r["test_psnr"]] for r in tests],
-        "test_psnr": tests[-1]["test_psnr"], "test_ssim": tests[-1]["test_ssim"],
-    }
-    print(f"   {result['iters']} iterations, {result['rays_per_s']:.0f} rays/s, test PSNR "
-          f"{result['test_psnr']:.2f} dB, {result['render_s_per_image']:.2f} s/image, "
-          f"step memory {result['peak_step_mem_mib_4096']:.0f} MiB", flush=True)
-    return result
+def probe_cost(res, W, sampler, grid_from, scene_dir, device, steps=8):
+    """Train rays/s over `steps` steps (after two unmeasured ones), the peak memory they add
+    and the seconds to render one test view, for one size. The occupancy sampler uses the
+    grid of a trained run (the scene's, whatever the resolution); its network is untrained,
+    so renders stop no ray early: every occupied sample is queried."""
+    import torch
+    base = CONFIGS["occupancy-bf16" if sampler == "occupancy" else "uniform-bf16"]
+    cfg = ns.Config(**{**base, "res": res, "W": W, "scene_dir": scene_dir, "device": device,
+                       "out_dir": tempfile.mkdtemp(), "run_name": "cost"})
+    run = ns.start_run(cfg)
+    if run.grid is not None:
+        run.grid.load_state_dict(torch.load(grid_from, map_location="cpu", weights_only=True)["grid"])
+    for i in range(2):
+        ns.train_step(run, 1000 + i)
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+    base_mem, t0 = vm("VmRSS"), time.perf_counter()
+    for i in range(steps):
+        ns.train_step(run, 1002 + i)
+    ns.sync(run.device)
+    rays_s = steps * cfg.batch_rays / (time.perf_counter() - t0)
+    mem = (vm("VmHWM") - base_mem) / 2 ** 20
+    t0 = time.perf_counter()
+    ns.render_image(run.model, run.holdout_views.camera, run.holdout_views.poses[0].to(run.device), cfg, run.dtype, run.grid)
+    return {"res": res, "W": W, "sampler": sampler, "rays_per_s": rays_s, "step_mem_mib": mem,
+            "render_s": time.perf_counter() - t0}
 
 
-def equal_iteration(results, a, b):
-    """Test PSNR of a and b at the largest iteration both evaluated."""
-    ca, cb = dict(map(tuple, results[a]["curve_iters"])), dict(map(tuple, results[b]["curve_iters"]))
-    common = sorted(set(ca) & set(cb))
-    return (common[-1], ca[common[-1]], cb[common[-1]]) if common else None
+def growth(args):
+    """Cost against resolution (100, 200, 400) and width (128, 256), both samplers."""
+    grid_from = os.path.join(args.out, "grid_run", "latest.pt")
+    if not os.path.exists(grid_from):   # a trained grid for the occupancy sampler's measurements
+        run_config("grid_run", CONFIGS["occupancy-bf16"], argparse.Namespace(**{**vars(args), "no_test": True}))
+    rows = []
+    for sampler in ("uniform", "occupancy"):
+        for W in (128, 256):
+            for res in (100, 200, 400):
+                p = subprocess.run([sys.executable, __file__, "--probe_cost", str(res), str(W), sampler, grid_from,
+                                    "--scene_dir", args.scene_dir, "--device", args.device],
+                                   capture_output=True, text=True, check=True)
+                rows.append(json.loads(p.stdout.strip().splitlines()[-1]))
+                print(f"   {sampler} W={W} {res}px: {rows[-1]['rays_per_s']:.0f} rays/s, "
+                      f"{rows[-1]['render_s']:.2f} s/image, {rows[-1]['step_mem_mib']:.0f} MiB", flush=True)
+    with open(os.path.join(args.out, "growth.json"), "w") as f:
+        json.dump(rows, f, indent=1)
+    lines = ["| sampler | W | res | train rays/s | render s/image | step memory (1024 rays) |", "|---|---|---|---|---|---|"]
+    lines += [f"| {r['sampler']} | {r['W']} | {r['res']} | {r['rays_per_s']:.0f} | {r['render_s']:.2f} | "
+              f"{r['step_mem_mib']:.0f} MiB |" for r in rows]
+    with open(os.path.join(args.out, "growth.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    plot(os.path.join(args.out, "growth.png"), "train rays/s and render s/image against image width", [
+        (f"{s} W={W} {what}", [r["res"] for r in rows if r["sampler"] == s and r["W"] == W],
+         [r[key] for r in rows if r["sampler"] == s and r["W"] == W])
+        for s in ("uniform", "occupancy") for W in (128, 256) for what, key in (("rays/s", "rays_per_s"),
+                                                                              ("s/image", "render_s"))],
+        "image width (pixels)", "rays/s | seconds", log=True)
+
+
+def processes(args):
+    """Train rays/s of 1 process with 2 threads against 2 processes with 1 thread each (torchrun,
+    gloo), the same settings and the same global batch; and the bytes all-reduced per step."""
+    import torch
+    settings = {**CONFIGS["cpu-preset"], **RUN, "scene_dir": args.scene_dir, "res": args.res,
+                "n_iters": args.iters, "i_test": 10 ** 9, "device": "cpu", "out_dir": args.out}
+    launches = {"1 process x 2 threads": ([sys.executable], "2"),
+                "2 processes x 1 thread": ([sys.executable, "-m", "torch.distributed.run", "--standalone",
+                                            "--nproc_per_node", "2"], "1")}
+    result = {}
+    for k, (label, (launcher, threads)) in enumerate(launches.items()):
+        cmd = [*launcher, os.path.join(HERE, "nerf_single.py"), "train", *flags({**settings, "run_name": f"run{k}"})]
+        print(f"== {label}: {' '.join(cmd)}", flush=True)
+        subprocess.run(cmd, check=True, env={**os.environ, "OMP_NUM_THREADS": threads}, stdout=subprocess.DEVNULL)
+        last = [json.loads(line) for line in open(os.path.join(args.out, f"run{k}", "metrics.jsonl"))][-1]
+        result[label] = last["iter"] * settings["batch_rays"] / last["time"]
+    sizes = {}
+    for label, cfg in (("paper network (8x256, both)", ns.Config()), ("cpu preset", ns.Config(**ns.PRESETS["cpu"]))):
+        sizes[label] = 4 * sum(p.numel() for p in ns.make_model(cfg).parameters())
+    lines = [f"| {k} | {v:.0f} rays/s ({v / result['1 process x 2 threads']:.2f}x) |" for k, v in result.items()]
+    lines += ["", "| network | gradients all-reduced per step |", "|---|---|"]
+    lines += [f"| {k} | {v / 2 ** 20:.2f} MiB |" for k, v in sizes.items()]
+    with open(os.path.join(args.out, "processes.md"), "w") as f:
+        f.write("\n".join(["| launch | train rays/s |", "|---|---|", *lines]) + "\n")
+    with open(os.path.join(args.out, "processes.json"), "w") as f:
+        json.dump({"rays_per_s": result, "allreduce_bytes": sizes, "settings": settings}, f, indent=1)
+    print("\n".join(lines))
 
 
 def write_report(results, args):
     with open(os.path.join(args.out, "bench.json"), "w") as f:
         json.dump({"scene_dir": args.scene_dir, "res": args.res, "budget_s": args.budget, "configs": results}, f, indent=1)
-    base = results[BASELINE]
-    rows = ["| config | samples | iterations | train rays/s | render s/image | step memory @4096 rays | test PSNR | SSIM |",
+    base = results[next(iter(results))]
+    rows = [f"| config | samples | iterations | train rays/s | render s/image | step memory @4096 rays | test PSNR | SSIM |",
             "|---|---|---|---|---|---|---|---|"]
     for name, r in results.items():
-        samples = f"{r['overrides']['N_coarse']}+{r['overrides']['N_fine']}"
-        rows.append(f"| {name} | {samples} | {r['iters']} | {r['rays_per_s']:.0f} ({r['rays_per_s'] / base['rays_per_s']:.2f}x) | "
-                    f"{r['render_s_per_image']:.2f} ({base['render_s_per_image'] / r['render_s_per_image']:.1f}x faster) | "
+        o = {**ns.asdict(ns.Config()), **r["overrides"]}
+        rows.append(f"| {name} | {o['N_coarse']}+{o['N_fine']} | {r['iters']} | {r['rays_per_s']:.0f} "
+                    f"({r['rays_per_s'] / base['rays_per_s']:.2f}x) | " + (
+                        f"{r['render_s_per_image']:.2f} ({base['render_s_per_image'] / r['render_s_per_image']:.1f}x faster) | "
+                        if "test_psnr" in r else "- | ") +
                     f"{r['peak_step_mem_mib_4096']:.0f} MiB ({r['peak_step_mem_mib_4096'] / base['peak_step_mem_mib_4096']:.2f}x) | "
-                    f"{r['test_psnr']:.2f} dB | {r['test_ssim']:.3f} |")
-    lines = [f"Lego at {args.res}px, {args.budget:.0f} s of training each, device {args.device}; "
-             f"ratios are to {BASELINE}.", "", *rows, ""]
-    for a, b in (("occupancy-bf16", "uniform-bf16"), ("occupancy-bf16-32+64", "uniform-bf16")):
-        if a in results and b in results:
-            eq = equal_iteration(results, a, b)
-            sa, sb = results[a]["rays_per_s"] / results[b]["rays_per_s"], \
-                results[b]["render_s_per_image"] / results[a]["render_s_per_image"]
-            lines.append(f"{a} against {b} (same precision): {sa:.2f}x the training rays/s, renders {sb:.1f}x faster"
-                         + (f"; at iteration {eq[0]} test PSNR {eq[1]:.2f} vs {eq[2]:.2f} dB ({eq[1] - eq[2]:+.2f} dB)."
-                            if eq else "."))
+                    + (f"{r['test_psnr']:.2f} dB | {r['test_ssim']:.3f} |" if "test_psnr" in r else "- | - |"))
+    lines = [f"{os.path.basename(os.path.normpath(args.scene_dir))} at {args.res}px, {args.budget:.0f} s of training "
+             f"each, device {args.device}; ratios are to {next(iter(results))}; the curve is {args.holdout} PSNR.",
+             "", *rows, ""]
+    for name, r in results.items():
+        lines.append(f"- {name}: {args.holdout} PSNR by training seconds: " +
+                     ", ".join(f"({t:.0f} s, {p:.2f})" for t, p in r["curve"]))
     with open(os.path.join(args.out, "bench.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     print("\n".join(lines))
+    plot(os.path.join(args.out, "psnr_vs_time.png"), f"{os.path.basename(os.path.normpath(args.scene_dir))} "
+         f"{args.res}px, {args.device}", [(name, *zip(*r["curve"])) for name, r in results.items()],
+         "training seconds", f"{args.holdout} PSNR (dB)")
+
+
+def plot(path, title, series, xlabel, ylabel, log=False):
     try:
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        print("matplotlib is not installed: psnr_vs_time.png not drawn (pip install matplotlib)")
+        print(f"matplotlib is not installed: {path} not drawn (pip install matplotlib)")
         return
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for name, r in results.items():
-        t, p = zip(*r["curve"])
-        ax.plot(t, p, marker="o", label=name)
-    ax.set_xlabel("training seconds")
-    ax.set_ylabel("test PSNR (dB)")
-    ax.set_title(f"lego {args.res}px, {args.device}")
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    for label, x, y in series:
+        ax.plot(x, y, marker="o", label=label)
+    if log:
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(os.path.join(args.out, "psnr_vs_time.png"), dpi=120)
+    fig.savefig(path, dpi=110)
 
 
 def main():
@@ -163,22 +256,43 @@ def main():
     p.add_argument("--scene_dir", default="data/nerf_synthetic/lego")
     p.add_argument("--res", type=int, default=100)
     p.add_argument("--budget", type=float, default=600.0, help="seconds of training per configuration")
+    p.add_argument("--every", type=int, default=250, help="iterations between held-out scores during training")
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", default="bench")
-    p.add_argument("--configs", default=",".join(CONFIGS), help="comma-separated subset of " + ",".join(CONFIGS))
+    p.add_argument("--configs", default=",".join(DEFAULT), help="comma-separated, from " + ",".join(CONFIGS))
+    p.add_argument("--holdout", default="val", choices=("val", "test"), help="the views scored during training")
+    p.add_argument("--no_test", action="store_true", help="leave out the final test scores (while choosing)")
+    p.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
+                   help="Config overrides on top of each config; the run's name says them")
+    p.add_argument("--growth", action="store_true", help="cost against resolution and width instead")
+    p.add_argument("--processes", action="store_true", help="1 process x 2 threads against 2 x 1 instead")
+    p.add_argument("--iters", type=int, default=300, help="--processes: iterations of each run")
     p.add_argument("--probe", help=argparse.SUPPRESS)
+    p.add_argument("--probe_cost", nargs=4, help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.probe:
         print(probe_memory(args.probe))
         return
+    if args.probe_cost:
+        res, W, sampler, grid_from = args.probe_cost
+        print(json.dumps(probe_cost(int(res), int(W), sampler, grid_from, args.scene_dir, args.device)))
+        return
+    os.makedirs(args.out, exist_ok=True)
+    if args.growth:
+        return growth(args)
+    if args.processes:
+        return processes(args)
     names = args.configs.split(",")
     unknown = [n for n in names if n not in CONFIGS]
     if unknown:
         p.error(f"unknown configs {unknown}: choose from {list(CONFIGS)}")
-    if BASELINE not in names:
-        p.error(f"the baseline {BASELINE} must be among the configs: ratios are to it")
-    results = {name: run_config(name, CONFIGS[name], args) for name in names}
-    write_report(results, args)
+    types = {f.name: f.type for f in ns.fields(ns.Config)}
+    try:
+        extra = {k: ns.bool_value(v) if types[k] is bool else types[k](v) for k, v in (s.split("=", 1) for s in args.set)}
+    except (KeyError, ValueError) as e:
+        p.error(f"--set takes FIELD=VALUE with a Config field: {e}")
+    suffix = "".join(f"+{k}={v}" for k, v in extra.items())
+    write_report({name + suffix: run_config(name + suffix, {**CONFIGS[name], **extra}, args) for name in names}, args)
 
 
 if __name__ == "__main__":

@@ -59,6 +59,7 @@ class Config:
     L_dir: int = 4                # frequencies of gamma(d): 3 + 6*4 = 27 inputs
     D: int = 8                    # layers of the position trunk
     W: int = 256                  # their width; the view branch is W/2 wide
+    W_coarse: int = 0             # the coarse network's width (0: W, the paper's); it only guides the fine samples
     skip: int = 4                 # gamma(x) is concatenated again after this layer (0-based)
     N_coarse: int = 64            # stratified samples per ray, for the coarse network
     N_fine: int = 128             # extra samples per ray from sample_pdf; the fine network sees both sets
@@ -99,7 +100,8 @@ class Config:
 # line win. Without a preset the settings are the paper's.
 PRESETS = {
     # lego at 100x100 for 10 minutes on a 2-core CPU: the benchmark's best (docs/results.md)
-    "cpu": dict(res=100, W=128, N_coarse=12, N_fine=24, batch_rays=1024, warmup_iters=100, precrop_iters=100,
+    "cpu": dict(res=100, W=128, W_coarse=64, N_coarse=12, N_fine=24, batch_rays=512, lr=4e-3, lr_decay=8,
+                warmup_iters=30, precrop_iters=100,
                 time_budget=600.0, n_iters=10 ** 7, i_print=250, i_test=10 ** 7, i_save=2000, i_video=10 ** 7,
                 device="cpu", precision="bf16"),
     # the built-in scene at 64x64 on a CPU in about a minute: the whole loop, from nothing to a test score
@@ -112,7 +114,7 @@ class UserError(Exception):
     """Bad input from the user: reported as one line, exit code 2, no traceback."""
 
 # closed ranges; the upper ends stop a value that would exhaust memory before anything is allocated
-LIMITS = {"res": (1, 16384), "testskip": (1, None), "L_pos": (0, 30), "L_dir": (0, 30), "D": (2, 64), "W": (2, 4096),
+LIMITS = {"res": (1, 16384), "testskip": (1, None), "L_pos": (0, 30), "L_dir": (0, 30), "D": (2, 64), "W": (2, 4096), "W_coarse": (0, 4096),
           "N_coarse": (3, 1024), "N_fine": (1, 2048), "occ_res": (1, 512), "occ_thresh": (0, 1), "occ_warmup": (0, None),
           "occ_every": (1, None), "occ_decay": (0, 1), "batch_rays": (1, 1 << 16), "warmup_iters": (0, None),
           "lr_decay": (1, None), "n_iters": (1, None), "time_budget": (0, math.inf), "precrop_iters": (0, None),
@@ -135,6 +137,7 @@ def check_config(cfg):
             raise UserError(f"{f.name} must be {' or '.join(CHOICES[f.name])}, got {v!r}")
     for ok, msg in [
         (0 < cfg.near < cfg.far < math.inf, f"need 0 < near < far, got near={cfg.near} far={cfg.far}"),
+        (cfg.W_coarse != 1, "W_coarse must be 0 (the width W) or at least 2"),
         (0 <= cfg.skip < cfg.D - 1, f"skip must be a layer index below D-1={cfg.D - 1} (a layer must follow it), got {cfg.skip}"),
         (0 < cfg.lr < math.inf, f"lr must be positive, got {cfg.lr}"),
         (0 < cfg.bound < math.inf, f"bound must be positive, got {cfg.bound}"),
@@ -173,6 +176,11 @@ def precision_name(dtype):
 
 def autocast(device, dtype):
     return torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None)
+
+def sync(device):
+    """Wait for the device's queued work: GPU time is read from the clock only after it."""
+    if device.type in ("cuda", "mps"):
+        getattr(torch, device.type).synchronize()
 
 def distributed():
     """(rank, processes) of this process among those torchrun started; (0, 1) without it."""
@@ -250,17 +258,16 @@ class NeRF(nn.Module):
     concatenated again after layer `skip`; sigma from the trunk alone, so it does not depend
     on the view; the colour from the trunk's features and gamma(d) through one layer of W/2."""
 
-    def __init__(self, cfg):
+    def __init__(self, cfg, W):
         super().__init__()
         self.L_pos, self.L_dir, self.skip = cfg.L_pos, cfg.L_dir, cfg.skip
         pos_ch, dir_ch = 3 + 6 * cfg.L_pos, 3 + 6 * cfg.L_dir
         self.pts_layers = nn.ModuleList(
-            nn.Linear(pos_ch if i == 0 else cfg.W + (pos_ch if i == cfg.skip + 1 else 0), cfg.W)
-            for i in range(cfg.D))
-        self.sigma_layer = nn.Linear(cfg.W, 1)
-        self.feature_layer = nn.Linear(cfg.W, cfg.W)
-        self.dir_layer = nn.Linear(cfg.W + dir_ch, cfg.W // 2)
-        self.rgb_layer = nn.Linear(cfg.W // 2, 3)
+            nn.Linear(pos_ch if i == 0 else W + (pos_ch if i == cfg.skip + 1 else 0), W) for i in range(cfg.D))
+        self.sigma_layer = nn.Linear(W, 1)
+        self.feature_layer = nn.Linear(W, W)
+        self.dir_layer = nn.Linear(W + dir_ch, W // 2)
+        self.rgb_layer = nn.Linear(W // 2, 3)
 
     def trunk(self, x):
         g = positional_encoding(x, self.L_pos)
@@ -287,7 +294,7 @@ class NeRF(nn.Module):
         return torch.cat([self.rgb_layer(h), sigma], -1)
 
 def make_model(cfg):
-    return nn.ModuleDict({"coarse": NeRF(cfg), "fine": NeRF(cfg)})
+    return nn.ModuleDict({"coarse": NeRF(cfg, cfg.W_coarse or cfg.W), "fine": NeRF(cfg, cfg.W)})
 
 
 # ----------------------------------------------------------------------------- volume rendering
@@ -906,30 +913,8 @@ def start_run(cfg, resume=None):
               OccupancyGrid(cfg.bound, cfg.occ_res, device) if cfg.sampler == "occupancy" else None,
               train_views, holdout_views, os.path.join(cfg.out_dir, cfg.run_name or os.path.basename(os.path.normpath(cfg.scene_dir))))
     torch.manual_seed(cfg.seed + rank)   # each process draws its own rays
-    if resume:   # the run goes on in the folder that holds its checkpoint, wherever that is now
-        run.dir = os.path.dirname(resume) or "."
-        cfg.out_dir, cfg.run_name = os.path.dirname(os.path.abspath(run.dir)), os.path.basename(os.path.abspath(run.dir))
-        state = load_checkpoint(resume)
-        try:
-            if run.grid is not None:
-                run.grid.load_state_dict(state["grid"])
-            run.model.load_state_dict(state["model"])
-            run.ema.load_state_dict(state["ema"])
-            run.opt.load_state_dict(state["optimizer"])
-            run.scaler.load_state_dict(state["scaler"])
-            run.it, run.train_time, run.saved = state["iter"], state["train_time"], state["iter"]
-            rngs = state["rng"] if isinstance(state["rng"], list) else [state["rng"]]   # one per process
-            if len(rngs) == world:   # the random states, CPU and device: it draws the rays it would have
-                torch.set_rng_state(rngs[rank]["cpu"])
-                if device.type != "cpu" and device.type in rngs[rank]:
-                    getattr(torch, device.type).set_rng_state(rngs[rank][device.type])
-            else:                    # written by another number of processes: new draws
-                torch.manual_seed(cfg.seed + rank + run.it)
-        except (KeyError, TypeError, ValueError, RuntimeError) as e:
-            raise architecture_error(resume, e)
-        if rank == 0:
-            remove_stale_temporaries(run.dir)
-            trim_metrics(os.path.join(run.dir, "metrics.jsonl"), run.it)
+    if resume:
+        resume_run(run, resume)
     else:   # a new run never overwrites one that saved a checkpoint
         held = sorted(f for f in os.listdir(run.dir) if f == "latest.pt" or f.startswith("ckpt_")) \
             if os.path.isdir(run.dir) else []
@@ -940,6 +925,35 @@ def start_run(cfg, resume=None):
             trim_metrics(os.path.join(run.dir, "metrics.jsonl"), 0)   # the log of a run that never saved
     os.makedirs(run.dir, exist_ok=True)
     return run
+
+def resume_run(run, path):
+    """Put the run where the checkpoint `path` stopped, in the folder that holds it (wherever
+    that is now): weights, EMA, optimiser, scaler, grid and, with the process count it was
+    written with, every process's random states (else its rays are drawn anew)."""
+    cfg, device, (rank, world) = run.cfg, run.device, distributed()
+    run.dir = os.path.dirname(path) or "."
+    cfg.out_dir, cfg.run_name = os.path.dirname(os.path.abspath(run.dir)), os.path.basename(os.path.abspath(run.dir))
+    state = load_checkpoint(path)
+    try:
+        if run.grid is not None:
+            run.grid.load_state_dict(state["grid"])
+        run.model.load_state_dict(state["model"])
+        run.ema.load_state_dict(state["ema"])
+        run.opt.load_state_dict(state["optimizer"])
+        run.scaler.load_state_dict(state["scaler"])
+        run.it, run.train_time, run.saved = state["iter"], state["train_time"], state["iter"]
+        rngs = state["rng"] if isinstance(state["rng"], list) else [state["rng"]]   # one per process
+        if len(rngs) == world:
+            torch.set_rng_state(rngs[rank]["cpu"])
+            if device.type != "cpu" and device.type in rngs[rank]:
+                getattr(torch, device.type).set_rng_state(rngs[rank][device.type])
+        else:
+            torch.manual_seed(cfg.seed + rank + run.it)
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise architecture_error(path, e)
+    if rank == 0:
+        remove_stale_temporaries(run.dir)
+        trim_metrics(os.path.join(run.dir, "metrics.jsonl"), run.it)
 
 def save_run(run):
     """A checkpoint of the whole run at its iteration, and latest.pt a copy of it, written by
@@ -1073,7 +1087,8 @@ def stop_signals(stop):
         if stop and not dist.is_initialized():
             raise KeyboardInterrupt
         stop.append(signum)
-        log(f"{signal.Signals(signum).name}: stopping after this step, with a checkpoint (again: at once)")
+        if distributed()[0] == 0:   # os.write: a print could be the one this signal interrupted
+            os.write(2, f"{signal.Signals(signum).name}: stopping after this step, with a checkpoint\n".encode())
     main_thread = threading.current_thread() is threading.main_thread()
     old = {sig: signal.signal(sig, ask) for sig in (signal.SIGINT, signal.SIGTERM)} if main_thread else {}
     try:
@@ -1085,6 +1100,30 @@ def stop_signals(stop):
 def out_of_memory(e):
     return isinstance(e, (torch.OutOfMemoryError, MemoryError)) or any(
         m in str(e) for m in ("out of memory", "can't allocate memory"))
+
+def timed_step(run, i):
+    """Iteration i on the training clock: train_step, the EMA and the grid's schedule."""
+    sync(run.device)
+    t0 = time.perf_counter()
+    loss, loss_f, lr = train_step(run, i)
+    run.ema.update(run.model)
+    run.it = i + 1
+    if run.grid is not None:
+        with autocast(run.device, run.dtype):
+            update_grid(run.grid, run.model["fine"].density, run.it, run.cfg)
+    sync(run.device)
+    run.train_time += time.perf_counter() - t0
+    return loss, loss_f, lr
+
+def failure(run, e, doing):
+    """A RunError for an exception in `doing`, after saving what was not saved yet."""
+    if doing == "a training step" and not out_of_memory(e):
+        return e   # a bug: raised as it is, with its traceback
+    if run.saved < run.it:
+        save_run(run)
+    lower = f"lower --batch_rays (now {run.cfg.batch_rays})" if doing == "a training step" else f"lower --chunk (now {run.cfg.chunk})"
+    what = f"out of memory: {lower}" if out_of_memory(e) else f"{type(e).__name__}: {(str(e).splitlines() or [''])[0]}"
+    return RunError(f"iteration {run.it}: {doing} failed ({what}){resume_hint(run)}")
 
 def train(cfg, resume=None):
     """Train from scratch or resume; log, save, test and film on the way. Returns the run's
@@ -1102,14 +1141,8 @@ def train(cfg, resume=None):
     try:
         with stop_signals(stop):
             for i in bar:
-                t0, doing = time.perf_counter(), "a training step"
-                loss, loss_f, lr = train_step(run, i)
-                run.ema.update(run.model)
-                run.it = i + 1
-                if run.grid is not None:
-                    with autocast(run.device, run.dtype):
-                        update_grid(run.grid, run.model["fine"].density, run.it, cfg)
-                run.train_time += time.perf_counter() - t0
+                doing = "a training step"
+                loss, loss_f, lr = timed_step(run, i)
                 losses.append(loss_f.item())
                 signum, out_of_time = agree([stop[0] if stop else 0, 0 < cfg.time_budget <= run.train_time], run.device)
                 last = run.it == cfg.n_iters or out_of_time
@@ -1135,13 +1168,10 @@ def train(cfg, resume=None):
     except (RunError, Stopped, KeyboardInterrupt):
         raise
     except Exception as e:
-        if doing == "a training step" and not out_of_memory(e):
-            raise   # a bug, with its traceback
-        if run.saved < run.it:
-            save_run(run)
-        lower = f"lower --batch_rays (now {cfg.batch_rays})" if doing == "a training step" else f"lower --chunk (now {cfg.chunk})"
-        what = f"out of memory: {lower}" if out_of_memory(e) else f"{type(e).__name__}: {(str(e).splitlines() or [''])[0]}"
-        raise RunError(f"iteration {run.it}: {doing} failed ({what}){resume_hint(run)}") from e
+        error = failure(run, e, doing)
+        if error is e:
+            raise
+        raise error from e
     finally:
         bar.close()
     return run.dir

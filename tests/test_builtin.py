@@ -122,6 +122,10 @@ def test_builtin_end_to_end_train_eval_render(tmp_path):
             "--device", "cpu", "--precision", "fp32", "--sampler", "uniform"]
     p = run_cli("train", *opts, cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-2000:]
+    # into a pipe, as into a log file: no progress bar redrawn, the log lines carry the progress
+    assert "\r" not in p.stderr and "it/s" not in p.stderr and len(p.stderr) < 2000, p.stderr[-2000:]
+    assert [l.split(" |")[0] for l in p.stdout.splitlines() if l.startswith("iter ") and "| VAL" not in l] == \
+        [f"iter {k:06d}" for k in range(100, 401, 100)]
     ckpt = tmp_path / "checkpoints" / "builtin" / "latest.pt"
     p = run_cli("eval", "--checkpoint", str(ckpt), cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-2000:]

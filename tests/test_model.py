@@ -17,7 +17,7 @@ from conftest import tiny_config, write_scene
 def small_net(**kw):
     torch.manual_seed(0)
     cfg = ns.Config(**{**dict(W=32, D=4, skip=1, L_pos=3, L_dir=2), **kw})
-    return ns.NeRF(cfg), cfg
+    return ns.NeRF(cfg, cfg.W), cfg
 
 
 def inputs_of(layer, run):
@@ -202,3 +202,12 @@ def test_ssim_matches_an_independent_float64_implementation():
     assert abs(ssim_float64(x32, y32, sigma=1.0) - want) > 1e-3
     assert abs(ssim_float64(x32, y32, sigma=2.0) - want) > 1e-3
     assert 0.3 < want < 0.95
+
+
+def test_the_coarse_network_takes_its_own_width_and_the_fine_one_the_paper_s():
+    widths = lambda m: {name: net.pts_layers[0].out_features for name, net in m.items()}   # noqa: E731
+    assert widths(ns.make_model(ns.Config(W=32, D=3, skip=0))) == {"coarse": 32, "fine": 32}   # 0: the paper's W
+    model = ns.make_model(ns.Config(W=32, W_coarse=8, D=3, skip=0))
+    assert widths(model) == {"coarse": 8, "fine": 32} and model["coarse"].dir_layer.out_features == 4
+    with pytest.raises(ns.UserError, match="W_coarse"):
+        ns.check_config(ns.Config(W_coarse=1))

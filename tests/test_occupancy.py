@@ -320,7 +320,7 @@ def test_volume_render_skips_the_gaps_between_given_intervals():
 
 def test_packed_evaluates_exactly_the_selected_points_in_padded_batches():
     torch.manual_seed(0)
-    net = ns.NeRF(ns.Config(W=16, D=3, skip=0, L_pos=2, L_dir=1))
+    net = ns.NeRF(ns.Config(D=3, skip=0, L_pos=2, L_dir=1), 16)
     R, N = 37, 11
     pts, viewdirs = torch.randn(R * N, 3), F.normalize(torch.randn(R, 3), dim=-1)
     flat = torch.randperm(R * N)[:300].sort().values

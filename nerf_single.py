@@ -99,13 +99,13 @@ class Config:
 # Named sets of Config overrides (--preset NAME); settings given after them on the command
 # line win. Without a preset the settings are the paper's.
 PRESETS = {
-    # lego at 100x100 for 10 minutes on a 2-core CPU: the benchmark's best (docs/results.md)
-    "cpu": dict(res=100, W=128, W_coarse=64, N_coarse=12, N_fine=24, batch_rays=512, lr=4e-3, lr_decay=8,
+    # lego at 100x100 for 10 minutes on a 2-core CPU: the benchmark's best, chosen on val (docs/results.md)
+    "cpu": dict(res=100, W=128, W_coarse=64, N_coarse=12, N_fine=24, batch_rays=512, lr=4e-3, lr_decay=12,
                 warmup_iters=30, precrop_iters=100,
                 time_budget=600.0, n_iters=10 ** 7, i_print=250, i_test=10 ** 7, i_save=2000, i_video=10 ** 7,
                 device="cpu", precision="bf16"),
     # the built-in scene at 64x64 on a CPU in about a minute: the whole loop, from nothing to a test score
-    "demo": dict(scene_dir="builtin", res=64, W=64, D=4, skip=1, N_coarse=16, N_fine=32, batch_rays=1024,
+    "demo": dict(scene_dir="builtin", holdout="test", res=64, W=64, D=4, skip=1, N_coarse=16, N_fine=32, batch_rays=1024,
                  lr=2e-3, warmup_iters=50, precrop_iters=0, occ_warmup=100, occ_res=64, n_iters=1500,
                  i_print=250, i_test=10 ** 7, i_save=500, i_video=10 ** 7, device="cpu", precision="bf16"),
 }
@@ -905,8 +905,8 @@ def start_run(cfg, resume=None):
     train_views.images, train_views.poses = train_views.images.to(device, torch.float16), train_views.poses.to(device)
     torch.manual_seed(cfg.seed)
     model = make_model(cfg).to(device)
-    nets = model if world == 1 else {name: DDP(net, device_ids=[device.index] if device.type == "cuda" else None,
-                                               ) for name, net in model.items()}
+    nets = model if world == 1 else {name: DDP(net, device_ids=[device.index] if device.type == "cuda" else None)
+                                     for name, net in model.items()}
     run = Run(cfg, device, dtype, model, nets, EMA(model, cfg.ema_decay),
               torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=(0.9, 0.999), eps=1e-7),
               torch.amp.GradScaler(device.type, enabled=dtype == torch.float16),

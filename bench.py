@@ -90,18 +90,28 @@ def probe_memory(path, batch_rays=4096, steps=2):
     if run.grid is not None:
         run.grid.load_state_dict(state["grid"])
     ns.train_step(run, state["iter"])   # allocates Adam's state
-    if run.device.type == "cuda":
-        torch.cuda.synchronize()
-        torch.cuda.reset_peak_memory_stats()
-        base = torch.cuda.memory_allocated()
-    else:   # Linux: writing 5 to clear_refs resets the peak resident set size (VmHWM)
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-        base = vm("VmRSS")
+    base = reset_peak(run.device)
     for k in range(steps):
         ns.train_step(run, state["iter"] + 1 + k)
-    peak = torch.cuda.max_memory_allocated() if run.device.type == "cuda" else vm("VmHWM")
-    return (peak - base) / 2 ** 20
+    return (peak(run.device) - base) / 2 ** 20
+
+
+def reset_peak(device):
+    """Start measuring peak memory; returns the bytes in use now (GPU memory on CUDA, the
+    resident set elsewhere)."""
+    import torch
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+        return torch.cuda.memory_allocated()
+    with open("/proc/self/clear_refs", "w") as f:   # Linux: writing 5 resets the peak resident set (VmHWM)
+        f.write("5")
+    return vm("VmRSS")
+
+
+def peak(device):
+    import torch
+    return torch.cuda.max_memory_allocated() if device.type == "cuda" else vm("VmHWM")
 
 
 def vm(field):
@@ -126,14 +136,12 @@ def probe_cost(res, W, sampler, grid_from, scene_dir, device, steps=8):
         run.grid.load_state_dict(torch.load(grid_from, map_location="cpu", weights_only=True)["grid"])
     for i in range(2):
         ns.train_step(run, 1000 + i)
-    with open("/proc/self/clear_refs", "w") as f:
-        f.write("5")
-    base_mem, t0 = vm("VmRSS"), time.perf_counter()
+    base_mem, t0 = reset_peak(run.device), time.perf_counter()
     for i in range(steps):
         ns.train_step(run, 1002 + i)
     ns.sync(run.device)
     rays_s = steps * cfg.batch_rays / (time.perf_counter() - t0)
-    mem = (vm("VmHWM") - base_mem) / 2 ** 20
+    mem = (peak(run.device) - base_mem) / 2 ** 20
     t0 = time.perf_counter()
     ns.render_image(run.model, run.holdout_views.camera, run.holdout_views.poses[0].to(run.device), cfg, run.dtype, run.grid)
     return {"res": res, "W": W, "sampler": sampler, "rays_per_s": rays_s, "step_mem_mib": mem,

@@ -943,11 +943,11 @@ def resume_run(run, path):
         run.scaler.load_state_dict(state["scaler"])
         run.it, run.train_time, run.saved = state["iter"], state["train_time"], state["iter"]
         rngs = state["rng"] if isinstance(state["rng"], list) else [state["rng"]]   # one per process
-        if len(rngs) == world:
+        if len(rngs) == world:   # the random states, CPU and device: it draws the rays it would have
             torch.set_rng_state(rngs[rank]["cpu"])
             if device.type != "cpu" and device.type in rngs[rank]:
                 getattr(torch, device.type).set_rng_state(rngs[rank][device.type])
-        else:
+        else:                    # written by another number of processes: new draws
             torch.manual_seed(cfg.seed + rank + run.it)
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise architecture_error(path, e)
@@ -1117,8 +1117,6 @@ def timed_step(run, i):
 
 def failure(run, e, doing):
     """A RunError for an exception in `doing`, after saving what was not saved yet."""
-    if doing == "a training step" and not out_of_memory(e):
-        return e   # a bug: raised as it is, with its traceback
     if run.saved < run.it:
         save_run(run)
     lower = f"lower --batch_rays (now {run.cfg.batch_rays})" if doing == "a training step" else f"lower --chunk (now {run.cfg.chunk})"
@@ -1168,10 +1166,9 @@ def train(cfg, resume=None):
     except (RunError, Stopped, KeyboardInterrupt):
         raise
     except Exception as e:
-        error = failure(run, e, doing)
-        if error is e:
-            raise
-        raise error from e
+        if doing == "a training step" and not out_of_memory(e):
+            raise   # a bug, with its traceback
+        raise failure(run, e, doing) from e
     finally:
         bar.close()
     return run.dir

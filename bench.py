@@ -85,7 +85,7 @@ def probe_memory(path, batch_rays=4096, steps=2):
     import torch
     state = torch.load(path, map_location="cpu", weights_only=True)
     cfg = ns.Config(**{**state["config"], "batch_rays": batch_rays, "out_dir": tempfile.mkdtemp(), "run_name": "probe"})
-    run = ns.start_run(cfg)
+    run = ns.Run(cfg)
     run.model.load_state_dict(state["model"])
     if run.grid is not None:
         run.grid.load_state_dict(state["grid"])
@@ -131,7 +131,7 @@ def probe_cost(res, W, sampler, grid_from, scene_dir, device, steps=8):
     base = CONFIGS["occupancy-bf16" if sampler == "occupancy" else "uniform-bf16"]
     cfg = ns.Config(**{**base, "res": res, "W": W, "scene_dir": scene_dir, "device": device,
                        "out_dir": tempfile.mkdtemp(), "run_name": "cost"})
-    run = ns.start_run(cfg)
+    run = ns.Run(cfg)
     if run.grid is not None:
         run.grid.load_state_dict(torch.load(grid_from, map_location="cpu", weights_only=True)["grid"])
     for i in range(2):

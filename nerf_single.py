@@ -3,45 +3,22 @@ for View Synthesis") in one file of PyTorch.
 
     python nerf_single.py --preset demo         # the built-in scene on a CPU: train, then test
     python data/nerf_synthetic/prepare.py lego  # download lego into data/nerf_synthetic/lego
-    python nerf_single.py                       # lego with the paper's settings (a GPU run)
-    python nerf_single.py --preset cpu          # lego at 100x100 in 10 minutes on a CPU
-    python nerf_single.py train --res 100 --W 128      # any Config field: --name value
-    python nerf_single.py train --resume checkpoints/lego/latest.pt
-    python nerf_single.py eval   --checkpoint checkpoints/lego/latest.pt
-    python nerf_single.py render --checkpoint checkpoints/lego/latest.pt --n_frames 120
-
-Top to bottom in the paper's order: Config, device and precision, rays, positional encoding,
-the MLP, volume rendering, hierarchical sampling, render_rays, the occupancy grid, data,
-EMA and the LR schedule, metrics, checkpoints, train / eval / render, the command line.
+    python nerf_single.py [--preset cpu]        # lego: the paper's settings (a GPU), or 100x100 in 10 minutes on a CPU
+    python nerf_single.py train --resume checkpoints/lego/latest.pt --n_iters 300000   # any Config field: --name value
+    python nerf_single.py eval --checkpoint checkpoints/lego/latest.pt                 # score the test views
+    python nerf_single.py render --checkpoint checkpoints/lego/latest.pt               # a 360-degree video
 """
-import argparse
-import collections
-import contextlib
-import importlib.util
-import inspect
-import io
-import json
-import math
-import os
-import shutil
-import signal
-import sys
-import threading
-import time
-import tokenize
-from copy import deepcopy
+import argparse, collections, contextlib, copy, functools, importlib.util, inspect, json, math, os, re, shutil
+import signal, sys, threading, time
 from dataclasses import asdict, dataclass, fields
-import functools
 
 import imageio.v2 as imageio
 import numpy as np
 import torch
-import torch.distributed as dist
-import torch.nn as nn
 import torch.nn.functional as F
+from torch import distributed as dist, nn
 from torch.nn.parallel import DistributedDataParallel as DDP
 from tqdm import tqdm
-
 
 # ----------------------------------------------------------------------------- Config
 @dataclass
@@ -96,14 +73,12 @@ class Config:
     i_video: int = 100_000        # iterations between 24-frame orbit videos (and at the end)
     i_save: int = 10_000          # iterations between checkpoints (and at the end)
 
-# Named sets of Config overrides (--preset NAME); settings given after them on the command
-# line win. Without a preset the settings are the paper's.
+# --preset NAME: a named set of Config overrides, under the settings given; without one, the paper's
 PRESETS = {
     # lego at 100x100 for 10 minutes on a 2-core CPU: the benchmark's best, chosen on val (docs/results.md)
-    "cpu": dict(res=100, W=128, W_coarse=64, N_coarse=12, N_fine=24, batch_rays=512, lr=4e-3, lr_decay=12,
-                warmup_iters=30, precrop_iters=100,
-                time_budget=600.0, n_iters=10 ** 7, i_print=250, i_test=10 ** 7, i_save=2000, i_video=10 ** 7,
-                device="cpu", precision="bf16"),
+    "cpu": dict(res=100, W=128, W_coarse=64, N_coarse=12, N_fine=24, batch_rays=512, lr=4e-3, lr_decay=12, warmup_iters=30,
+                precrop_iters=100, time_budget=600.0, n_iters=10 ** 7, i_print=250, i_test=10 ** 7, i_save=2000,
+                i_video=10 ** 7, device="cpu", precision="bf16"),
     # the built-in scene at 64x64 on a CPU in about a minute: the whole loop, from nothing to a test score
     "demo": dict(scene_dir="builtin", holdout="test", res=64, W=64, D=4, skip=1, N_coarse=16, N_fine=32, batch_rays=1024,
                  lr=2e-3, warmup_iters=50, precrop_iters=0, occ_warmup=100, occ_res=64, n_iters=1500,
@@ -112,6 +87,7 @@ PRESETS = {
 
 class UserError(Exception):
     """Bad input from the user: reported as one line, exit code 2, no traceback."""
+    code = 2
 
 # closed ranges; the upper ends stop a value that would exhaust memory before anything is allocated
 LIMITS = {"res": (1, 16384), "testskip": (1, None), "L_pos": (0, 30), "L_dir": (0, 30), "D": (2, 64), "W": (2, 4096), "W_coarse": (0, 4096),
@@ -124,13 +100,11 @@ CHOICES = {"holdout": ("val", "test"), "sampler": ("occupancy", "uniform"), "dev
            "precision": ("auto", "fp32", "bf16", "fp16")}
 
 def check_config(cfg):
-    """Every field's type and range, and how the fields must relate: a bad setting is one
-    line naming it, before any data is read or memory allocated."""
+    """Every field's type and range, and how fields relate: a bad setting is one line naming it."""
     for f in fields(Config):
-        v = getattr(cfg, f.name)
+        v, (lo, hi) = getattr(cfg, f.name), LIMITS.get(f.name, (None, None))
         if not (type(v) is f.type or f.type is float and type(v) is int):
             raise UserError(f"{f.name} must be {f.type.__name__}, got {v!r}")
-        lo, hi = LIMITS.get(f.name, (None, None))
         if lo is not None and not (lo <= v and (hi is None or v <= hi)):
             raise UserError(f"{f.name} must be in [{lo}, {'...' if hi is None else hi}], got {v}")
         if v not in CHOICES.get(f.name, (v,)):
@@ -143,16 +117,13 @@ def check_config(cfg):
         (0 < cfg.bound < math.inf, f"bound must be positive, got {cfg.bound}"),
         (0 <= cfg.ema_decay < 1, f"ema_decay must be in [0, 1), got {cfg.ema_decay}"),
         (0 < cfg.precrop_frac <= 1, f"precrop_frac must be in (0, 1], got {cfg.precrop_frac}"),
-        (0 <= cfg.T_min < 1, f"T_min must be in [0, 1), got {cfg.T_min}"),
-    ]:
+        (0 <= cfg.T_min < 1, f"T_min must be in [0, 1), got {cfg.T_min}")]:
         if not ok:
             raise UserError(msg)
 
-
 # ----------------------------------------------------------------------------- device and precision
 def pick_device(name):
-    """cuda, then mps, then cpu for "auto". Under torchrun, each process of a node takes the
-    GPU of its local rank, or runs on the CPU."""
+    """cuda, then mps, then cpu for "auto"; under torchrun, the GPU of the local rank, or the CPU."""
     available = {"cuda": torch.cuda.is_available(), "mps": torch.backends.mps.is_available(), "cpu": True}
     if name != "auto" and not available[name]:
         raise UserError(f"device {name!r} was asked for but is not available here")
@@ -167,8 +138,7 @@ def pick_device(name):
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 def pick_precision(name, device):
-    """The autocast dtype, or None for fp32. The MLP's matrix products run in it; the
-    encoding, volume rendering, sampling and the loss always stay in fp32."""
+    """The MLP's autocast dtype (None: fp32); encoding, rendering, sampling and the loss stay fp32."""
     return PRECISIONS[("fp16" if device.type == "cuda" else "bf16") if name == "auto" else name]
 
 def precision_name(dtype):
@@ -177,8 +147,7 @@ def precision_name(dtype):
 def autocast(device, dtype):
     return torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None)
 
-def sync(device):
-    """Wait for the device's queued work: GPU time is read from the clock only after it."""
+def sync(device):   # GPU time is read from the clock only once the queued work is done
     if device.type in ("cuda", "mps"):
         getattr(torch, device.type).synchronize()
 
@@ -196,119 +165,86 @@ def agree(values, device):
 def across_ranks(items, fn):
     """fn of each item, every process doing every world-th one; the results in order, on all."""
     rank, world = distributed()
-    mine = [fn(x) for x in items[rank::world]]
-    if world == 1:
-        return mine
-    parts = [None] * world
-    dist.all_gather_object(parts, mine)
+    parts = [[fn(x) for x in items[rank::world]]] * world
+    if world > 1:
+        dist.all_gather_object(parts, parts[0])
     return [parts[k % world][k // world] for k in range(len(items))]
-
 
 # ----------------------------------------------------------------------------- rays
 def pixel_rays(i, j, focal, center, c2w):
-    """Rays r(t) = o + t d through the centres of pixels (column i, row j). Camera space is
-    OpenGL's: x right, y up, looking down -z, so d has depth 1 along the viewing axis;
-    `c2w` [..., 4, 4] rotates and places the rays in the world."""
-    fx, fy = focal
-    cx, cy = center
-    dirs = torch.stack([(i + 0.5 - cx) / fx, -(j + 0.5 - cy) / fy, -torch.ones_like(i)], -1)
+    """Rays r(t) = o + t d through pixel centres (column i, row j); OpenGL camera axes: d is 1 deep along -z."""
+    dirs = torch.stack([(i + 0.5 - center[0]) / focal[0], -(j + 0.5 - center[1]) / focal[1], -torch.ones_like(i)], -1)
     rays_d = (c2w[..., :3, :3] @ dirs[..., None])[..., 0]
-    rays_o = c2w[..., :3, 3].expand_as(rays_d)
-    return rays_o, rays_d
+    return c2w[..., :3, 3].expand_as(rays_d), rays_d
 
 def get_rays(height, width, focal, c2w, center=None):
-    """All rays of one camera, [height, width, 3] each. `focal` is f or (fx, fy); the
-    principal point defaults to the image centre."""
+    """All rays of one camera, [height, width, 3] each; `focal` is f or (fx, fy)."""
     focal = (focal, focal) if isinstance(focal, (int, float)) else focal
-    j, i = torch.meshgrid(torch.arange(height, dtype=torch.float32, device=c2w.device),
-                          torch.arange(width, dtype=torch.float32, device=c2w.device), indexing="ij")
+    j, i = torch.meshgrid(*(torch.arange(n, dtype=torch.float32, device=c2w.device) for n in (height, width)), indexing="ij")
     return pixel_rays(i, j, focal, center or (width / 2, height / 2), c2w)
 
 def pose_spherical(theta, phi, radius):
-    """Camera-to-world of a camera on a sphere of `radius` looking at the origin, at
-    azimuth `theta` and elevation `phi` (degrees), in the Blender scenes' world frame (z up)."""
-    th, ph = math.radians(theta), math.radians(phi)
+    """Camera-to-world on a sphere of `radius` facing the origin; azimuth, elevation in degrees; z up."""
+    (ct, st), (cp, sp) = ((math.cos(math.radians(a)), math.sin(math.radians(a))) for a in (theta, phi))
     trans = torch.tensor([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, radius], [0, 0, 0, 1]], dtype=torch.float32)
-    rot_phi = torch.tensor([[1, 0, 0, 0], [0, math.cos(ph), -math.sin(ph), 0],
-                            [0, math.sin(ph), math.cos(ph), 0], [0, 0, 0, 1]], dtype=torch.float32)
-    rot_theta = torch.tensor([[math.cos(th), 0, -math.sin(th), 0], [0, 1, 0, 0],
-                              [math.sin(th), 0, math.cos(th), 0], [0, 0, 0, 1]], dtype=torch.float32)
+    rot_phi = torch.tensor([[1, 0, 0, 0], [0, cp, -sp, 0], [0, sp, cp, 0], [0, 0, 0, 1]], dtype=torch.float32)
+    rot_theta = torch.tensor([[ct, 0, -st, 0], [0, 1, 0, 0], [st, 0, ct, 0], [0, 0, 0, 1]], dtype=torch.float32)
     blender = torch.tensor([[-1, 0, 0, 0], [0, 0, 1, 0], [0, 1, 0, 0], [0, 0, 0, 1]], dtype=torch.float32)
     return blender @ rot_theta @ rot_phi @ trans
-
 
 # ----------------------------------------------------------------------------- positional encoding
 def positional_encoding(x, L):
     """gamma(x) = (x, sin(2^0 x), cos(2^0 x), ..., sin(2^{L-1} x), cos(2^{L-1} x)), [..., 3 + 6L].
-
-    The frequencies are 2^k without the paper's pi, as in the original code: scene points
-    reach |x| ~ 4, so the lowest frequency still spans the scene without wrapping. Always
-    computed in fp32: at L=10, 2^9 x needs more mantissa than bf16 or fp16 has."""
+    Frequencies 2^k without the paper's pi, as in the original code: scene points reach |x| ~ 4.
+    In fp32 always: at L=10, 2^9 x needs more mantissa than bf16 or fp16 has."""
     with torch.autocast(x.device.type, enabled=False):
         x = x.float()
-        freqs = 2.0 ** torch.arange(L, dtype=torch.float32, device=x.device)
-        xf = x[..., None, :] * freqs[:, None]                       # [..., L, 3]
-        enc = torch.stack([torch.sin(xf), torch.cos(xf)], -2)       # [..., L, 2, 3]
-        return torch.cat([x, enc.flatten(-3)], -1)
-
+        xf = x[..., None, :] * (2.0 ** torch.arange(L, dtype=torch.float32, device=x.device))[:, None]   # [..., L, 3]
+        return torch.cat([x, torch.stack([torch.sin(xf), torch.cos(xf)], -2).flatten(-3)], -1)
 
 # ----------------------------------------------------------------------------- the NeRF MLP
 class NeRF(nn.Module):
     """F(x, d) -> (c, sigma) (paper, Fig. 7): D layers of width W on gamma(x), with gamma(x)
     concatenated again after layer `skip`; sigma from the trunk alone, so it does not depend
     on the view; the colour from the trunk's features and gamma(d) through one layer of W/2."""
-
     def __init__(self, cfg, W):
         super().__init__()
         self.L_pos, self.L_dir, self.skip = cfg.L_pos, cfg.L_dir, cfg.skip
         pos_ch, dir_ch = 3 + 6 * cfg.L_pos, 3 + 6 * cfg.L_dir
-        self.pts_layers = nn.ModuleList(
-            nn.Linear(pos_ch if i == 0 else W + (pos_ch if i == cfg.skip + 1 else 0), W) for i in range(cfg.D))
+        self.pts_layers = nn.ModuleList(nn.Linear(pos_ch if i == 0 else W + (pos_ch if i == cfg.skip + 1 else 0), W) for i in range(cfg.D))
         self.sigma_layer = nn.Linear(W, 1)
         self.feature_layer = nn.Linear(W, W)
         self.dir_layer = nn.Linear(W + dir_ch, W // 2)
         self.rgb_layer = nn.Linear(W // 2, 3)
-
     def trunk(self, x):
-        g = positional_encoding(x, self.L_pos)
-        h = g
+        g = h = positional_encoding(x, self.L_pos)
         for i, layer in enumerate(self.pts_layers):
             h = F.relu(layer(h))
             if i == self.skip:
                 h = torch.cat([h, g.to(h.dtype)], -1)
         return h
-
-    def density(self, x):
-        """sigma before ReLU at points x [..., 3], without the colour branch."""
+    def density(self, x):   # sigma before ReLU at points x [..., 3], without the colour branch
         return self.sigma_layer(self.trunk(x))[..., 0]
-
     def forward(self, x, d):
-        """x: [..., 3] points; d: unit view directions broadcastable to x (one per ray is
-        enough: it is encoded once and shared by the ray's samples). Returns raw [..., 4] =
-        (rgb logits, sigma before ReLU)."""
+        """Raw [..., 4] (rgb logits, sigma before ReLU) at x [..., 3] seen along unit d (one per ray suffices)."""
         h = self.trunk(x)
-        sigma = self.sigma_layer(h)
         feature = self.feature_layer(h)
         gd = positional_encoding(d, self.L_dir).to(feature.dtype).expand(*feature.shape[:-1], -1)
-        h = F.relu(self.dir_layer(torch.cat([feature, gd], -1)))
-        return torch.cat([self.rgb_layer(h), sigma], -1)
+        rgb = self.rgb_layer(F.relu(self.dir_layer(torch.cat([feature, gd], -1))))
+        return torch.cat([rgb, self.sigma_layer(h)], -1)
 
 def make_model(cfg):
     return nn.ModuleDict({"coarse": NeRF(cfg, cfg.W_coarse or cfg.W), "fine": NeRF(cfg, cfg.W)})
-
 
 # ----------------------------------------------------------------------------- volume rendering
 DELTA_INF = 1e10   # the last sample's interval reaches to infinity (it stays in fp32: > fp16's max)
 SIGMA_MAX = 1e10   # sigma beyond this is opaque anyway; the cap keeps sigma*delta from inf*0 = NaN
 
 def intervals(z_vals, rays_d, end=None):
-    """delta_i = (t_{i+1} - t_i) |d| in world units. The last interval reaches `end` [R, 1]
-    if given, else to infinity whatever |d| is (the sentinel is appended after the scaling)."""
-    rays_d = rays_d.to(torch.promote_types(rays_d.dtype, z_vals.dtype))
-    norm = rays_d.norm(dim=-1, keepdim=True)
+    """delta_i = (t_{i+1} - t_i) |d|; the last reaches `end` [R, 1], or infinity (the sentinel is not scaled)."""
+    norm = rays_d.to(torch.promote_types(rays_d.dtype, z_vals.dtype)).norm(dim=-1, keepdim=True)
     delta = (z_vals[..., 1:] - z_vals[..., :-1]).clamp(min=0.0) * norm
-    last = (torch.full_like(delta[..., :1], DELTA_INF) if end is None
-            else (end - z_vals[..., -1:]).clamp(min=0.0) * norm)
+    last = torch.full_like(delta[..., :1], DELTA_INF) if end is None else (end - z_vals[..., -1:]).clamp(min=0.0) * norm
     return torch.cat([delta, last], -1)
 
 def volume_render(raw, z_vals, rays_d, white_bkgd=False, delta=None):
@@ -318,34 +254,26 @@ def volume_render(raw, z_vals, rays_d, white_bkgd=False, delta=None):
         alpha_i = 1 - exp(-sigma_i delta_i)
         T_i     = exp(-sum_{j<i} sigma_j delta_j) = prod_{j<i} (1 - alpha_j)
         weights = T_i alpha_i,  C = sum_i weights_i c_i  (+ (1 - sum_i weights_i) * white)
-
-    T_i is an exclusive cumulative sum in log space: exact, with no cumprod underflow and no
-    1e-10 fudge. Runs in fp32 whatever the autocast (float64 inputs stay float64). `delta`
-    [R, N] replaces intervals(z_vals, rays_d) where samples are not contiguous (the occupancy
-    sampler skips empty space). Returns (rgb_map [R, 3], depth [R]: the weighted mean of z,
-    weights [R, N])."""
+    T_i: an exclusive cumsum in log space (exact: no cumprod underflow, no 1e-10 fudge), in fp32.
+    `delta` [R, N] replaces intervals() for the occupancy sampler. Returns rgb_map, depth, weights."""
     with torch.autocast(raw.device.type, enabled=False):
         raw, z_vals = (x.to(torch.promote_types(x.dtype, torch.float32)) for x in (raw, z_vals))
         delta = intervals(z_vals, rays_d) if delta is None else delta.to(z_vals.dtype)
         sigma_delta = F.relu(raw[..., 3]).clamp(max=SIGMA_MAX) * delta
         alpha = -torch.expm1(-sigma_delta)
-        T = torch.exp(-torch.cat([torch.zeros_like(sigma_delta[..., :1]),
-                                  torch.cumsum(sigma_delta[..., :-1], -1)], -1))
+        T = torch.exp(-torch.cat([torch.zeros_like(sigma_delta[..., :1]), torch.cumsum(sigma_delta[..., :-1], -1)], -1))
         weights = T * alpha
-        rgb = torch.sigmoid(raw[..., :3])
-        rgb_map = (weights[..., None] * rgb).sum(-2)
+        rgb_map = (weights[..., None] * torch.sigmoid(raw[..., :3])).sum(-2)
         acc = weights.sum(-1)
         depth = (weights * z_vals).sum(-1) / acc.clamp(min=1e-10)
         if white_bkgd:
             rgb_map = rgb_map + (1.0 - acc[..., None])
         return rgb_map, depth, weights
 
-
 # ----------------------------------------------------------------------------- hierarchical sampling
 def sample_pdf(bins, weights, N, det=False, u=None):
-    """Draw N samples per ray from the piecewise-constant PDF that `weights` [R, B] put on
-    the intervals between `bins` [R, B+1] (paper section 5.2), by inverting its piecewise-
-    linear CDF. det=True uses evenly spaced u in [0, 1]; `u` [R, N] may be given directly."""
+    """N samples per ray from the piecewise-constant PDF `weights` [R, B] put on the intervals
+    between `bins` [R, B+1] (section 5.2), by inverse CDF at u: random, evenly spaced (det) or given."""
     if not torch.isfinite(weights).all():
         raise ValueError("sample_pdf: weights contain NaN or inf (the network's density is not finite)")
     weights = weights.float() + 1e-5          # the paper's floor: empty bins still get samples
@@ -353,69 +281,46 @@ def sample_pdf(bins, weights, N, det=False, u=None):
     cdf = torch.cat([torch.zeros_like(cdf[..., :1]), cdf / cdf[..., -1:]], -1)  # ends at exactly 1
     if u is None:
         shape = (*cdf.shape[:-1], N)
-        u = (torch.linspace(0.0, 1.0, N, device=cdf.device).expand(shape) if det
-             else torch.rand(shape, device=cdf.device))
+        u = torch.linspace(0.0, 1.0, N, device=cdf.device).expand(shape) if det else torch.rand(shape, device=cdf.device)
     return interp(u, cdf, bins)
 
 def interp(x, xp, fp):
-    """Piecewise-linear interpolation through the points (xp, fp) at x, row by row, like
-    np.interp: xp [R, K] non-decreasing, fp [R, K], x [R, N]. Beyond the ends it holds the
-    end values; on a flat stretch of xp it takes the stretch's far end."""
-    K = xp.shape[-1]
+    """np.interp row by row: through (xp, fp) [R, K] (xp non-decreasing) at x [R, N], holding the
+    end values beyond the ends; on a flat stretch of xp it takes the stretch's far end."""
     idx = torch.searchsorted(xp.contiguous(), x.contiguous(), right=True)
-    below, above = (idx - 1).clamp(0, K - 1), idx.clamp(max=K - 1)
-    x_b, x_a = xp.gather(-1, below), xp.gather(-1, above)
-    f_b, f_a = fp.gather(-1, below), fp.gather(-1, above)
+    below, above = (idx - 1).clamp(0, xp.shape[-1] - 1), idx.clamp(max=xp.shape[-1] - 1)
+    x_b, x_a, f_b, f_a = xp.gather(-1, below), xp.gather(-1, above), fp.gather(-1, below), fp.gather(-1, above)
     denom = x_a - x_b
     t = ((x - x_b) / torch.where(denom > 0, denom, torch.ones_like(denom))).clamp(0.0, 1.0)
     return f_b + t * (f_a - f_b)
 
-
 # ----------------------------------------------------------------------------- render_rays
-@dataclass
-class Segments:
-    """The stretch of each ray that samples are drawn on, in a parameter s from `near` to
-    `far` (floats or [R, 1]). For the paper's sampler s is t itself. The occupancy sampler's
-    s runs only through occupied cells and maps back to t piecewise-linearly through the
-    knots (s_knots, t_knots) [R, K]; `end` [R, 1] is where its last interval ends, in s
-    (None: at infinity, the paper's)."""
-    rays_o: torch.Tensor
-    rays_d: torch.Tensor
-    near: object
-    far: object
-    s_knots: torch.Tensor = None
-    t_knots: torch.Tensor = None
-    end: torch.Tensor = None
-
-    def t(self, s):
-        return s if self.t_knots is None else interp(s, self.s_knots, self.t_knots)
+# The stretch of each ray that samples are drawn on, in s from `near` to `far` (floats or [R, 1]): t itself for
+# the paper's sampler; the occupancy sampler's s runs only through occupied cells, mapped to t through the knots
+# (s_knots, t_knots) [R, K], and its last interval ends at `end` [R, 1] (None: at infinity, the paper's).
+Segments = collections.namedtuple("Segments", "rays_o rays_d near far s_knots t_knots end", defaults=(None,) * 3)
 
 def stratified(near, far, R, N, perturb, device):
-    """N samples on each of R rays' [near, far] (Eq. 2): evenly spaced, or with `perturb` one
-    uniform draw in each of the N bins between the evenly spaced points' midpoints."""
+    """N samples on each of R rays' [near, far] (Eq. 2): evenly spaced, or one uniform in each bin."""
     t = torch.linspace(0.0, 1.0, N, device=device)
     s = (near * (1.0 - t) + far * t).expand(R, N)
     if not perturb:
         return s
     mids = 0.5 * (s[:, 1:] + s[:, :-1])
-    lower = torch.cat([s[:, :1], mids], -1)
-    upper = torch.cat([mids, s[:, -1:]], -1)
+    lower, upper = torch.cat([s[:, :1], mids], -1), torch.cat([mids, s[:, -1:]], -1)
     return lower + (upper - lower) * torch.rand_like(s)
 
-def query_all(net, pts, viewdirs, delta):
-    """The paper's: the network at every sample, pts [R, N, 3] seen along viewdirs [R, 3]."""
+def query_all(net, pts, viewdirs, delta):   # the paper's: the network at every sample [R, N, 3], viewdirs [R, 3]
     return net(pts, viewdirs[:, None])
 
 def render_rays(coarse, fine, seg, N_coarse, N_fine, perturb=True, white_bkgd=True, query=query_all):
-    """Hierarchical volume sampling (paper section 5.2) on the rays of `seg`: the coarse
-    network on N_coarse stratified samples, N_fine more drawn from its weights by
-    sample_pdf, and the fine network on both sets. `query(net, pts, viewdirs, delta)` gives
-    a network's raw output at the samples: query_all, or the occupancy grid's. Returns per
-    ray the coarse and fine colours, the depth and the accumulated opacity."""
+    """Hierarchical volume sampling (section 5.2) on the rays of `seg`: the coarse network on
+    N_coarse stratified samples, N_fine more from its weights by sample_pdf, the fine network on
+    both sets. `query(net, pts, viewdirs, delta)`: query_all, or the occupancy grid's."""
     viewdirs = seg.rays_d / seg.rays_d.norm(dim=-1, keepdim=True)
-
     def shade(net, s):
-        t, delta = seg.t(s), intervals(s, seg.rays_d, seg.end)
+        t = s if seg.t_knots is None else interp(s, seg.s_knots, seg.t_knots)
+        delta = intervals(s, seg.rays_d, seg.end)
         pts = seg.rays_o[:, None] + seg.rays_d[:, None] * t[..., None]
         return volume_render(query(net, pts, viewdirs, delta), t, seg.rays_d, white_bkgd, delta)
 
@@ -428,105 +333,76 @@ def render_rays(coarse, fine, seg, N_coarse, N_fine, perturb=True, white_bkgd=Tr
     rgb, depth, w = shade(fine, torch.sort(torch.cat([s_c, s_f], -1), -1).values)
     return {"rgb_c": rgb_c, "rgb": rgb, "depth": depth, "acc": w.sum(-1)}
 
-
 # ----------------------------------------------------------------------------- the occupancy grid: model only what the scene needs
 def ray_box(rays_o, rays_d, bound):
-    """Entry and exit t of rays o + t d through the box [-bound, bound]^3, by the slab
-    method; t_in >= t_out where a ray misses it. A zero direction component either spans its
-    slab (-inf, inf) or misses it whole (inf, -inf), rather than dividing 0 by 0."""
+    """Entry and exit t of rays o + t d through the box [-bound, bound]^3 (slab method; a miss: t_in >= t_out; no 0/0)."""
     zero = rays_d == 0
     d = torch.where(zero, torch.ones_like(rays_d), rays_d)
     t1, t2 = (-bound - rays_o) / d, (bound - rays_o) / d
-    inf = torch.full_like(rays_d, math.inf)
-    inside = rays_o.abs() <= bound
+    inf, inside = torch.full_like(rays_d, math.inf), rays_o.abs() <= bound
     t_lo = torch.where(zero, torch.where(inside, -inf, inf), torch.minimum(t1, t2))
     t_hi = torch.where(zero, torch.where(inside, inf, -inf), torch.maximum(t1, t2))
     return t_lo.amax(-1), t_hi.amin(-1)
 
 def packed(net, pts, viewdirs, flat, N):
-    """net at the points pts[flat] ([R * N, 3] flattened, N samples per ray), as one batch,
-    padded to a multiple of 1024 points: CPU matrix kernels are built for each new shape,
-    and a different count at every step would rebuild them every time (it made training
-    steps half again slower)."""
+    """net at pts[flat] (pts [R * N, 3]: N samples a ray) as one batch padded to a multiple of
+    1024: CPU kernels are built per shape, and a new one each step made training 1.5x slower."""
     pad = torch.cat([flat, flat[-1:].expand(-len(flat) % 1024)])   # repeats of the last point
     return net(pts[pad], viewdirs[pad // N])[:len(flat)]
 
 class OccupancyGrid:
-    """cells^3 cells over the scene box, each holding a decayed running maximum of the
-    density measured at random points inside it (as Instant-NGP and NerfAcc do). A cell is
-    occupied while alpha across it, 1 - exp(-sigma * cell size), could exceed the threshold;
-    samples in other cells are not queried, their density taken as zero. Before the first
-    update every cell is occupied."""
-
+    """cells^3 cells over the scene box, each a decayed running maximum of the density measured at
+    random points in it (as Instant-NGP, NerfAcc). Occupied: alpha across it, 1 - exp(-sigma *
+    size), could exceed the threshold (all, before the first update); elsewhere sigma is 0."""
     def __init__(self, bound, cells, device):
         self.bound, self.cells = bound, cells
         self.density = torch.zeros(cells ** 3, device=device)
         self.occupied = torch.ones(cells ** 3, dtype=torch.bool, device=device)
-
     def cell(self, pts):
         ijk = ((pts + self.bound) * (self.cells / (2 * self.bound))).long().clamp(0, self.cells - 1)
         return (ijk[..., 0] * self.cells + ijk[..., 1]) * self.cells + ijk[..., 2]
-
     def lookup(self, pts):
         return self.occupied[self.cell(pts)] & (pts.abs() <= self.bound).all(-1)
-
     def march(self, rays_o, rays_d, near, far):
-        """The occupied part of each ray's segment [near, far] ([R, 1]) inside the box, read
-        at `cells` steps (about a cell each) by the cell of each step's midpoint. Returns
-        the steps' edges t [R, M+1] and the ray's occupied length up to each edge,
-        s [R, M+1]: a clock that runs only through occupied cells."""
+        """Each ray's [near, far] ([R, 1]) in `cells` steps, each occupied or not by its midpoint's
+        cell: the edges t [R, M+1] and s [R, M+1], the occupied length up to each (a clock)."""
         t = near + (far - near) * torch.linspace(0.0, 1.0, self.cells + 1, device=rays_o.device)
         mid = 0.5 * (t[:, 1:] + t[:, :-1])
         occ = self.occupied[self.cell(rays_o[:, None] + rays_d[:, None] * mid[..., None])]
         s = torch.cumsum(occ * (t[:, 1:] - t[:, :-1]), -1)
         return t, torch.cat([torch.zeros_like(s[:, :1]), s], -1)
-
     def segments(self, rays_o, rays_d, near, far):
-        """The rays that cross an occupied cell (their indices [R'], and Segments on the
-        clock s of march): the stratified and inverse-CDF samples then all land in occupied
-        space, and intervals measured on s leave out the empty stretches, whose density is
-        zero."""
+        """The rays that cross an occupied cell (indices [R']) and their Segments on march's clock
+        s: samples land in occupied space only, and intervals on s leave out the empty stretches."""
         t_in, t_out = ray_box(rays_o, rays_d, self.bound)
         t_in, t_out = t_in.clamp(min=near), t_out.clamp(max=far)
         idx = (t_in < t_out).nonzero()[:, 0]
         t_knots, s_knots = self.march(rays_o[idx], rays_d[idx], t_in[idx, None], t_out[idx, None])
         crosses = s_knots[:, -1] > 0
         idx, t_knots, s_knots = idx[crosses], t_knots[crosses], s_knots[crosses]
-        length = s_knots[:, -1:]
-        # the last interval: while the grid excludes no cell (before its first measurement)
-        # it is the paper's infinite one, so a ray's last sample may take the colour the ray
-        # lacks while the geometry forms (+0.8 dB at iteration 1250 against ending it at the
-        # box, docs/results.md); later the density beyond the last occupied cell is zero
-        end = None if self.occupied.all() else length
-        return idx, Segments(rays_o[idx], rays_d[idx], 0.0, length, s_knots, t_knots, end)
-
-    def query_occupied(self, net, pts, viewdirs, delta):
-        """Training: the network at the samples in occupied cells, packed into one batch."""
-        flat = self.lookup(pts).flatten().nonzero()[:, 0]
-        out = packed(net, pts.reshape(-1, 3), viewdirs, flat, pts.shape[1])
-        return out.new_zeros(pts.shape[0] * pts.shape[1], 4).index_copy(0, flat, out).view(*pts.shape[:2], 4)
-
-    def query_front_to_back(self, net, pts, viewdirs, delta, T_min):
-        """Rendering, without gradients: the samples in occupied cells front to back, 8 at a
-        time, on the rays still visible: a ray stops once T_i < T_min (early termination)."""
+        # the last interval: the paper's infinite one until the grid's first measurement, so a ray's
+        # last sample may take the colour it lacks while the geometry forms (+0.8 dB at iteration
+        # 1250 against ending at the box, docs/results.md); then beyond the last occupied cell sigma is 0
+        end = None if self.occupied.all() else s_knots[:, -1:]
+        return idx, Segments(rays_o[idx], rays_d[idx], 0.0, s_knots[:, -1:], s_knots, t_knots, end)
+    def query(self, net, pts, viewdirs, delta, T_min=0.0, step=None):
+        """The network at the occupied samples, packed, `step` a ray at a time (None: all), front
+        to back: a ray stops once T_i < T_min (rendering's early termination; training's is 0)."""
         R, N = pts.shape[:2]
-        occupied = self.lookup(pts)
-        raw = pts.new_zeros(R, N, 4)   # samples not queried: sigma 0, no contribution
-        log_T, log_T_min = torch.zeros(R, device=pts.device), math.log(T_min) if T_min > 0 else -math.inf
-        for k in range(0, N, 8):
-            m = occupied[:, k:k + 8] & (log_T > log_T_min)[:, None]
-            flat = m.flatten().nonzero()[:, 0]
-            if len(flat):
-                rows, cols = flat // m.shape[1], k + flat % m.shape[1]
-                raw[rows, cols] = packed(net, pts[:, k:k + 8].reshape(-1, 3), viewdirs, flat, m.shape[1]).float()
-            log_T = log_T - (F.relu(raw[:, k:k + 8, 3]) * delta[:, k:k + 8]).sum(-1)
+        step, raw = step or N, pts.new_zeros(R, N, 4)   # samples not queried: sigma 0, no contribution
+        occupied, log_T, log_T_min = self.lookup(pts), pts.new_zeros(R), math.log(T_min) if T_min > 0 else -math.inf
+        for k in range(0, N, step):
+            m = occupied[:, k:k + step] & (log_T > log_T_min)[:, None]
+            flat = m.flatten().nonzero()[:, 0]   # the network runs even on none: every weight gets its gradient
+            raw[flat // m.shape[1], k + flat % m.shape[1]] = packed(
+                net, pts[:, k:k + step].reshape(-1, 3), viewdirs, flat, m.shape[1]).float()
+            if T_min > 0:
+                log_T = log_T - (F.relu(raw[:, k:k + step, 3]) * delta[:, k:k + step]).sum(-1)
         return raw
-
     @torch.no_grad()
     def update(self, density_fn, cells, decay, thresh, rank=0, world=1, chunk=65536):
-        """Re-measure `cells` (flat indices), one uniformly random point in each. Of `world`
-        processes, each measures every world-th cell and the measurements are summed, so all
-        hold the same grid."""
+        """Re-measure `cells` (flat indices), one uniformly random point in each; each of
+        `world` processes measures every world-th cell, and all hold the summed measurements."""
         n, mine = self.cells, cells[rank::world]
         ijk = torch.stack([mine // n ** 2, mine // n % n, mine % n], -1)
         pts = (ijk + torch.rand(ijk.shape, device=ijk.device)) * (2 * self.bound / n) - self.bound
@@ -537,26 +413,20 @@ class OccupancyGrid:
             dist.all_reduce(sigma)
         self.density[cells] = torch.maximum(self.density[cells] * decay, sigma)
         alpha = -torch.expm1(-self.density * (2 * self.bound / n))
-        # below the mean too: early on, when all density is low, the grid still keeps the
-        # densest cells instead of declaring the whole scene empty; and a grid that measured
-        # nothing at all (all alpha 0) stays fully occupied, so training can still recover
+        # below the mean too: early, when all density is low, the densest cells stay rather than an
+        # empty scene; and a grid that measured nothing (all alpha 0) stays full, so training recovers
         self.occupied = alpha >= min(thresh, alpha.mean().item())
-
     def state_dict(self):
         return {"bound": self.bound, "cells": self.cells, "density": self.density, "occupied": self.occupied}
-
     def load_state_dict(self, state):
         state = {"cells": state.get("res"), **state}   # "res": the name older checkpoints give cells
         if (state["bound"], state["cells"]) != (self.bound, self.cells):
-            raise ValueError(f"grid of {state['cells']}^3 cells in +-{state['bound']}, "
-                             f"expected {self.cells}^3 in +-{self.bound}")
+            raise ValueError(f"grid of {state['cells']}^3 cells in +-{state['bound']}, not {self.cells}^3 in +-{self.bound}")
         self.density.copy_(state["density"])
         self.occupied.copy_(state["occupied"])
 
 def update_grid(grid, density_fn, it, cfg):
-    """The grid's schedule: after iteration `it`, every occ_every iterations from occ_warmup
-    on. The first update measures every cell; the later ones a random 1/64 of all cells
-    plus as many of the occupied ones (where surfaces move)."""
+    """After iteration `it`, every occ_every from occ_warmup on: all cells, then 1/64 of them plus as many occupied."""
     first = cfg.occ_warmup or cfg.occ_every
     if it < first or (it - first) % cfg.occ_every:
         return
@@ -570,29 +440,22 @@ def update_grid(grid, density_fn, it, cfg):
                            occ[torch.randint(len(occ), (k,), device=device, generator=g)] if len(occ) else occ])
     grid.update(density_fn, cells, cfg.occ_decay, cfg.occ_thresh, *distributed())
 
-
 # ----------------------------------------------------------------------------- rendering batches and images
 def render_batch(model, rays_o, rays_d, cfg, grid=None, train=False):
-    """The configured sampler on rays [R, 3]. Training draws stratified samples and, with a
-    grid, queries every occupied one; rendering (eval, videos) is deterministic and stops
-    rays early. Rays that cross no occupied cell are background, with nothing accumulated."""
+    """The configured sampler on rays [R, 3]: training's random samples, or rendering's with early stops."""
     kw = dict(N_coarse=cfg.N_coarse, N_fine=cfg.N_fine, perturb=train, white_bkgd=cfg.white_bkgd)
     if grid is None:
         return render_rays(model["coarse"], model["fine"], Segments(rays_o, rays_d, cfg.near, cfg.far), **kw)
-    query = grid.query_occupied if train else functools.partial(grid.query_front_to_back, T_min=cfg.T_min)
+    query = grid.query if train else functools.partial(grid.query, T_min=cfg.T_min, step=8)
     idx, seg = grid.segments(rays_o, rays_d, cfg.near, cfg.far)
     out = render_rays(model["coarse"], model["fine"], seg, query=query, **kw)
-    bg = 1.0 if cfg.white_bkgd else 0.0
-    full = {"rgb_c": rays_o.new_full((len(rays_o), 3), bg), "rgb": rays_o.new_full((len(rays_o), 3), bg),
-            "depth": rays_o.new_zeros(len(rays_o)), "acc": rays_o.new_zeros(len(rays_o))}
-    return {k: full[k].index_put((idx,), v.to(full[k].dtype)) for k, v in out.items()}
+    bg = 1.0 if cfg.white_bkgd else 0.0   # the colour of the rays not rendered; their depth and acc are 0
+    return {k: v.new_full((len(rays_o), *v.shape[1:]), bg if v.ndim == 2 else 0.0).index_put((idx,), v) for k, v in out.items()}
 
 @torch.no_grad()
 def render_image(model, camera, c2w, cfg, dtype, grid=None):
-    """Render the camera c2w with the intrinsics `camera`, deterministically, in chunks of
-    cfg.chunk rays. Returns rgb [H, W, 3], depth [H, W] and acc [H, W] on the CPU."""
-    rays_o, rays_d = get_rays(camera.height, camera.width, camera.focal, c2w, camera.center)
-    rays_o, rays_d = rays_o.reshape(-1, 3), rays_d.reshape(-1, 3)
+    """The view from c2w, in chunks of cfg.chunk rays: rgb [H, W, 3], depth and acc [H, W] on the CPU."""
+    rays_o, rays_d = (r.reshape(-1, 3) for r in get_rays(camera.height, camera.width, camera.focal, c2w, camera.center))
     parts = []
     with autocast(rays_o.device, dtype):
         for k in range(0, len(rays_o), cfg.chunk):
@@ -601,70 +464,39 @@ def render_image(model, camera, c2w, cfg, dtype, grid=None):
     image = torch.cat(parts).reshape(camera.height, camera.width, 5)
     return image[..., :3].clamp(0, 1), image[..., 3], image[..., 4]
 
-
 # ----------------------------------------------------------------------------- data
-DATA_DIR = "data"   # downloaded and generated scenes, relative to where the program runs
-
 # pinhole intrinsics, shared by the views of a split: image size, (fx, fy) and (cx, cy) in pixels
 Camera = collections.namedtuple("Camera", "height width focal center")
 
-@dataclass
-class Views:
-    """One split of a scene: images composited on the background, cameras, intrinsics."""
-    images: torch.Tensor   # [N, H, W, 3] float in [0, 1]
-    alphas: torch.Tensor   # [N, H, W]
-    poses: torch.Tensor    # [N, 4, 4] camera-to-world, OpenGL convention (camera looks down -z)
-    camera: Camera
-    depths: torch.Tensor = None   # [N, H, W] ground-truth z-depth (0 where alpha is 0), if the scene has it
+# one split of a scene: images [N, H, W, 3] composited on the background, alphas [N, H, W], camera-to-world
+# poses [N, 4, 4] (OpenGL axes: the camera looks down -z), the Camera, and z-depths [N, H, W] (0 where alpha is) or None
+Views = collections.namedtuple("Views", "images alphas poses camera depths", defaults=(None,))
 
 @functools.cache
 def data_script(path):
     """A script under data/ (beside this file) as a module: the scene readers and makers."""
-    spec = importlib.util.spec_from_file_location(f"data_{path.replace('/', '_')[:-3]}",
-                                                  os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", path))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    here = os.path.dirname(os.path.abspath(__file__))
+    spec = importlib.util.spec_from_file_location(f"data_{path.replace('/', '_')[:-3]}", os.path.join(here, "data", path))
+    spec.loader.exec_module(module := importlib.util.module_from_spec(spec))
     return module
 
 def load_blender(scene_dir, split, res, white_bkgd=True, skip=1):
-    """Every skip-th view of a split (read and checked by data/blender.py), straight alpha
-    composited on the background (rgb*a + bg*(1-a)) and area-downsampled to width `res`.
-    Compositing before downsampling is the premultiplied-correct order; a scene already at
-    width `res` is left untouched, so a 400x400 copy is not halved again. scene_dir
-    "builtin" is data/builtin/prepare.py's scene at width `res`, written on first use."""
+    """Every skip-th view of a split at width `res`, composited (data/blender.py); "builtin": data/builtin/prepare.py's."""
     if scene_dir == "builtin":
-        scene_dir = data_script("builtin/prepare.py").prepare(res, DATA_DIR)
+        scene_dir = data_script("builtin/prepare.py").prepare(res, "data")   # under ./data, where the program runs
     reader = data_script("blender.py")
     try:
-        scene = reader.read_split(scene_dir, split, skip)
+        images, alphas, poses, camera, depths = reader.load(scene_dir, split, res, 1.0 if white_bkgd else 0.0, skip)
     except reader.DataError as e:
         raise UserError(str(e)) from None
-    rgba = torch.from_numpy(scene["rgba"])
-    n, height, width = rgba.shape[:3]
-    if res > width:
-        raise UserError(f"res={res} is larger than the images' width {width} in {scene_dir}: no upsampling")
-    bg = 1.0 if white_bkgd else 0.0
-    x = torch.cat([rgba[..., :3] * rgba[..., 3:] + bg * (1.0 - rgba[..., 3:]), rgba[..., 3:]], -1)
-    if scene["depths"] is not None:   # averaged where the surface covers the pixel, as rendering weighs it
-        x = torch.cat([x, torch.from_numpy(scene["depths"])[..., None] * rgba[..., 3:]], -1)
-    if res != width:
-        x = F.interpolate(x.permute(0, 3, 1, 2), size=(round(height * res / width), res), mode="area").permute(0, 2, 3, 1)
-    alpha = x[..., 3]
-    depths = x[..., 4] / alpha.clamp(min=1e-6) * (alpha > 0) if x.shape[-1] > 4 else None
-    sx, sy = res / width, x.shape[1] / height   # the angle holds at any size: intrinsics scale with the image
-    camera = Camera(x.shape[1], res, (scene["focal"][0] * sx, scene["focal"][1] * sy),
-                    (scene["center"][0] * sx, scene["center"][1] * sy))
-    return Views(x[..., :3].contiguous(), alpha.contiguous(), torch.from_numpy(scene["poses"]), camera,
-                 depths.contiguous() if depths is not None else None)
+    return Views(images, alphas, poses, Camera(*camera), depths)
 
 def sample_batch(views, n, device, crop_frac=None):
-    """n random pixels from all training images (only their central crop_frac while
-    pre-cropping), with their rays made on the fly from the (image, pixel) indices."""
+    """n random pixels of the training images (of their central crop_frac, if given), and their rays."""
     n_images, height, width = views.images.shape[:3]
     img = torch.randint(n_images, (n,), device=device)
     if crop_frac is None:
-        j = torch.randint(height, (n,), device=device)
-        i = torch.randint(width, (n,), device=device)
+        j, i = torch.randint(height, (n,), device=device), torch.randint(width, (n,), device=device)
     else:
         dh, dw = max(1, int(height / 2 * crop_frac)), max(1, int(width / 2 * crop_frac))
         j = height // 2 - dh + torch.randint(2 * dh, (n,), device=device)
@@ -672,71 +504,51 @@ def sample_batch(views, n, device, crop_frac=None):
     rays_o, rays_d = pixel_rays(i.float(), j.float(), views.camera.focal, views.camera.center, views.poses[img])
     return rays_o, rays_d, views.images[img, j, i].float()
 
-
 # ----------------------------------------------------------------------------- EMA and LR schedule
 class EMA:
-    """Exponential moving average of the weights. The effective decay ramps up as
-    min(decay, (1 + n) / (10 + n)) after n updates, so a short run's average is not
-    dominated by the random initialisation (0.9999 remembers ~10k steps)."""
-
+    """Exponential moving average of the weights, with the decay ramped up as min(decay, (1 + n)
+    / (10 + n)) after n updates: a short run's is not dominated by the initialisation."""
     def __init__(self, model, decay):
-        self.decay = decay
-        self.n = 0
-        self.shadow = deepcopy(model).eval().requires_grad_(False)
-
+        self.decay, self.n = decay, 0
+        self.shadow = copy.deepcopy(model).eval().requires_grad_(False)
     @torch.no_grad()
     def update(self, model):
         self.n += 1
         d = min(self.decay, (1 + self.n) / (10 + self.n))
         for s, p in zip(self.shadow.parameters(), model.parameters()):
             s.lerp_(p.detach().float(), 1.0 - d)
-
     def state_dict(self):
         return {"n": self.n, "shadow": self.shadow.state_dict()}
-
     def load_state_dict(self, state):
         self.n = state["n"]
         self.shadow.load_state_dict(state["shadow"])
 
 def get_lr(i, cfg):
-    """Linear warm-up to cfg.lr over warmup_iters, times an exponential decay of 10x every
-    lr_decay thousand iterations (the paper's 5e-4 -> 5e-5 schedule)."""
+    """Linear warm-up to cfg.lr, times a decay of 10x every lr_decay thousand iterations (the paper's)."""
     warmup = min(1.0, (i + 1) / cfg.warmup_iters) if cfg.warmup_iters > 0 else 1.0
     return cfg.lr * warmup * 0.1 ** (i / (cfg.lr_decay * 1000))
-
 
 # ----------------------------------------------------------------------------- metrics
 def psnr(img, gt):
     return (-10.0 * torch.log10(F.mse_loss(img.float(), gt.float()))).item()
 
 def ssim(img, gt):
-    """SSIM (Wang et al., 2004) with the standard 11x11 Gaussian window, sigma 1.5,
-    K1 = 0.01, K2 = 0.03, on images in [0, 1], averaged over channels and valid pixels.
-    In float64: the variances are differences of nearly equal moments. Images smaller than
-    11 pixels use the largest odd window that fits."""
-    x = img.double().permute(2, 0, 1)[:, None]   # [3, 1, H, W]
-    y = gt.double().permute(2, 0, 1)[:, None]
-    size = min(11, x.shape[-2] - 1 + x.shape[-2] % 2, x.shape[-1] - 1 + x.shape[-1] % 2)
+    """SSIM (Wang et al., 2004): 11x11 Gaussian window, sigma 1.5 (smaller if the image is), K1 =
+    0.01, K2 = 0.03. In float64: the variances are differences of nearly equal moments."""
+    x, y = (t.double().permute(2, 0, 1)[:, None] for t in (img, gt))   # [3, 1, H, W]
+    size = min(11, *(n - 1 + n % 2 for n in x.shape[-2:]))
     g = torch.exp(-(torch.arange(size, dtype=torch.float64) - size // 2) ** 2 / (2 * 1.5 ** 2))
-    g = g / g.sum()
-    win = (g[:, None] * g[None, :])[None, None]
-
-    def blur(t):
-        return F.conv2d(t, win)
-    mu_x, mu_y = blur(x), blur(y)
-    var_x = blur(x * x) - mu_x ** 2
-    var_y = blur(y * y) - mu_y ** 2
-    cov = blur(x * y) - mu_x * mu_y
+    win = (g[:, None] * g[None, :] / g.sum() ** 2)[None, None]
+    mu_x, mu_y, xx, yy, xy = (F.conv2d(t, win) for t in (x, y, x * x, y * y, x * y))
+    var_x, var_y, cov = xx - mu_x ** 2, yy - mu_y ** 2, xy - mu_x * mu_y
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     s = ((2 * mu_x * mu_y + c1) * (2 * cov + c2)) / ((mu_x ** 2 + mu_y ** 2 + c1) * (var_x + var_y + c2))
     return s.mean().item()
 
-
 # ----------------------------------------------------------------------------- checkpoints, logs, images, video
 def write_atomic(path, write):
-    """write(f) into a temporary beside path, synced to disk, then renamed over path and the
-    folder synced: a crash leaves the old file or the new one, never half of one. The
-    temporary's name holds the process id, so two processes never share one."""
+    """write(f) to a temporary beside path (its name holds the process id: never shared),
+    synced, then renamed over path: a crash leaves the old file or the new, never half of one."""
     folder = os.path.dirname(path) or "."
     tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.tmp")
     try:
@@ -765,225 +577,173 @@ def remove_stale_temporaries(folder):
             except PermissionError:   # alive, another user's
                 pass
 
-def append_metrics(path, record):
-    if distributed()[0]:   # one log for all processes
-        return
-    with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
+def append_metrics(run, record):
+    if distributed()[0] == 0:   # one log for all processes
+        with open(os.path.join(run.dir, "metrics.jsonl"), "a") as f:
+            f.write(json.dumps({"iter": run.it, "time": run.train_time, **record}) + "\n")
 
-def trim_metrics(path, it):
-    """Drop the records after iteration `it` (and a line cut short by a crash): a resumed run
-    logs those iterations again, and each iteration appears once."""
-    keep = []
-    for line in open(path) if os.path.exists(path) else []:
-        try:
-            keep += [line] if json.loads(line)["iter"] <= it else []
-        except (ValueError, KeyError, TypeError):
-            pass
+def trim_metrics(folder, it):
+    """Drop the records after iteration `it` and lines cut short: a resumed run logs them again."""
+    path, keep = os.path.join(folder, "metrics.jsonl"), []
     if os.path.exists(path):
+        for line in open(path):
+            with contextlib.suppress(ValueError, KeyError, TypeError):
+                keep += [line] if json.loads(line)["iter"] <= it else []
         write_atomic(path, lambda f: f.write("".join(keep).encode()))
 
-def save_checkpoint(state, path, *copies):
-    """Serialize state once to path, and copy the file to each of `copies`, each atomically."""
-    write_atomic(path, lambda f: torch.save(state, f))
-    for copy in copies:
-        with open(path, "rb") as src:
-            write_atomic(copy, lambda f: shutil.copyfileobj(src, f))
-
-def load_checkpoint(path):
+def load_checkpoint(path, overrides=None):
+    """A checkpoint, and its run's own config with any overrides (from the command line), checked."""
     if not os.path.isfile(path):
         raise UserError(f"checkpoint {path} not found")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
         raise UserError(f"checkpoint {path} cannot be read ({type(e).__name__}): is it a truncated or foreign file?")
-    if not isinstance(ckpt, dict):
-        raise UserError(f"checkpoint {path} holds no mini-NeRF config (it is a {type(ckpt).__name__})")
-    return ckpt
+    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("config"), dict):
+        raise UserError(f"checkpoint {path} holds no mini-NeRF config: is it another program's?")
+    try:
+        cfg = Config(**{**ckpt["config"], **(overrides or {})})
+    except TypeError as e:   # a field this Config does not have
+        raise UserError(f"checkpoint {path} holds no mini-NeRF config ({e})")
+    check_config(cfg)
+    return ckpt, cfg
 
 def architecture_error(path, e):
     first = (str(e).splitlines() or [type(e).__name__])[0]
     return UserError(f"checkpoint {path} does not match the architecture of its config: {first}")
 
-def config_from_checkpoint(path, ckpt, overrides=None):
-    """The run's own config, plus any overrides from the command line."""
-    try:
-        cfg = Config(**ckpt["config"])
-    except (KeyError, TypeError) as e:
-        raise UserError(f"checkpoint {path} holds no mini-NeRF config ({type(e).__name__}: {e})")
-    for k, v in (overrides or {}).items():
-        setattr(cfg, k, v)
-    check_config(cfg)
-    return cfg
-
-# what eval and render start from: a run's config, its EMA networks and occupancy grid on the
-# run's device, the iteration it reached, and its precision
 Restored = collections.namedtuple("Restored", "cfg model grid iter device dtype")
 
 def restore(path, overrides=None):
-    """Rebuild a run's networks from the checkpoint's own config (so editing Config later
-    does not change how an old run is read), with its EMA weights."""
-    ckpt = load_checkpoint(path)
-    cfg = config_from_checkpoint(path, ckpt, overrides)
-    device = pick_device(cfg.device)
-    model = make_model(cfg)
+    """What eval and render start from: a run's EMA networks and grid, built from its own config, not today's Config."""
+    ckpt, cfg = load_checkpoint(path, overrides)
+    device, model = pick_device(cfg.device), make_model(cfg)
+    grid = OccupancyGrid(cfg.bound, cfg.occ_res, device) if cfg.sampler == "occupancy" else None
     try:
         model.load_state_dict(ckpt["ema"]["shadow"])
     except (KeyError, TypeError, RuntimeError) as e:
         raise architecture_error(path, e)
-    grid = None
-    if cfg.sampler == "occupancy":
-        grid = OccupancyGrid(cfg.bound, cfg.occ_res, device)
-        try:
+    try:
+        if grid is not None:
             grid.load_state_dict(ckpt["grid"])
-        except (KeyError, TypeError, ValueError) as e:
-            raise UserError(f"{path} holds no occupancy grid that fits its config ({e})")
+    except (KeyError, TypeError, ValueError) as e:
+        raise UserError(f"{path} holds no occupancy grid that fits its config ({e})")
     return Restored(cfg, model.to(device), grid, ckpt["iter"], device, pick_precision(cfg.precision, device))
 
 def to_uint8(img):
     return (img.clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy()
 
 def save_video(path, frames, fps):
-    if distributed()[0]:   # the first process writes it
-        return
-    # H.264 in yuv420p needs even sizes: repeat the last row / column of odd-sized frames
-    height, width = frames[0].shape[:2]
-    frames = [np.pad(f, ((0, height % 2), (0, width % 2), (0, 0)), mode="edge") for f in frames]
-    imageio.mimwrite(path, frames, fps=fps, quality=8, macro_block_size=1)
+    if distributed()[0] == 0:   # the first process writes it
+        height, width = frames[0].shape[:2]   # H.264 in yuv420p needs even sizes: odd ones repeat their last row / column
+        frames = [np.pad(f, ((0, height % 2), (0, width % 2), (0, 0)), mode="edge") for f in frames]
+        imageio.mimwrite(path, frames, fps=fps, quality=8, macro_block_size=1)
 
+def log(text):
+    if distributed()[0] == 0:   # one log for all processes
+        tqdm.write(text)        # above the progress bar, if there is one
+        sys.stdout.flush()      # a log file or a cluster job's output shows each line when it is written
 
 # ----------------------------------------------------------------------------- train / eval / render
 class RunError(RuntimeError):
-    """Training cannot go on (out of memory, a failing evaluation or video, a full disk): one
-    line, exit code 1; the last checkpoint stays loadable and the message says how to resume."""
+    """Training cannot go on (out of memory, a failing evaluation or video, a full disk): exit 1."""
+    code = 1
 
 class NonFiniteError(RunError):
-    pass
+    def __str__(self):
+        return super().__str__() + "; the last checkpoint on disk is finite"
 
 class Stopped(Exception):
     """SIGINT or SIGTERM stopped training after a step, with a checkpoint: exit 128 + signal."""
-
     def __init__(self, signum, message):
         super().__init__(message)
         self.code = 128 + signum
 
-@dataclass
 class Run:
-    """A training run: its settings, data, networks, optimiser and grid, and how far it is.
-    `nets` are the networks the training step calls: under torchrun, the model's wrapped in
-    DistributedDataParallel, which averages their gradients over the processes."""
-    cfg: Config
-    device: torch.device
-    dtype: object
-    model: nn.ModuleDict
-    nets: dict
-    ema: EMA
-    opt: torch.optim.Optimizer
-    scaler: torch.amp.GradScaler
-    grid: OccupancyGrid
-    train_views: Views
-    holdout_views: Views
-    dir: str
-    it: int = 0
-    train_time: float = 0.0
-    saved: int = -1   # the iteration of the newest checkpoint on disk
-
-def start_run(cfg, resume=None):
-    """A run ready to train: fresh, or exactly where the checkpoint `resume` stopped (with
-    the process count it was written with; with another, its rays are drawn anew)."""
-    check_config(cfg)
-    rank, world = distributed()
-    if cfg.batch_rays % world:
-        raise UserError(f"batch_rays ({cfg.batch_rays}) is the batch of all {world} processes together: "
-                        f"it must divide by {world}")
-    device = pick_device(cfg.device)
-    dtype = pick_precision(cfg.precision, device)
-    train_views = load_blender(cfg.scene_dir, "train", cfg.res, cfg.white_bkgd)
-    holdout_views = load_blender(cfg.scene_dir, cfg.holdout, cfg.res, cfg.white_bkgd, skip=cfg.testskip)
-    # the training images are held once, in half precision; rays are made per batch from
-    # (image, pixel) indices rather than cached for every pixel
-    train_views.images, train_views.poses = train_views.images.to(device, torch.float16), train_views.poses.to(device)
-    torch.manual_seed(cfg.seed)
-    model = make_model(cfg).to(device)
-    nets = model if world == 1 else {name: DDP(net, device_ids=[device.index] if device.type == "cuda" else None)
-                                     for name, net in model.items()}
-    run = Run(cfg, device, dtype, model, nets, EMA(model, cfg.ema_decay),
-              torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=(0.9, 0.999), eps=1e-7),
-              torch.amp.GradScaler(device.type, enabled=dtype == torch.float16),
-              OccupancyGrid(cfg.bound, cfg.occ_res, device) if cfg.sampler == "occupancy" else None,
-              train_views, holdout_views, os.path.join(cfg.out_dir, cfg.run_name or os.path.basename(os.path.normpath(cfg.scene_dir))))
-    torch.manual_seed(cfg.seed + rank)   # each process draws its own rays
-    if resume:
-        resume_run(run, resume)
-    else:   # a new run never overwrites one that saved a checkpoint
-        held = sorted(f for f in os.listdir(run.dir) if f == "latest.pt" or f.startswith("ckpt_")) \
-            if os.path.isdir(run.dir) else []
-        if held:
-            raise UserError(f"{run.dir} already holds a run: continue it with --resume "
-                            f"{os.path.join(run.dir, held[-1])}, or give this one another --run_name")
-        if rank == 0:
-            trim_metrics(os.path.join(run.dir, "metrics.jsonl"), 0)   # the log of a run that never saved
-    os.makedirs(run.dir, exist_ok=True)
-    return run
-
-def resume_run(run, path):
-    """Put the run where the checkpoint `path` stopped, in the folder that holds it (wherever
-    that is now): weights, EMA, optimiser, scaler, grid and, with the process count it was
-    written with, every process's random states (else its rays are drawn anew)."""
-    cfg, device, (rank, world) = run.cfg, run.device, distributed()
-    run.dir = os.path.dirname(path) or "."
-    cfg.out_dir, cfg.run_name = os.path.dirname(os.path.abspath(run.dir)), os.path.basename(os.path.abspath(run.dir))
-    state = load_checkpoint(path)
-    try:
-        if run.grid is not None:
-            run.grid.load_state_dict(state["grid"])
-        run.model.load_state_dict(state["model"])
-        run.ema.load_state_dict(state["ema"])
-        run.opt.load_state_dict(state["optimizer"])
-        run.scaler.load_state_dict(state["scaler"])
-        run.it, run.train_time, run.saved = state["iter"], state["train_time"], state["iter"]
-        rngs = state["rng"] if isinstance(state["rng"], list) else [state["rng"]]   # one per process
-        if len(rngs) == world:   # the random states, CPU and device: it draws the rays it would have
-            torch.set_rng_state(rngs[rank]["cpu"])
-            if device.type != "cpu" and device.type in rngs[rank]:
-                getattr(torch, device.type).set_rng_state(rngs[rank][device.type])
-        else:                    # written by another number of processes: new draws
-            torch.manual_seed(cfg.seed + rank + run.it)
-    except (KeyError, TypeError, ValueError, RuntimeError) as e:
-        raise architecture_error(path, e)
-    if rank == 0:
-        remove_stale_temporaries(run.dir)
-        trim_metrics(os.path.join(run.dir, "metrics.jsonl"), run.it)
-
-def save_run(run):
-    """A checkpoint of the whole run at its iteration, and latest.pt a copy of it, written by
-    the first process; every process's random states go in it."""
-    params = list(run.model.parameters()) + list(run.ema.shadow.parameters())
-    if not all(torch.isfinite(p).all() for p in params):
-        raise NonFiniteError(f"iteration {run.it}: non-finite weights, checkpoint not written")
-    rng = across_ranks(list(range(distributed()[1])), lambda _: {"cpu": torch.get_rng_state(), **(   # one per process
-        {run.device.type: getattr(torch, run.device.type).get_rng_state()} if run.device.type != "cpu" else {})})
-    path = os.path.join(run.dir, f"ckpt_{run.it:06d}.pt")
-    if distributed()[0] == 0:
-        state = {"iter": run.it, "train_time": run.train_time, "config": asdict(run.cfg), "model": run.model.state_dict(),
-                 "ema": run.ema.state_dict(), "optimizer": run.opt.state_dict(), "scaler": run.scaler.state_dict(),
-                 "rng": rng, **({"grid": run.grid.state_dict()} if run.grid is not None else {})}
+    """A training run: settings, data, networks, optimiser, grid and progress (`saved`: the newest checkpoint's
+    iteration). `nets` are what the step calls: under torchrun, DDP wrappers that average the gradients."""
+    def __init__(self, cfg, resume=None):
+        """A fresh run, or the one of the checkpoint `resume` where it stopped."""
+        check_config(cfg)
+        rank, world = distributed()
+        if cfg.batch_rays % world:   # the batch of all processes together
+            raise UserError(f"batch_rays must divide by the {world} processes, got {cfg.batch_rays}")
+        self.cfg, self.device = cfg, pick_device(cfg.device)
+        self.dtype = pick_precision(cfg.precision, self.device)
+        views = load_blender(cfg.scene_dir, "train", cfg.res, cfg.white_bkgd)
+        # the training images held once, in half precision; rays made per batch, not cached per pixel
+        self.train_views = views._replace(images=views.images.to(self.device, torch.float16), poses=views.poses.to(self.device))
+        self.holdout_views = load_blender(cfg.scene_dir, cfg.holdout, cfg.res, cfg.white_bkgd, skip=cfg.testskip)
+        torch.manual_seed(cfg.seed)
+        self.model = make_model(cfg).to(self.device)
+        self.nets = self.model if world == 1 else {name: DDP(net, device_ids=[self.device.index] if self.device.type == "cuda"
+                                                            else None) for name, net in self.model.items()}
+        self.ema = EMA(self.model, cfg.ema_decay)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr, betas=(0.9, 0.999), eps=1e-7)
+        self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.dtype == torch.float16)
+        self.grid = OccupancyGrid(cfg.bound, cfg.occ_res, self.device) if cfg.sampler == "occupancy" else None
+        self.dir = os.path.join(cfg.out_dir, cfg.run_name or os.path.basename(os.path.normpath(cfg.scene_dir)))
+        self.it, self.train_time, self.saved = 0, 0.0, -1
+        torch.manual_seed(cfg.seed + rank)   # each process draws its own rays
+        if resume:
+            self.resume(resume)
+        else:   # a new run never overwrites one that saved a checkpoint
+            held = sorted(f for f in (os.listdir(self.dir) if os.path.isdir(self.dir) else []) if f == "latest.pt" or f.startswith("ckpt_"))
+            if held:
+                raise UserError(f"{self.dir} already holds a run: continue it with --resume "
+                                f"{os.path.join(self.dir, held[-1])}, or give this one another --run_name")
+        os.makedirs(self.dir, exist_ok=True)
+        if rank == 0:   # the log after the checkpoint (all of it, for a new run) goes, and dead processes' temporaries
+            remove_stale_temporaries(self.dir)
+            trim_metrics(self.dir, self.it)
+    def resume(self, path):
+        """Where `path` stopped, in its folder: weights, EMA, optimiser, scaler, grid, random states."""
+        (rank, world), device = distributed(), self.device
+        self.dir = os.path.dirname(path) or "."
+        self.cfg.out_dir, self.cfg.run_name = os.path.split(os.path.abspath(self.dir))
+        state, _ = load_checkpoint(path, asdict(self.cfg))   # with this run's config, checked already
         try:
-            save_checkpoint(state, path, os.path.join(run.dir, "latest.pt"))
-        except OSError as e:   # a full disk or a read-only folder: the newest checkpoint is intact
-            raise RunError(f"iteration {run.it}: cannot write {path} ({e.strerror or e}){resume_hint(run)}") from None
-    run.saved = run.it
-
-def resume_hint(run):
-    if run.saved < 0:
-        return "; no checkpoint was written yet"
-    return (f"; {os.path.join(run.dir, 'latest.pt')} holds iteration {run.saved}: resume with "
-            f"python nerf_single.py train --resume {os.path.join(run.dir, 'latest.pt')}")
+            if self.grid is not None:
+                self.grid.load_state_dict(state["grid"])
+            for part, key in ((self.model, "model"), (self.ema, "ema"), (self.opt, "optimizer"), (self.scaler, "scaler")):
+                part.load_state_dict(state[key])
+            self.it, self.train_time, self.saved = state["iter"], state["train_time"], state["iter"]
+            rngs = state["rng"] if isinstance(state["rng"], list) else [state["rng"]]   # one per process
+            if len(rngs) == world:   # the random states, CPU and device: it draws the rays it would have
+                torch.set_rng_state(rngs[rank]["cpu"])
+                if device.type != "cpu" and device.type in rngs[rank]:
+                    getattr(torch, device.type).set_rng_state(rngs[rank][device.type])
+            else:                    # written by another number of processes: new draws
+                torch.manual_seed(self.cfg.seed + rank + self.it)
+        except (KeyError, TypeError, ValueError, RuntimeError) as e:
+            raise architecture_error(path, e)
+    def save(self):
+        """ckpt_<iter>.pt of the whole run, and latest.pt a copy of it, by the first process."""
+        if not all(torch.isfinite(p).all() for p in [*self.model.parameters(), *self.ema.shadow.parameters()]):
+            raise NonFiniteError(f"iteration {self.it}: non-finite weights, checkpoint not written")
+        device = self.device.type
+        rng = across_ranks(list(range(distributed()[1])), lambda _: {   # one per process
+            "cpu": torch.get_rng_state(), **({device: getattr(torch, device).get_rng_state()} if device != "cpu" else {})})
+        path, latest = os.path.join(self.dir, f"ckpt_{self.it:06d}.pt"), os.path.join(self.dir, "latest.pt")
+        if distributed()[0] == 0:
+            state = {"iter": self.it, "train_time": self.train_time, "config": asdict(self.cfg), "rng": rng,
+                     "model": self.model.state_dict(), "ema": self.ema.state_dict(), "optimizer": self.opt.state_dict(),
+                     "scaler": self.scaler.state_dict(), **({"grid": self.grid.state_dict()} if self.grid is not None else {})}
+            try:
+                write_atomic(path, lambda f: torch.save(state, f))
+                with open(path, "rb") as src:
+                    write_atomic(latest, lambda f: shutil.copyfileobj(src, f))
+            except OSError as e:   # a full disk or a read-only folder: the newest checkpoint is intact
+                raise RunError(f"iteration {self.it}: cannot write {path} ({e.strerror or e}){self.hint()}") from None
+        self.saved = self.it
+    def hint(self):
+        latest = os.path.join(self.dir, "latest.pt")
+        return (f"; {latest} holds iteration {self.saved}: resume with python nerf_single.py train --resume {latest}"
+                if self.saved >= 0 else "; no checkpoint was written yet")
 
 def train_step(run, i):
-    """Iteration i: one step of Adam on L = |C_c - C|^2 + |C_f - C|^2 (Eq. 6, means over a
-    batch of random rays; under torchrun each process renders its share of the batch).
-    Returns (loss, fine loss, lr)."""
+    """Iteration i: one step of Adam on L = |C_c - C|^2 + |C_f - C|^2 (Eq. 6, means over a batch
+    of random rays, each process its share). Returns (loss, fine loss, lr)."""
     cfg = run.cfg
     lr = get_lr(i, cfg)
     for g in run.opt.param_groups:
@@ -1011,13 +771,9 @@ def train_step(run, i):
     return loss, loss_f, lr
 
 def evaluate(model, views, cfg, dtype, grid=None, image_dir=None):
-    """PSNR and SSIM of deterministic renders against held-out views and, where the views
-    have ground-truth depth, the mean absolute z-depth error on the pixels whose
-    ground-truth alpha is above 0.5 (the surface covers most of the pixel: elsewhere depth
-    is undefined or mixed). With image_dir, also writes prediction | ground truth | depth
-    side by side for each view. Under torchrun the processes share the views."""
+    """PSNR, SSIM and, with ground-truth depth, the mean z-depth error where its alpha > 0.5, of
+    renders of views (shared by the processes); with image_dir, prediction | truth | depth PNGs."""
     device = next(model.parameters()).device
-
     def score(k):
         t0 = time.perf_counter()
         rgb, depth, acc = render_image(model, views.camera, views.poses[k].to(device), cfg, dtype, grid)
@@ -1031,66 +787,50 @@ def evaluate(model, views, cfg, dtype, grid=None, image_dir=None):
             imageio.imwrite(os.path.join(image_dir, f"r_{k * cfg.testskip:03d}.png"), to_uint8(side))
         return view
     per_view = across_ranks(list(range(len(views.poses))), score)
-    mean = {m: float(np.mean([v[m] for v in per_view])) for m in ("psnr", "ssim", "seconds")}
-    result = {"psnr": mean["psnr"], "ssim": mean["ssim"], "seconds_per_image": mean["seconds"], "views": per_view}
+    result = {m: float(np.mean([v[m] for v in per_view])) for m in ("psnr", "ssim")}
+    result.update(seconds_per_image=float(np.mean([v["seconds"] for v in per_view])))
     if any("depth_mae" in v for v in per_view):
         result["depth_mae"] = float(np.mean([v["depth_mae"] for v in per_view if "depth_mae" in v]))
-    return result
+    return {**result, "views": per_view}
 
 def result_text(result):
     depth = f" | depth error {result['depth_mae']:.3f}" if "depth_mae" in result else ""
     return f"PSNR {result['psnr']:.2f} dB | SSIM {result['ssim']:.4f}{depth} | {result['seconds_per_image']:.2f} s/image"
 
 def orbit(model, camera, cfg, dtype, n_frames, grid=None):
-    """A 360-degree orbit at elevation -30 degrees, radius 4, as uint8 frames (under
-    torchrun the processes share them)."""
+    """A 360-degree orbit at elevation -30 degrees, radius 4, as uint8 frames."""
     device = next(model.parameters()).device
     return across_ranks(list(np.linspace(-180.0, 180.0, n_frames + 1)[:-1]), lambda theta: to_uint8(render_image(
         model, camera, pose_spherical(float(theta), -30.0, 4.0).to(device), cfg, dtype, grid)[0]))
 
 def log_progress(run, losses, loss, lr, rays_s, background):
-    """A log line and a metrics.jsonl record; at collapse_check, a warning if the train
-    PSNR is still no better than predicting only the background."""
-    cfg = run.cfg
+    """A log line and metrics record; at collapse_check, a warning if training fits only the background."""
     train_psnr = float(np.mean([-10.0 * math.log10(max(x, 1e-10)) for x in losses]))
     occupied = {"occupied": run.grid.occupied.float().mean().item()} if run.grid is not None else {}
     log(f"iter {run.it:06d} | loss {loss:.4f} | train-batch psnr {train_psnr:.2f} dB | lr {lr:.2e} | "
         f"{run.train_time:.0f}s | {rays_s:.0f} rays/s" + (f" | {occupied['occupied']:.1%} of cells occupied" if occupied else ""))
-    append_metrics(os.path.join(run.dir, "metrics.jsonl"), {"iter": run.it, "time": run.train_time, "loss": loss,
-                                                            "train_psnr": train_psnr, "lr": lr, **occupied})
-    if cfg.collapse_check <= run.it < cfg.collapse_check + cfg.i_print and train_psnr < background + 1.0:
-        log(f"warning: train PSNR {train_psnr:.2f} dB after {run.it} iterations is at the background-only "
-            f"level ({background:.2f} dB): the scene may have collapsed to empty space; try a longer "
-            f"--precrop_iters or a different --seed")
+    append_metrics(run, {"loss": loss, "train_psnr": train_psnr, "lr": lr, **occupied})
+    if run.cfg.collapse_check <= run.it < run.cfg.collapse_check + run.cfg.i_print and train_psnr < background + 1.0:
+        log(f"warning: train PSNR {train_psnr:.2f} dB after {run.it} iterations is at the background-only level "
+            f"({background:.2f} dB): the scene may have collapsed to empty space; try a longer --precrop_iters or another --seed")
 
 def log_holdout(run):
-    """The EMA weights scored on the held-out views: a log line and a metrics.jsonl record
-    (val_psnr, val_ssim, ... or test_psnr, ...)."""
+    """The EMA weights scored on the held-out views: a log line, and val_psnr ... (or test_) records."""
     split, result = run.cfg.holdout, evaluate(run.ema.shadow, run.holdout_views, run.cfg, run.dtype, run.grid)
     log(f"iter {run.it:06d} | {split.upper()} {result_text(result)} (EMA weights, {len(run.holdout_views.poses)} {split} views)")
-    append_metrics(os.path.join(run.dir, "metrics.jsonl"),
-                   {"iter": run.it, "time": run.train_time, f"{split}_psnr": result["psnr"], f"{split}_ssim": result["ssim"],
-                    "seconds_per_image": result["seconds_per_image"],
-                    **({f"{split}_depth_mae": result["depth_mae"]} if "depth_mae" in result else {})})
-
-def log(text):
-    if distributed()[0] == 0:   # one log for all processes
-        tqdm.write(text)        # above the progress bar, if there is one
-        sys.stdout.flush()      # a log file or a cluster job's output shows each line when it is written
+    append_metrics(run, {f"{split}_{k}" if k != "seconds_per_image" else k: v for k, v in result.items() if k != "views"})
 
 @contextlib.contextmanager
 def stop_signals(stop):
-    """SIGINT and SIGTERM ask training to stop after the current step (`stop` gets the
-    signal); a second one stops at once, saving nothing more (not under torchrun, whose
-    launcher passes a signal on to its processes)."""
+    """SIGINT, SIGTERM: stop after this step (`stop` gets the signal); a second stops at once (not under torchrun)."""
     def ask(signum, frame):
         if stop and not dist.is_initialized():
             raise KeyboardInterrupt
         stop.append(signum)
         if distributed()[0] == 0:   # os.write: a print could be the one this signal interrupted
             os.write(2, f"{signal.Signals(signum).name}: stopping after this step, with a checkpoint\n".encode())
-    main_thread = threading.current_thread() is threading.main_thread()
-    old = {sig: signal.signal(sig, ask) for sig in (signal.SIGINT, signal.SIGTERM)} if main_thread else {}
+    old = ({sig: signal.signal(sig, ask) for sig in (signal.SIGINT, signal.SIGTERM)}
+           if threading.current_thread() is threading.main_thread() else {})   # signals reach the main thread only
     try:
         yield
     finally:
@@ -1118,21 +858,18 @@ def timed_step(run, i):
 def failure(run, e, doing):
     """A RunError for an exception in `doing`, after saving what was not saved yet."""
     if run.saved < run.it:
-        save_run(run)
+        run.save()
     lower = f"lower --batch_rays (now {run.cfg.batch_rays})" if doing == "a training step" else f"lower --chunk (now {run.cfg.chunk})"
     what = f"out of memory: {lower}" if out_of_memory(e) else f"{type(e).__name__}: {(str(e).splitlines() or [''])[0]}"
-    return RunError(f"iteration {run.it}: {doing} failed ({what}){resume_hint(run)}")
+    return RunError(f"iteration {run.it}: {doing} failed ({what}){run.hint()}")
 
 def train(cfg, resume=None):
-    """Train from scratch or resume; log, save, test and film on the way. Returns the run's
-    folder. Whatever stops it (a signal, a failing evaluation, running out of memory), the
-    iterations since the last checkpoint are saved first."""
-    run = start_run(cfg, resume)
-    bg = 1.0 if cfg.white_bkgd else 0.0
-    background = psnr(torch.full_like(run.train_views.images, bg), run.train_views.images)
-    log(f"mini-NeRF | {run.device.type} {precision_name(run.dtype)} | {cfg.sampler} sampler | "
-        f"{len(run.train_views.poses)} train views {run.train_views.camera.width}x{run.train_views.camera.height} | "
-        f"{len(run.holdout_views.poses)} {cfg.holdout} views | run dir {run.dir}")
+    """Train, log, save, test and film; whatever stops it, what was not saved is saved first."""
+    run = Run(cfg, resume)
+    background = psnr(torch.full_like(run.train_views.images, 1.0 if cfg.white_bkgd else 0.0), run.train_views.images)
+    views, camera = run.train_views, run.train_views.camera
+    log(f"mini-NeRF | {run.device.type} {precision_name(run.dtype)} | {cfg.sampler} sampler | {len(views.poses)} train views "
+        f"{camera.width}x{camera.height} | {len(run.holdout_views.poses)} {cfg.holdout} views | run dir {run.dir}")
     start, start_time, losses, stop, doing = run.it, run.train_time, [], [], "a training step"
     bar = tqdm(range(run.it, cfg.n_iters), initial=run.it, total=cfg.n_iters, dynamic_ncols=True,
                disable=not sys.stderr.isatty() or distributed()[0] > 0)   # in a log file, the log lines carry the progress
@@ -1150,9 +887,9 @@ def train(cfg, resume=None):
                     log_progress(run, losses, loss.item(), lr, rays_s, background)
                     losses = []
                 if run.it % cfg.i_save == 0 or last or signum:   # the checkpoint first: nothing after it can lose it
-                    save_run(run)
+                    run.save()
                 if signum:
-                    raise Stopped(signum, f"{signal.Signals(signum).name} at iteration {run.it}{resume_hint(run)}")
+                    raise Stopped(signum, f"{signal.Signals(signum).name} at iteration {run.it}{run.hint()}")
                 if run.it % cfg.i_test == 0 or last:
                     doing = f"the {cfg.holdout} evaluation"
                     log_holdout(run)
@@ -1163,11 +900,9 @@ def train(cfg, resume=None):
                 if out_of_time:
                     log(f"time budget of {cfg.time_budget:.0f}s of training reached at iteration {run.it}")
                     break
-    except (RunError, Stopped, KeyboardInterrupt):
-        raise
     except Exception as e:
-        if doing == "a training step" and not out_of_memory(e):
-            raise   # a bug, with its traceback
+        if isinstance(e, (RunError, Stopped)) or doing == "a training step" and not out_of_memory(e):
+            raise   # ours, or a bug (with its traceback)
         raise failure(run, e, doing) from e
     finally:
         bar.close()
@@ -1181,8 +916,7 @@ def run_eval(path, overrides=None):
     result = evaluate(r.model, views, r.cfg, r.dtype, r.grid, image_dir)
     result.update(checkpoint=path, iter=r.iter, device=r.device.type, precision=precision_name(r.dtype))
     if distributed()[0] == 0:
-        with open(os.path.join(image_dir, "results.json"), "w") as f:
-            json.dump(result, f, indent=1)
+        write_atomic(os.path.join(image_dir, "results.json"), lambda f: f.write(json.dumps(result, indent=1).encode()))
     log(f"test {result_text(result)} | {len(views.poses)} views -> {image_dir}")
     return result
 
@@ -1197,98 +931,67 @@ def run_render(path, overrides=None, n_frames=120, fps=30):
     log(f"wrote {video} ({n_frames} frames at {fps} fps)")
     return video
 
-
 # ----------------------------------------------------------------------------- command line
 class ArgumentParser(argparse.ArgumentParser):
     def error(self, message):   # one line and exit code 2, like every other user error
         raise UserError(message)
 
 def bool_value(text):
-    value = {"1": True, "true": True, "yes": True, "on": True, "0": False, "false": False, "no": False,
-             "off": False}.get(text.lower())
-    if value is None:
+    if text.lower() not in ("1", "true", "yes", "on", "0", "false", "no", "off"):
         raise argparse.ArgumentTypeError(f"expects true or false, got {text!r}")
-    return value
+    return text.lower() in ("1", "true", "yes", "on")
 
-COMMANDS = {   # name: (what it does, its own options)
-    "train": ("train from scratch (also what no command means), or resume",
-              [("--resume", dict(metavar="PATH", help="continue the run of this checkpoint")),
-               ("--preset", dict(choices=PRESETS, help="a named set of settings, under the ones given"))]),
-    "eval": ("score a checkpoint on the test views", [("--checkpoint", dict(metavar="PATH", required=True))]),
-    "render": ("a 360-degree orbit video of a checkpoint",
-               [("--checkpoint", dict(metavar="PATH", required=True)), ("--n_frames", dict(type=int, default=120)),
-                ("--fps", dict(type=int, default=30))]),
-}
-
-def build_parser():
-    """The commands and their options, and every Config field as --name value, with the
-    field's comment in this file as its help: one list, not two."""
-    source = io.StringIO(inspect.getsource(Config)).readline
-    comments = {tok.line.split(":")[0].strip(): tok.string.lstrip("# ")
-                for tok in tokenize.generate_tokens(source) if tok.type == tokenize.COMMENT}
+def parse_args(argv):
+    """(command, its options, Config overrides); no command is train. Config's comments are the options' help."""
+    if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help")):
+        argv = ["train", *argv]
+    comments = dict(re.findall(r"^ +(\w+): \w+ = .+?# (.+)$", inspect.getsource(Config), re.M))
     parser = ArgumentParser(prog="nerf_single.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     commands = parser.add_subparsers(dest="command", required=True)
-    for name, (about, options) in COMMANDS.items():
-        sub = commands.add_parser(name, help=about, description=about)
-        for flag, kw in options:
-            sub.add_argument(flag, **kw)
+    subs = {name: commands.add_parser(name, help=about, description=about) for name, about in [
+        ("train", "train from scratch (also what no command means), or resume"),
+        ("eval", "score a checkpoint on the test views"), ("render", "a 360-degree orbit video of a checkpoint")]}
+    subs["train"].add_argument("--resume", metavar="PATH", help="continue the run of this checkpoint")
+    subs["train"].add_argument("--preset", choices=PRESETS, help="a named set of settings, under the ones given")
+    for name in ("eval", "render"):
+        subs[name].add_argument("--checkpoint", metavar="PATH", required=True)
+    subs["render"].add_argument("--n_frames", type=int, default=120)
+    subs["render"].add_argument("--fps", type=int, default=30)
+    for sub in subs.values():
         group = sub.add_argument_group("settings: the fields of Config (on top of a checkpoint's own)")
         for f in fields(Config):
             group.add_argument(f"--{f.name}", type=bool_value if f.type is bool else f.type, default=argparse.SUPPRESS,
                                metavar=f.type.__name__.upper(), help=f"{comments[f.name]} [{f.default!r}]".replace("%", "%%"))
-    return parser
-
-def parse_args(argv):
-    """(command, its options, Config overrides) from the command line; no command is train."""
-    if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help")):
-        argv = ["train", *argv]
-    args = vars(build_parser().parse_args(argv))
-    names = {f.name for f in fields(Config)}
-    command = args.pop("command")
-    overrides = {k: v for k, v in args.items() if k in names}
-    return command, {k: v for k, v in args.items() if k not in names and v is not None}, overrides
+    args, names = vars(parser.parse_args(argv)), {f.name for f in fields(Config)}
+    return (args.pop("command"), {k: v for k, v in args.items() if k not in names and v is not None},
+            {k: v for k, v in args.items() if k in names})
 
 def main(argv=None):
-    """Run a command; the exit code says how it ended. Under torchrun (RANK is set) each
-    process joins the group first, gloo on the CPU and NCCL on CUDA GPUs."""
+    """Run a command; the exit code says how it ended. Under torchrun, join the group first."""
     if "RANK" in os.environ and not dist.is_initialized():
         dist.init_process_group("cpu:gloo,cuda:nccl" if dist.is_nccl_available() else "gloo")
+    rank = distributed()[0]
     try:
-        return run_command(sys.argv[1:] if argv is None else list(argv))
+        command, opts, overrides = parse_args(sys.argv[1:] if argv is None else list(argv))
+        if command == "eval":
+            run_eval(opts["checkpoint"], overrides)
+        elif command == "render":
+            run_render(opts["checkpoint"], overrides, opts["n_frames"], opts["fps"])
+        elif "resume" in opts:   # a resumed run keeps its own config, plus any overrides
+            if "preset" in opts:
+                raise UserError("--preset is for a new run: a resumed run keeps the settings of its checkpoint")
+            train(load_checkpoint(opts["resume"], overrides)[1], opts["resume"])
+        else:
+            train(Config(**{**PRESETS.get(opts.get("preset"), {}), **overrides}))
+        return 0
+    except (UserError, RunError, Stopped) as e:
+        if rank == 0 or type(e) is RunError:   # an agreed outcome is said once; a RunError may be this process's alone
+            what = {UserError: "error", Stopped: "stopped"}.get(type(e), f"error: {f'process {rank}: ' if rank else ''}training stopped")
+            print(f"{what}: {e}", file=sys.stderr)
+        return e.code
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()
-
-def run_command(argv):
-    rank = distributed()[0]
-    say = functools.partial(print, file=sys.stderr) if rank == 0 else lambda *a: None   # agreed outcomes: once
-    try:
-        command, opts, overrides = parse_args(argv)
-        if command == "train":
-            if "resume" in opts:    # a resumed run keeps its own config, plus any overrides
-                if "preset" in opts:
-                    raise UserError("--preset is for a new run: a resumed run keeps the settings of its checkpoint")
-                cfg = config_from_checkpoint(opts["resume"], load_checkpoint(opts["resume"]), overrides)
-            else:
-                cfg = Config(**{**PRESETS.get(opts.get("preset"), {}), **overrides})
-            train(cfg, resume=opts.get("resume"))
-        elif command == "eval":
-            run_eval(opts["checkpoint"], overrides)
-        else:
-            run_render(opts["checkpoint"], overrides, opts["n_frames"], opts["fps"])
-    except UserError as e:
-        say(f"error: {e}")
-        return 2
-    except NonFiniteError as e:
-        say(f"error: training stopped: {e}; the last checkpoint on disk is finite")
-        return 1
-    except RunError as e:   # may be this process's alone: each says it
-        print(f"error: {f'process {rank}: ' if rank else ''}training stopped: {e}", file=sys.stderr)
-        return 1
-    except Stopped as e:
-        say(f"stopped: {e}")
-        return e.code
-    return 0
 
 if __name__ == "__main__":
     sys.exit(main())

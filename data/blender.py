@@ -2,8 +2,9 @@
 
     python data/blender.py data/nerf_synthetic/lego      # what a scene holds, or what is wrong with it
 
-nerf_single.py reads every scene through read_split, then composites, downsamples and scales
-the cameras itself. Bad input is a DataError naming the file and the frame.
+nerf_single.py reads every scene through load: read_split, then composited on the background
+and downsampled, with the cameras scaled to match. Bad input is a DataError naming the file
+and the frame.
 """
 import argparse
 import json
@@ -13,6 +14,8 @@ import sys
 
 import imageio.v2 as imageio
 import numpy as np
+import torch
+import torch.nn.functional as F
 
 
 class DataError(Exception):
@@ -153,6 +156,33 @@ def read_split(scene_dir, split, skip=1):
     focal, center = intrinsics(meta, path, rgba[0].shape[1], rgba[0].shape[0])
     return {"rgba": np.stack(rgba), "poses": np.stack(poses), "focal": focal, "center": center,
             "depths": np.stack(depths) if with_depth else None}
+
+
+def load(scene_dir, split, res, background, skip=1):
+    """Every skip-th view of a split at width `res`, as torch tensors: straight alpha
+    composited on the background (rgb*a + bg*(1-a)), then area-downsampled (compositing
+    first is the premultiplied-correct order; a scene already at width `res` is left
+    untouched, so a 400x400 copy is not halved again), and the intrinsics scaled with the
+    image (the angle holds at any size). Depth is averaged where the surface covers the
+    pixel, as rendering weighs it. Returns images [N, H, W, 3], alphas [N, H, W], poses
+    [N, 4, 4], (height, width, (fx, fy), (cx, cy)) and depths [N, H, W] or None."""
+    scene = read_split(scene_dir, split, skip)
+    rgba = torch.from_numpy(scene["rgba"])
+    height, width = rgba.shape[1:3]
+    if res > width:
+        raise DataError(f"res={res} is larger than the images' width {width} in {scene_dir}: no upsampling")
+    a = rgba[..., 3:]
+    x = torch.cat([rgba[..., :3] * a + background * (1.0 - a), a], -1)
+    if scene["depths"] is not None:
+        x = torch.cat([x, torch.from_numpy(scene["depths"])[..., None] * a], -1)
+    if res != width:
+        x = F.interpolate(x.permute(0, 3, 1, 2), size=(round(height * res / width), res), mode="area").permute(0, 2, 3, 1)
+    alpha = x[..., 3].contiguous()
+    depths = (x[..., 4] / alpha.clamp(min=1e-6) * (alpha > 0)).contiguous() if x.shape[-1] > 4 else None
+    sx, sy = res / width, x.shape[1] / height
+    camera = (x.shape[1], res, (scene["focal"][0] * sx, scene["focal"][1] * sy),
+              (scene["center"][0] * sx, scene["center"][1] * sy))
+    return x[..., :3].contiguous(), alpha, torch.from_numpy(scene["poses"]), camera, depths
 
 
 def main(argv=None):

@@ -36,7 +36,7 @@ rank, world, sample = dist.get_rank(), dist.get_world_size(), ns.sample_batch
 deterministic_samples()
 for sampler in (("uniform", "occupancy") if mode == "step" else ("occupancy",)):
     cfg = step_config(scene, out, sampler)
-    run = ns.start_run(cfg)
+    run = ns.Run(cfg)
     if mode == "grid":
         for it in range(cfg.occ_warmup, cfg.occ_warmup + 5 * cfg.occ_every, cfg.occ_every):
             ns.update_grid(run.grid, run.model["fine"].density, it, cfg)

@@ -46,7 +46,7 @@ def single_process_step(scene, out, sampler, monkeypatch):
     monkeypatch.setattr(ns, "sample_pdf", ns.sample_pdf)
     deterministic_samples()
     cfg = step_config(scene, out, sampler)
-    run = ns.start_run(cfg)
+    run = ns.Run(cfg)
     if run.grid is not None:
         run.grid.occupied = fixed_grid(cfg)
     torch.manual_seed(123)

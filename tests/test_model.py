@@ -126,7 +126,7 @@ def test_the_fine_loss_sends_no_gradient_to_the_coarse_network():
 @pytest.fixture
 def run(tmp_path):
     write_scene(tmp_path / "scene")
-    return ns.start_run(tiny_config(tmp_path / "scene", tmp_path / "out", warmup_iters=10, lr_decay=1))
+    return ns.Run(tiny_config(tmp_path / "scene", tmp_path / "out", warmup_iters=10, lr_decay=1))
 
 
 def test_the_loss_is_the_coarse_plus_the_fine_error_and_both_networks_learn(run):

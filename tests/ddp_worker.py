@@ -31,26 +31,33 @@ if mode == "nonfinite":
     cfg = step_config(scene, out, "uniform", n_iters=10, i_save=2)
     sys.exit(ns.main(["train"] + [a for k, v in vars(cfg).items() for a in (f"--{k}", str(v))]))
 
+
+def work(mode, out, scene):
+    """The step, grid or empty mode. Its runs (and their DDP wrappers, which hold the process
+    group) are freed when it returns: left for the interpreter's exit, gloo's threads can abort it."""
+    rank, world, sample = dist.get_rank(), dist.get_world_size(), ns.sample_batch
+    deterministic_samples()
+    for sampler in (("uniform", "occupancy") if mode == "step" else ("occupancy",)):
+        cfg = step_config(scene, out, sampler)
+        run = ns.Run(cfg)
+        if mode == "grid":
+            for it in range(cfg.occ_warmup, cfg.occ_warmup + 5 * cfg.occ_every, cfg.occ_every):
+                ns.update_grid(run.grid, run.model["fine"].density, it, cfg)
+            torch.save({"density": run.grid.density, "occupied": run.grid.occupied}, f"{out}/grid_rank{rank}.pt")
+            continue
+        if run.grid is not None:
+            run.grid.occupied = fixed_grid(cfg)
+        torch.manual_seed(123)                       # the same batch on every process ...
+        rays_o, rays_d, target = sample(run.train_views, cfg.batch_rays, run.device)
+        if mode == "empty" and rank == 1:            # ... but here every ray points away from the box
+            rays_o, rays_d = torch.full_like(rays_o, 5.0), torch.ones_like(rays_d)
+        half = slice(rank * cfg.batch_rays // world, (rank + 1) * cfg.batch_rays // world)
+        ns.sample_batch = lambda *a, **k: (rays_o[half], rays_d[half], target[half])
+        loss, _, _ = ns.train_step(run, 0)
+        torch.save({"grads": {k: p.grad for k, p in run.model.named_parameters()}, "params": run.model.state_dict(),
+                    "loss": loss.item()}, f"{out}/{sampler}_rank{rank}.pt")
+
+
 dist.init_process_group("gloo")
-rank, world, sample = dist.get_rank(), dist.get_world_size(), ns.sample_batch
-deterministic_samples()
-for sampler in (("uniform", "occupancy") if mode == "step" else ("occupancy",)):
-    cfg = step_config(scene, out, sampler)
-    run = ns.Run(cfg)
-    if mode == "grid":
-        for it in range(cfg.occ_warmup, cfg.occ_warmup + 5 * cfg.occ_every, cfg.occ_every):
-            ns.update_grid(run.grid, run.model["fine"].density, it, cfg)
-        torch.save({"density": run.grid.density, "occupied": run.grid.occupied}, f"{out}/grid_rank{rank}.pt")
-        continue
-    if run.grid is not None:
-        run.grid.occupied = fixed_grid(cfg)
-    torch.manual_seed(123)                       # the same batch on every process ...
-    rays_o, rays_d, target = sample(run.train_views, cfg.batch_rays, run.device)
-    if mode == "empty" and rank == 1:            # ... but here every ray points away from the box
-        rays_o, rays_d = torch.full_like(rays_o, 5.0), torch.ones_like(rays_d)
-    half = slice(rank * cfg.batch_rays // world, (rank + 1) * cfg.batch_rays // world)
-    ns.sample_batch = lambda *a, **k: (rays_o[half], rays_d[half], target[half])
-    loss, _, _ = ns.train_step(run, 0)
-    torch.save({"grads": {k: p.grad for k, p in run.model.named_parameters()}, "params": run.model.state_dict(),
-                "loss": loss.item()}, f"{out}/{sampler}_rank{rank}.pt")
+work(mode, out, scene)
 dist.destroy_process_group()

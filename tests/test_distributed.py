@@ -25,7 +25,7 @@ def torchrun(*args, cwd, timeout=120):
 
 def worker(mode, out, scene):
     p = torchrun(os.path.join(ROOT, "tests", "ddp_worker.py"), mode, str(out), str(scene), cwd=out)
-    assert p.returncode == 0, p.stderr[-3000:]
+    assert p.returncode == 0, p.stderr[-8000:]
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +100,7 @@ def tiny_flags(**kw):
 
 def test_torchrun_trains_saves_once_and_checkpoints_move_between_process_counts(tmp_path):
     p = torchrun(os.path.join(ROOT, "nerf_single.py"), "train", *tiny_flags(n_iters=8, run_name="two"), cwd=tmp_path)
-    assert p.returncode == 0, p.stderr[-3000:]
+    assert p.returncode == 0, p.stderr[-8000:]
     two = tmp_path / "checkpoints" / "two"
     assert sorted(os.listdir(two)) == ["ckpt_000004.pt", "ckpt_000008.pt", "latest.pt", "metrics.jsonl",
                                        "video_000008.mp4"]
@@ -111,21 +111,21 @@ def test_torchrun_trains_saves_once_and_checkpoints_move_between_process_counts(
     # the 2-process checkpoint resumes on 1 process, and evaluates alike on 1 and on 2
     one = subprocess.run([sys.executable, os.path.join(ROOT, "nerf_single.py"), "train", "--resume",
                           str(two / "latest.pt"), "--n_iters", "10"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
-    assert one.returncode == 0, one.stderr[-3000:]
+    assert one.returncode == 0, one.stderr[-8000:]
     assert torch.load(two / "latest.pt", weights_only=True)["iter"] == 10 and iterations_logged(two) == list(range(1, 11))
     r1 = ns.run_eval(str(two / "latest.pt"))
     p = torchrun(os.path.join(ROOT, "nerf_single.py"), "eval", "--checkpoint", str(two / "latest.pt"), cwd=tmp_path)
-    assert p.returncode == 0, p.stderr[-3000:]
+    assert p.returncode == 0, p.stderr[-8000:]
     r2 = json.load(open(two / "eval_000010" / "results.json"))
     assert [v["view"] for v in r2["views"]] == [v["view"] for v in r1["views"]]
     assert r2["psnr"] == pytest.approx(r1["psnr"], abs=1e-4)
     # and a 1-process checkpoint resumes on 2
     p = subprocess.run([sys.executable, os.path.join(ROOT, "nerf_single.py"), "train",
                         *tiny_flags(n_iters=4, run_name="one")], cwd=tmp_path, capture_output=True, text=True, timeout=120)
-    assert p.returncode == 0, p.stderr[-3000:]
+    assert p.returncode == 0, p.stderr[-8000:]
     p = torchrun(os.path.join(ROOT, "nerf_single.py"), "train", "--resume",
                  str(tmp_path / "checkpoints" / "one" / "latest.pt"), "--n_iters", "8", cwd=tmp_path)
-    assert p.returncode == 0, p.stderr[-3000:]
+    assert p.returncode == 0, p.stderr[-8000:]
     assert torch.load(tmp_path / "checkpoints" / "one" / "latest.pt", weights_only=True)["iter"] == 8
 
 

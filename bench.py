@@ -16,6 +16,7 @@ training step at 4096 rays from the final checkpoint. Writes bench.json, bench.m
 psnr_vs_time.png (the plot needs matplotlib, an optional dependency of this script alone)
 into --out. On CUDA and MPS the training clock is read after synchronising the device.
 """
+
 import argparse
 import json
 import os
@@ -29,25 +30,37 @@ sys.path.insert(0, HERE)
 import nerf_single as ns  # noqa: E402
 
 SMALL = dict(W=128, N_coarse=32, N_fine=64, batch_rays=1024, warmup_iters=100, precrop_iters=100)
-CONFIGS = {   # name: Config overrides; every run also gets the scene, resolution, budget and device
+CONFIGS = {  # name: Config overrides; every run also gets the scene, resolution, budget and device
     "uniform-fp32": dict(SMALL, sampler="uniform", precision="fp32"),
     "uniform-bf16": dict(SMALL, sampler="uniform", precision="bf16"),
     # the sampler alone changed: the occupancy sampler puts its 12 + 24 samples into occupied space only
     "occupancy-bf16": dict(SMALL, sampler="occupancy", precision="bf16", N_coarse=12, N_fine=24),
-    "cpu-preset": {k: v for k, v in ns.PRESETS["cpu"].items() if k not in ("time_budget", "res", "device", "n_iters")
-                   and not k.startswith("i_")},    # --preset cpu: the settings chosen on val
-    "paper-uniform": dict(sampler="uniform", precision="bf16"),      # python nerf_single.py, with the paper's sampler
+    "cpu-preset": {
+        k: v
+        for k, v in ns.PRESETS["cpu"].items()
+        if k not in ("time_budget", "res", "device", "n_iters") and not k.startswith("i_")
+    },  # --preset cpu: the settings chosen on val
+    "paper-uniform": dict(sampler="uniform", precision="bf16"),  # python nerf_single.py, with the paper's sampler
     "paper-occupancy": dict(sampler="occupancy", precision="bf16"),  # python nerf_single.py
 }
 DEFAULT = ["uniform-fp32", "uniform-bf16", "occupancy-bf16", "cpu-preset"]
-RUN = dict(i_print=50, i_save=10 ** 9, i_video=10 ** 9, testskip=8, n_iters=10 ** 7)
+RUN = dict(i_print=50, i_save=10**9, i_video=10**9, testskip=8, n_iters=10**7)
 
 
 def run_config(name, overrides, args):
     """Train one configuration, then score its final checkpoint on the test views."""
-    settings = {**overrides, **RUN, "i_test": args.every, "scene_dir": args.scene_dir, "res": args.res,
-                "time_budget": args.budget, "out_dir": args.out, "run_name": name, "device": args.device,
-                "holdout": args.holdout}
+    settings = {
+        **overrides,
+        **RUN,
+        "i_test": args.every,
+        "scene_dir": args.scene_dir,
+        "res": args.res,
+        "time_budget": args.budget,
+        "out_dir": args.out,
+        "run_name": name,
+        "device": args.device,
+        "holdout": args.holdout,
+    }
     run = os.path.join(args.out, name)
     if os.path.exists(os.path.join(run, "latest.pt")):
         raise SystemExit(f"{run} holds a run already: give another --out")
@@ -59,20 +72,32 @@ def run_config(name, overrides, args):
     records = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
     train = [r for r in records if "loss" in r]
     curve = [r for r in records if f"{args.holdout}_psnr" in r]
-    result = {"overrides": overrides, "device": args.device, "iters": train[-1]["iter"],
-              "train_seconds": train[-1]["time"], "rays_per_s": train[-1]["iter"] * settings.get("batch_rays", 4096)
-              / train[-1]["time"], "holdout": args.holdout,
-              "curve": [[r["time"], r[f"{args.holdout}_psnr"]] for r in curve],
-              "curve_iters": [[r["iter"], r[f"{args.holdout}_psnr"]] for r in curve]}
+    result = {
+        "overrides": overrides,
+        "device": args.device,
+        "iters": train[-1]["iter"],
+        "train_seconds": train[-1]["time"],
+        "rays_per_s": train[-1]["iter"] * settings.get("batch_rays", 4096) / train[-1]["time"],
+        "holdout": args.holdout,
+        "curve": [[r["time"], r[f"{args.holdout}_psnr"]] for r in curve],
+        "curve_iters": [[r["iter"], r[f"{args.holdout}_psnr"]] for r in curve],
+    }
     ckpt = os.path.join(run, "latest.pt")
     mem = subprocess.run([sys.executable, __file__, "--probe", ckpt], capture_output=True, text=True, check=True)
     result["peak_step_mem_mib_4096"] = float(mem.stdout.strip().splitlines()[-1])
     if not args.no_test:
         test = ns.run_eval(ckpt)
         result.update(test_psnr=test["psnr"], test_ssim=test["ssim"], render_s_per_image=test["seconds_per_image"])
-    print(f"   {result['iters']} iterations, {result['rays_per_s']:.0f} rays/s, final {args.holdout} PSNR "
-          f"{curve[-1][f'{args.holdout}_psnr']:.2f} dB" + (f", test PSNR {result['test_psnr']:.2f} dB, "
-          f"{result['render_s_per_image']:.2f} s/image" if not args.no_test else ""), flush=True)
+    print(
+        f"   {result['iters']} iterations, {result['rays_per_s']:.0f} rays/s, final {args.holdout} PSNR "
+        f"{curve[-1][f'{args.holdout}_psnr']:.2f} dB"
+        + (
+            f", test PSNR {result['test_psnr']:.2f} dB, {result['render_s_per_image']:.2f} s/image"
+            if not args.no_test
+            else ""
+        ),
+        flush=True,
+    )
     return result
 
 
@@ -83,34 +108,37 @@ def flags(settings):
 def probe_memory(path, batch_rays=4096, steps=2):
     """Peak memory (MiB) that training steps at `batch_rays` add on top of the loaded run."""
     import torch
+
     state = torch.load(path, map_location="cpu", weights_only=True)
     cfg = ns.Config(**{**state["config"], "batch_rays": batch_rays, "out_dir": tempfile.mkdtemp(), "run_name": "probe"})
     run = ns.Run(cfg)
     run.model.load_state_dict(state["model"])
     if run.grid is not None:
         run.grid.load_state_dict(state["grid"])
-    ns.train_step(run, state["iter"])   # allocates Adam's state
+    ns.train_step(run, state["iter"])  # allocates Adam's state
     base = reset_peak(run.device)
     for k in range(steps):
         ns.train_step(run, state["iter"] + 1 + k)
-    return (peak(run.device) - base) / 2 ** 20
+    return (peak(run.device) - base) / 2**20
 
 
 def reset_peak(device):
     """Start measuring peak memory; returns the bytes in use now (GPU memory on CUDA, the
     resident set elsewhere)."""
     import torch
+
     if device.type == "cuda":
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
         return torch.cuda.memory_allocated()
-    with open("/proc/self/clear_refs", "w") as f:   # Linux: writing 5 resets the peak resident set (VmHWM)
+    with open("/proc/self/clear_refs", "w") as f:  # Linux: writing 5 resets the peak resident set (VmHWM)
         f.write("5")
     return vm("VmRSS")
 
 
 def peak(device):
     import torch
+
     return torch.cuda.max_memory_allocated() if device.type == "cuda" else vm("VmHWM")
 
 
@@ -128,9 +156,19 @@ def probe_cost(res, W, sampler, grid_from, scene_dir, device, steps=8):
     grid of a trained run (the scene's, whatever the resolution); its network is untrained,
     so renders stop no ray early: every occupied sample is queried."""
     import torch
+
     base = CONFIGS["occupancy-bf16" if sampler == "occupancy" else "uniform-bf16"]
-    cfg = ns.Config(**{**base, "res": res, "W": W, "scene_dir": scene_dir, "device": device,
-                       "out_dir": tempfile.mkdtemp(), "run_name": "cost"})
+    cfg = ns.Config(
+        **{
+            **base,
+            "res": res,
+            "W": W,
+            "scene_dir": scene_dir,
+            "device": device,
+            "out_dir": tempfile.mkdtemp(),
+            "run_name": "cost",
+        }
+    )
     run = ns.Run(cfg)
     if run.grid is not None:
         run.grid.load_state_dict(torch.load(grid_from, map_location="cpu", weights_only=True)["grid"])
@@ -141,53 +179,108 @@ def probe_cost(res, W, sampler, grid_from, scene_dir, device, steps=8):
         ns.train_step(run, 1002 + i)
     ns.sync(run.device)
     rays_s = steps * cfg.batch_rays / (time.perf_counter() - t0)
-    mem = (peak(run.device) - base_mem) / 2 ** 20
+    mem = (peak(run.device) - base_mem) / 2**20
     t0 = time.perf_counter()
-    ns.render_image(run.model, run.holdout_views.camera, run.holdout_views.poses[0].to(run.device), cfg, run.dtype, run.grid)
-    return {"res": res, "W": W, "sampler": sampler, "rays_per_s": rays_s, "step_mem_mib": mem,
-            "render_s": time.perf_counter() - t0}
+    ns.render_image(
+        run.model, run.holdout_views.camera, run.holdout_views.poses[0].to(run.device), cfg, run.dtype, run.grid
+    )
+    return {
+        "res": res,
+        "W": W,
+        "sampler": sampler,
+        "rays_per_s": rays_s,
+        "step_mem_mib": mem,
+        "render_s": time.perf_counter() - t0,
+    }
 
 
 def growth(args):
     """Cost against resolution (100, 200, 400) and width (128, 256), both samplers."""
     grid_from = os.path.join(args.out, "grid_run", "latest.pt")
-    if not os.path.exists(grid_from):   # a trained grid for the occupancy sampler's measurements
+    if not os.path.exists(grid_from):  # a trained grid for the occupancy sampler's measurements
         run_config("grid_run", CONFIGS["occupancy-bf16"], argparse.Namespace(**{**vars(args), "no_test": True}))
     rows = []
     for sampler in ("uniform", "occupancy"):
         for W in (128, 256):
             for res in (100, 200, 400):
-                p = subprocess.run([sys.executable, __file__, "--probe_cost", str(res), str(W), sampler, grid_from,
-                                    "--scene_dir", args.scene_dir, "--device", args.device],
-                                   capture_output=True, text=True, check=True)
+                p = subprocess.run(
+                    [
+                        sys.executable,
+                        __file__,
+                        "--probe_cost",
+                        str(res),
+                        str(W),
+                        sampler,
+                        grid_from,
+                        "--scene_dir",
+                        args.scene_dir,
+                        "--device",
+                        args.device,
+                    ],
+                    capture_output=True,
+                    text=True,
+                    check=True,
+                )
                 rows.append(json.loads(p.stdout.strip().splitlines()[-1]))
-                print(f"   {sampler} W={W} {res}px: {rows[-1]['rays_per_s']:.0f} rays/s, "
-                      f"{rows[-1]['render_s']:.2f} s/image, {rows[-1]['step_mem_mib']:.0f} MiB", flush=True)
+                print(
+                    f"   {sampler} W={W} {res}px: {rows[-1]['rays_per_s']:.0f} rays/s, "
+                    f"{rows[-1]['render_s']:.2f} s/image, {rows[-1]['step_mem_mib']:.0f} MiB",
+                    flush=True,
+                )
     with open(os.path.join(args.out, "growth.json"), "w") as f:
         json.dump(rows, f, indent=1)
-    lines = ["| sampler | W | res | train rays/s | render s/image | step memory (1024 rays) |", "|---|---|---|---|---|---|"]
-    lines += [f"| {r['sampler']} | {r['W']} | {r['res']} | {r['rays_per_s']:.0f} | {r['render_s']:.2f} | "
-              f"{r['step_mem_mib']:.0f} MiB |" for r in rows]
+    lines = [
+        "| sampler | W | res | train rays/s | render s/image | step memory (1024 rays) |",
+        "|---|---|---|---|---|---|",
+    ]
+    lines += [
+        f"| {r['sampler']} | {r['W']} | {r['res']} | {r['rays_per_s']:.0f} | {r['render_s']:.2f} | "
+        f"{r['step_mem_mib']:.0f} MiB |"
+        for r in rows
+    ]
     with open(os.path.join(args.out, "growth.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     print("\n".join(lines))
-    plot(os.path.join(args.out, "growth.png"), "train rays/s and render s/image against image width", [
-        (f"{s} W={W} {what}", [r["res"] for r in rows if r["sampler"] == s and r["W"] == W],
-         [r[key] for r in rows if r["sampler"] == s and r["W"] == W])
-        for s in ("uniform", "occupancy") for W in (128, 256) for what, key in (("rays/s", "rays_per_s"),
-                                                                              ("s/image", "render_s"))],
-        "image width (pixels)", "rays/s | seconds", log=True)
+    plot(
+        os.path.join(args.out, "growth.png"),
+        "train rays/s and render s/image against image width",
+        [
+            (
+                f"{s} W={W} {what}",
+                [r["res"] for r in rows if r["sampler"] == s and r["W"] == W],
+                [r[key] for r in rows if r["sampler"] == s and r["W"] == W],
+            )
+            for s in ("uniform", "occupancy")
+            for W in (128, 256)
+            for what, key in (("rays/s", "rays_per_s"), ("s/image", "render_s"))
+        ],
+        "image width (pixels)",
+        "rays/s | seconds",
+        log=True,
+    )
 
 
 def processes(args):
     """Train rays/s of 1 process with 2 threads against 2 processes with 1 thread each (torchrun,
     gloo), the same settings and the same global batch; and the bytes all-reduced per step."""
-    import torch
-    settings = {**CONFIGS["cpu-preset"], **RUN, "scene_dir": args.scene_dir, "res": args.res,
-                "n_iters": args.iters, "i_test": 10 ** 9, "device": "cpu", "out_dir": args.out}
-    launches = {"1 process x 2 threads": ([sys.executable], "2"),
-                "2 processes x 1 thread": ([sys.executable, "-m", "torch.distributed.run", "--standalone",
-                                            "--nproc_per_node", "2"], "1")}
+
+    settings = {
+        **CONFIGS["cpu-preset"],
+        **RUN,
+        "scene_dir": args.scene_dir,
+        "res": args.res,
+        "n_iters": args.iters,
+        "i_test": 10**9,
+        "device": "cpu",
+        "out_dir": args.out,
+    }
+    launches = {
+        "1 process x 2 threads": ([sys.executable], "2"),
+        "2 processes x 1 thread": (
+            [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"],
+            "1",
+        ),
+    }
     result = {}
     for k, (label, (launcher, threads)) in enumerate(launches.items()):
         cmd = [*launcher, os.path.join(HERE, "nerf_single.py"), "train", *flags({**settings, "run_name": f"run{k}"})]
@@ -200,7 +293,7 @@ def processes(args):
         sizes[label] = 4 * sum(p.numel() for p in ns.make_model(cfg).parameters())
     lines = [f"| {k} | {v:.0f} rays/s ({v / result['1 process x 2 threads']:.2f}x) |" for k, v in result.items()]
     lines += ["", "| network | gradients all-reduced per step |", "|---|---|"]
-    lines += [f"| {k} | {v / 2 ** 20:.2f} MiB |" for k, v in sizes.items()]
+    lines += [f"| {k} | {v / 2**20:.2f} MiB |" for k, v in sizes.items()]
     with open(os.path.join(args.out, "processes.md"), "w") as f:
         f.write("\n".join(["| launch | train rays/s |", "|---|---|", *lines]) + "\n")
     with open(os.path.join(args.out, "processes.json"), "w") as f:
@@ -208,37 +301,57 @@ def processes(args):
     print("\n".join(lines))
 
 
+def report_row(name, r, base):
+    """One configuration's row of bench.md, its ratios to the first configuration's."""
+    o = {**ns.asdict(ns.Config()), **r["overrides"]}
+    speed = f"{r['rays_per_s']:.0f} ({r['rays_per_s'] / base['rays_per_s']:.2f}x)"
+    mem, base_mem = r["peak_step_mem_mib_4096"], base["peak_step_mem_mib_4096"]
+    tested = "test_psnr" in r
+    render = f"{r['render_s_per_image']:.2f} ({base['render_s_per_image'] / r['render_s_per_image']:.1f}x faster)"
+    score = f"{r['test_psnr']:.2f} dB | {r['test_ssim']:.3f}" if tested else "- | -"
+    cells = [name, f"{o['N_coarse']}+{o['N_fine']}", r["iters"], speed, render if tested else "-"]
+    return "| " + " | ".join(map(str, [*cells, f"{mem:.0f} MiB ({mem / base_mem:.2f}x)", score])) + " |"
+
+
 def write_report(results, args):
     with open(os.path.join(args.out, "bench.json"), "w") as f:
-        json.dump({"scene_dir": args.scene_dir, "res": args.res, "budget_s": args.budget, "configs": results}, f, indent=1)
+        json.dump(
+            {"scene_dir": args.scene_dir, "res": args.res, "budget_s": args.budget, "configs": results}, f, indent=1
+        )
     base = results[next(iter(results))]
-    rows = [f"| config | samples | iterations | train rays/s | render s/image | step memory @4096 rays | test PSNR | SSIM |",
-            "|---|---|---|---|---|---|---|---|"]
+    rows = [
+        "| config | samples | iterations | train rays/s | render s/image | step memory @4096 rays | test PSNR | SSIM |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    rows += [report_row(name, r, base) for name, r in results.items()]
+    lines = [
+        f"{os.path.basename(os.path.normpath(args.scene_dir))} at {args.res}px, {args.budget:.0f} s of training "
+        f"each, device {args.device}; ratios are to {next(iter(results))}; the curve is {args.holdout} PSNR.",
+        "",
+        *rows,
+        "",
+    ]
     for name, r in results.items():
-        o = {**ns.asdict(ns.Config()), **r["overrides"]}
-        rows.append(f"| {name} | {o['N_coarse']}+{o['N_fine']} | {r['iters']} | {r['rays_per_s']:.0f} "
-                    f"({r['rays_per_s'] / base['rays_per_s']:.2f}x) | " + (
-                        f"{r['render_s_per_image']:.2f} ({base['render_s_per_image'] / r['render_s_per_image']:.1f}x faster) | "
-                        if "test_psnr" in r else "- | ") +
-                    f"{r['peak_step_mem_mib_4096']:.0f} MiB ({r['peak_step_mem_mib_4096'] / base['peak_step_mem_mib_4096']:.2f}x) | "
-                    + (f"{r['test_psnr']:.2f} dB | {r['test_ssim']:.3f} |" if "test_psnr" in r else "- | - |"))
-    lines = [f"{os.path.basename(os.path.normpath(args.scene_dir))} at {args.res}px, {args.budget:.0f} s of training "
-             f"each, device {args.device}; ratios are to {next(iter(results))}; the curve is {args.holdout} PSNR.",
-             "", *rows, ""]
-    for name, r in results.items():
-        lines.append(f"- {name}: {args.holdout} PSNR by training seconds: " +
-                     ", ".join(f"({t:.0f} s, {p:.2f})" for t, p in r["curve"]))
+        lines.append(
+            f"- {name}: {args.holdout} PSNR by training seconds: "
+            + ", ".join(f"({t:.0f} s, {p:.2f})" for t, p in r["curve"])
+        )
     with open(os.path.join(args.out, "bench.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     print("\n".join(lines))
-    plot(os.path.join(args.out, "psnr_vs_time.png"), f"{os.path.basename(os.path.normpath(args.scene_dir))} "
-         f"{args.res}px, {args.device}", [(name, *zip(*r["curve"])) for name, r in results.items()],
-         "training seconds", f"{args.holdout} PSNR (dB)")
+    plot(
+        os.path.join(args.out, "psnr_vs_time.png"),
+        f"{os.path.basename(os.path.normpath(args.scene_dir))} {args.res}px, {args.device}",
+        [(name, *zip(*r["curve"])) for name, r in results.items()],
+        "training seconds",
+        f"{args.holdout} PSNR (dB)",
+    )
 
 
 def plot(path, title, series, xlabel, ylabel, log=False):
     try:
         import matplotlib
+
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
@@ -270,8 +383,13 @@ def main():
     p.add_argument("--configs", default=",".join(DEFAULT), help="comma-separated, from " + ",".join(CONFIGS))
     p.add_argument("--holdout", default="val", choices=("val", "test"), help="the views scored during training")
     p.add_argument("--no_test", action="store_true", help="leave out the final test scores (while choosing)")
-    p.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
-                   help="Config overrides on top of each config; the run's name says them")
+    p.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="Config overrides on top of each config; the run's name says them",
+    )
     p.add_argument("--growth", action="store_true", help="cost against resolution and width instead")
     p.add_argument("--processes", action="store_true", help="1 process x 2 threads against 2 x 1 instead")
     p.add_argument("--iters", type=int, default=300, help="--processes: iterations of each run")
@@ -296,7 +414,9 @@ def main():
         p.error(f"unknown configs {unknown}: choose from {list(CONFIGS)}")
     types = {f.name: f.type for f in ns.fields(ns.Config)}
     try:
-        extra = {k: ns.bool_value(v) if types[k] is bool else types[k](v) for k, v in (s.split("=", 1) for s in args.set)}
+        extra = {
+            k: ns.bool_value(v) if types[k] is bool else types[k](v) for k, v in (s.split("=", 1) for s in args.set)
+        }
     except (KeyError, ValueError) as e:
         p.error(f"--set takes FIELD=VALUE with a Config field: {e}")
     suffix = "".join(f"+{k}={v}" for k, v in extra.items())

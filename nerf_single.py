@@ -8,96 +8,125 @@ for View Synthesis") in one file of PyTorch.
     python nerf_single.py eval --checkpoint checkpoints/lego/latest.pt                 # score the test views
     python nerf_single.py render --checkpoint checkpoints/lego/latest.pt               # a 360-degree video
 """
-import argparse, collections, contextlib, copy, functools, importlib.util, inspect, json, math, os, re, shutil
-import signal, sys, threading, time
+
+import argparse
+import collections
+import contextlib
+import copy
+import functools
+import inspect
+import json
+import math
+import os
+import re
+import shutil
+import signal
+import sys
+import threading
+import time
 from dataclasses import asdict, dataclass, fields
 
 import imageio.v2 as imageio
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch import distributed as dist, nn
+from torch import distributed as dist
+from torch import nn
 from torch.nn.parallel import DistributedDataParallel as DDP
 from tqdm import tqdm
+
+from data import DataError, blender
+from data.builtin import prepare as builtin_scene
+
 
 # ----------------------------------------------------------------------------- Config
 @dataclass
 class Config:
     # data: a scene in the NeRF Blender format (data/README.md)
-    scene_dir: str = "data/nerf_synthetic/lego"   # the scene's folder, or builtin: data/builtin/prepare.py's scene
-    res: int = 400                # image width in pixels for training and evaluation (area-downsampled)
-    white_bkgd: bool = True       # composite on white: Blender scenes are rendered on transparency
-    holdout: str = "val"          # the views scored during training: val (choose settings on them) | test
-    testskip: int = 8             # score every testskip-th held-out view
-    near: float = 2.0             # t_n: where samples start along a ray
-    far: float = 6.0              # t_f: where they end
+    scene_dir: str = "data/nerf_synthetic/lego"  # the scene's folder, or builtin: data/builtin/prepare.py's scene
+    res: int = 400  # image width in pixels for training and evaluation (area-downsampled)
+    white_bkgd: bool = True  # composite on white: Blender scenes are rendered on transparency
+    holdout: str = "val"  # the views scored during training: val (choose settings on them) | test
+    testskip: int = 8  # score every testskip-th held-out view
+    near: float = 2.0  # t_n: where samples start along a ray
+    far: float = 6.0  # t_f: where they end
     # model (paper, Appendix A)
-    L_pos: int = 10               # frequencies of gamma(x): 3 + 6*10 = 63 inputs
-    L_dir: int = 4                # frequencies of gamma(d): 3 + 6*4 = 27 inputs
-    D: int = 8                    # layers of the position trunk
-    W: int = 256                  # their width; the view branch is W/2 wide
-    W_coarse: int = 0             # the coarse network's width (0: W, the paper's); it only guides the fine samples
-    skip: int = 4                 # gamma(x) is concatenated again after this layer (0-based)
-    N_coarse: int = 64            # stratified samples per ray, for the coarse network
-    N_fine: int = 128             # extra samples per ray from sample_pdf; the fine network sees both sets
+    L_pos: int = 10  # frequencies of gamma(x): 3 + 6*10 = 63 inputs
+    L_dir: int = 4  # frequencies of gamma(d): 3 + 6*4 = 27 inputs
+    D: int = 8  # layers of the position trunk
+    W: int = 256  # their width; the view branch is W/2 wide
+    W_coarse: int = 0  # the coarse network's width (0: W, the paper's); it only guides the fine samples
+    skip: int = 4  # gamma(x) is concatenated again after this layer (0-based)
+    N_coarse: int = 64  # stratified samples per ray, for the coarse network
+    N_fine: int = 128  # extra samples per ray from sample_pdf; the fine network sees both sets
     # samplers
-    sampler: str = "occupancy"    # occupancy: query the MLP only where a grid says the scene is | uniform: the paper's
-    bound: float = 1.5            # occupancy: the scene lies in [-bound, bound]^3
-    occ_res: int = 128            # occupancy: grid cells per side
-    occ_thresh: float = 0.05      # occupancy: a cell is empty when alpha across it stays below this (or the mean)
-    occ_warmup: int = 256         # occupancy: iterations before the grid's first measurement
-    occ_every: int = 16           # occupancy: iterations between grid updates
-    occ_decay: float = 0.95       # occupancy: running-max decay of a cell's density per update
-    T_min: float = 1e-4           # occupancy, rendering: stop a ray once T_i falls below this
+    sampler: str = "occupancy"  # occupancy: query the MLP only where a grid says the scene is | uniform: the paper's
+    bound: float = 1.5  # occupancy: the scene lies in [-bound, bound]^3
+    occ_res: int = 128  # occupancy: grid cells per side
+    occ_thresh: float = 0.05  # occupancy: a cell is empty when alpha across it stays below this (or the mean)
+    occ_warmup: int = 256  # occupancy: iterations before the grid's first measurement
+    occ_every: int = 16  # occupancy: iterations between grid updates
+    occ_decay: float = 0.95  # occupancy: running-max decay of a cell's density per update
+    T_min: float = 1e-4  # occupancy, rendering: stop a ray once T_i falls below this
     # optimisation
-    batch_rays: int = 4096        # random rays per training step
-    lr: float = 5e-4              # Adam's learning rate after the warm-up
-    warmup_iters: int = 1000      # iterations of linear LR warm-up
-    lr_decay: int = 250           # the LR falls 10x every lr_decay thousand iterations
-    n_iters: int = 200_000        # training iterations
-    time_budget: float = 0.0      # also stop after this many seconds of training (0: no limit)
-    ema_decay: float = 0.9999     # EMA of the weights: the EMA weights are the ones evaluated and rendered
-    precrop_iters: int = 500      # the first iterations sample only the image centre ...
-    precrop_frac: float = 0.5     # ... this fraction of it, so white scenes do not collapse to empty space
-    collapse_check: int = 2000    # warn if the train PSNR is still at the background-only level here
+    batch_rays: int = 4096  # random rays per training step
+    lr: float = 5e-4  # Adam's learning rate after the warm-up
+    warmup_iters: int = 1000  # iterations of linear LR warm-up
+    lr_decay: int = 250  # the LR falls 10x every lr_decay thousand iterations
+    n_iters: int = 200_000  # training iterations
+    time_budget: float = 0.0  # also stop after this many seconds of training (0: no limit)
+    ema_decay: float = 0.9999  # EMA of the weights: the EMA weights are the ones evaluated and rendered
+    precrop_iters: int = 500  # the first iterations sample only the image centre ...
+    precrop_frac: float = 0.5  # ... this fraction of it, so white scenes do not collapse to empty space
+    collapse_check: int = 2000  # warn if the train PSNR is still at the background-only level here
     # device and precision
-    device: str = "auto"          # auto (cuda, then mps, then cpu) | cuda | mps | cpu
-    precision: str = "auto"       # the MLP's autocast: auto (fp16 on cuda, else bf16) | fp32 | bf16 | fp16
-    seed: int = 0                 # seed of the initialisation and of the ray sampling
-    chunk: int = 8192             # rays per forward pass when rendering whole images
+    device: str = "auto"  # auto (cuda, then mps, then cpu) | cuda | mps | cpu
+    precision: str = "auto"  # the MLP's autocast: auto (fp16 on cuda, else bf16) | fp32 | bf16 | fp16
+    seed: int = 0  # seed of the initialisation and of the ray sampling
+    chunk: int = 8192  # rays per forward pass when rendering whole images
     # run: files go to out_dir/run_name
     out_dir: str = "checkpoints"  # the folder of all runs
-    run_name: str = ""            # this run's folder; empty: the scene folder's name (lego, builtin)
-    i_print: int = 100            # iterations between log lines and metrics.jsonl records
-    i_test: int = 10_000          # iterations between held-out test evaluations (and at the end)
-    i_video: int = 100_000        # iterations between 24-frame orbit videos (and at the end)
-    i_save: int = 10_000          # iterations between checkpoints (and at the end)
+    run_name: str = ""  # this run's folder; empty: the scene folder's name (lego, builtin)
+    i_print: int = 100  # iterations between log lines and metrics.jsonl records
+    i_test: int = 10_000  # iterations between held-out test evaluations (and at the end)
+    i_video: int = 100_000  # iterations between orbit videos of VIDEO_FRAMES frames (and at the end)
+    i_save: int = 10_000  # iterations between checkpoints (and at the end)
+
 
 # --preset NAME: a named set of Config overrides, under the settings given; without one, the paper's
+# fmt: off
 PRESETS = {
     # lego at 100x100 for 10 minutes on a 2-core CPU: the benchmark's best, chosen on val (docs/results.md)
-    "cpu": dict(res=100, W=128, W_coarse=64, N_coarse=12, N_fine=24, batch_rays=512, lr=4e-3, lr_decay=12, warmup_iters=30,
-                precrop_iters=100, time_budget=600.0, n_iters=10 ** 7, i_print=250, i_test=10 ** 7, i_save=2000,
-                i_video=10 ** 7, device="cpu", precision="bf16"),
+    "cpu": dict(res=100, W=128, W_coarse=64, N_coarse=12, N_fine=24, batch_rays=512, lr=4e-3, lr_decay=12,
+                warmup_iters=30, precrop_iters=100, time_budget=600.0, n_iters=10**7, i_print=250, i_test=10**7,
+                i_save=2000, i_video=10**7, device="cpu", precision="bf16"),
     # the built-in scene at 64x64 on a CPU in about a minute: the whole loop, from nothing to a test score
-    "demo": dict(scene_dir="builtin", holdout="test", res=64, W=64, D=4, skip=1, N_coarse=16, N_fine=32, batch_rays=1024,
-                 lr=2e-3, warmup_iters=50, precrop_iters=0, occ_warmup=100, occ_res=64, n_iters=1500,
-                 i_print=250, i_test=10 ** 7, i_save=500, i_video=10 ** 7, device="cpu", precision="bf16"),
+    "demo": dict(scene_dir="builtin", holdout="test", res=64, W=64, D=4, skip=1, N_coarse=16, N_fine=32,
+                 batch_rays=1024, lr=2e-3, warmup_iters=50, precrop_iters=0, occ_warmup=100, occ_res=64, n_iters=1500,
+                 i_print=250, i_test=10**7, i_save=500, i_video=10**7, device="cpu", precision="bf16"),
 }
+
+# closed ranges; the upper ends stop a value that would exhaust memory before anything is allocated
+LIMITS = {
+    "res": (1, 16384), "testskip": (1, None), "L_pos": (0, 30), "L_dir": (0, 30), "D": (2, 64), "W": (2, 4096),
+    "W_coarse": (0, 4096), "N_coarse": (3, 1024), "N_fine": (1, 2048), "occ_res": (1, 512), "occ_thresh": (0, 1),
+    "occ_warmup": (0, None), "occ_every": (1, None), "occ_decay": (0, 1), "batch_rays": (1, 1 << 16),
+    "warmup_iters": (0, None), "lr_decay": (1, None), "n_iters": (1, None), "time_budget": (0, math.inf),
+    "precrop_iters": (0, None), "collapse_check": (0, None), "chunk": (1, 1 << 16), "i_print": (1, None),
+    "i_test": (1, None), "i_video": (1, None), "i_save": (1, None),
+}
+CHOICES = {
+    "holdout": ("val", "test"), "sampler": ("occupancy", "uniform"), "device": ("auto", "cuda", "mps", "cpu"),
+    "precision": ("auto", "fp32", "bf16", "fp16"),
+}
+# fmt: on
+
 
 class UserError(Exception):
     """Bad input from the user: reported as one line, exit code 2, no traceback."""
+
     code = 2
 
-# closed ranges; the upper ends stop a value that would exhaust memory before anything is allocated
-LIMITS = {"res": (1, 16384), "testskip": (1, None), "L_pos": (0, 30), "L_dir": (0, 30), "D": (2, 64), "W": (2, 4096), "W_coarse": (0, 4096),
-          "N_coarse": (3, 1024), "N_fine": (1, 2048), "occ_res": (1, 512), "occ_thresh": (0, 1), "occ_warmup": (0, None),
-          "occ_every": (1, None), "occ_decay": (0, 1), "batch_rays": (1, 1 << 16), "warmup_iters": (0, None),
-          "lr_decay": (1, None), "n_iters": (1, None), "time_budget": (0, math.inf), "precrop_iters": (0, None),
-          "collapse_check": (0, None), "chunk": (1, 1 << 16), "i_print": (1, None), "i_test": (1, None),
-          "i_video": (1, None), "i_save": (1, None)}
-CHOICES = {"holdout": ("val", "test"), "sampler": ("occupancy", "uniform"), "device": ("auto", "cuda", "mps", "cpu"),
-           "precision": ("auto", "fp32", "bf16", "fp16")}
 
 def check_config(cfg):
     """Every field's type and range, and how fields relate: a bad setting is one line naming it."""
@@ -112,14 +141,16 @@ def check_config(cfg):
     for ok, msg in [
         (0 < cfg.near < cfg.far < math.inf, f"need 0 < near < far, got near={cfg.near} far={cfg.far}"),
         (cfg.W_coarse != 1, "W_coarse must be 0 (the width W) or at least 2"),
-        (0 <= cfg.skip < cfg.D - 1, f"skip must be a layer index below D-1={cfg.D - 1} (a layer must follow it), got {cfg.skip}"),
+        (0 <= cfg.skip < cfg.D - 1, f"skip must be a layer index below D-1={cfg.D - 1} (a layer follows it)"),
         (0 < cfg.lr < math.inf, f"lr must be positive, got {cfg.lr}"),
         (0 < cfg.bound < math.inf, f"bound must be positive, got {cfg.bound}"),
         (0 <= cfg.ema_decay < 1, f"ema_decay must be in [0, 1), got {cfg.ema_decay}"),
         (0 < cfg.precrop_frac <= 1, f"precrop_frac must be in (0, 1], got {cfg.precrop_frac}"),
-        (0 <= cfg.T_min < 1, f"T_min must be in [0, 1), got {cfg.T_min}")]:
+        (0 <= cfg.T_min < 1, f"T_min must be in [0, 1), got {cfg.T_min}"),
+    ]:
         if not ok:
             raise UserError(msg)
+
 
 # ----------------------------------------------------------------------------- device and precision
 def pick_device(name):
@@ -135,40 +166,27 @@ def pick_device(name):
         torch.cuda.set_device(device)
     return device
 
+
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+
 
 def pick_precision(name, device):
     """The MLP's autocast dtype (None: fp32); encoding, rendering, sampling and the loss stay fp32."""
     return PRECISIONS[("fp16" if device.type == "cuda" else "bf16") if name == "auto" else name]
 
+
 def precision_name(dtype):
     return next(name for name, d in PRECISIONS.items() if d == dtype)
+
 
 def autocast(device, dtype):
     return torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None)
 
-def sync(device):   # GPU time is read from the clock only once the queued work is done
+
+def sync(device):  # GPU time is read from the clock only once the queued work is done
     if device.type in ("cuda", "mps"):
         getattr(torch, device.type).synchronize()
 
-def distributed():
-    """(rank, processes) of this process among those torchrun started; (0, 1) without it."""
-    return (dist.get_rank(), dist.get_world_size()) if dist.is_initialized() else (0, 1)
-
-def agree(values, device):
-    """Each value's largest over all processes (ints), so that all take the same decision."""
-    values = torch.tensor(values, dtype=torch.float32, device=device)
-    if dist.is_initialized():
-        dist.all_reduce(values, op=dist.ReduceOp.MAX)
-    return [int(v) for v in values.tolist()]
-
-def across_ranks(items, fn):
-    """fn of each item, every process doing every world-th one; the results in order, on all."""
-    rank, world = distributed()
-    parts = [[fn(x) for x in items[rank::world]]] * world
-    if world > 1:
-        dist.all_gather_object(parts, parts[0])
-    return [parts[k % world][k // world] for k in range(len(items))]
 
 # ----------------------------------------------------------------------------- rays
 def pixel_rays(i, j, focal, center, c2w):
@@ -177,11 +195,14 @@ def pixel_rays(i, j, focal, center, c2w):
     rays_d = (c2w[..., :3, :3] @ dirs[..., None])[..., 0]
     return c2w[..., :3, 3].expand_as(rays_d), rays_d
 
+
 def get_rays(height, width, focal, c2w, center=None):
     """All rays of one camera, [height, width, 3] each; `focal` is f or (fx, fy)."""
     focal = (focal, focal) if isinstance(focal, (int, float)) else focal
-    j, i = torch.meshgrid(*(torch.arange(n, dtype=torch.float32, device=c2w.device) for n in (height, width)), indexing="ij")
+    rows, cols = (torch.arange(n, dtype=torch.float32, device=c2w.device) for n in (height, width))
+    j, i = torch.meshgrid(rows, cols, indexing="ij")
     return pixel_rays(i, j, focal, center or (width / 2, height / 2), c2w)
+
 
 def pose_spherical(theta, phi, radius):
     """Camera-to-world on a sphere of `radius` facing the origin; azimuth, elevation in degrees; z up."""
@@ -189,8 +210,9 @@ def pose_spherical(theta, phi, radius):
     trans = torch.tensor([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, radius], [0, 0, 0, 1]], dtype=torch.float32)
     rot_phi = torch.tensor([[1, 0, 0, 0], [0, cp, -sp, 0], [0, sp, cp, 0], [0, 0, 0, 1]], dtype=torch.float32)
     rot_theta = torch.tensor([[ct, 0, -st, 0], [0, 1, 0, 0], [st, 0, ct, 0], [0, 0, 0, 1]], dtype=torch.float32)
-    blender = torch.tensor([[-1, 0, 0, 0], [0, 0, 1, 0], [0, 1, 0, 0], [0, 0, 0, 1]], dtype=torch.float32)
-    return blender @ rot_theta @ rot_phi @ trans
+    blender_axes = torch.tensor([[-1, 0, 0, 0], [0, 0, 1, 0], [0, 1, 0, 0], [0, 0, 0, 1]], dtype=torch.float32)
+    return blender_axes @ rot_theta @ rot_phi @ trans
+
 
 # ----------------------------------------------------------------------------- positional encoding
 def positional_encoding(x, L):
@@ -199,23 +221,27 @@ def positional_encoding(x, L):
     In fp32 always: at L=10, 2^9 x needs more mantissa than bf16 or fp16 has."""
     with torch.autocast(x.device.type, enabled=False):
         x = x.float()
-        xf = x[..., None, :] * (2.0 ** torch.arange(L, dtype=torch.float32, device=x.device))[:, None]   # [..., L, 3]
+        xf = x[..., None, :] * (2.0 ** torch.arange(L, dtype=torch.float32, device=x.device))[:, None]  # [..., L, 3]
         return torch.cat([x, torch.stack([torch.sin(xf), torch.cos(xf)], -2).flatten(-3)], -1)
+
 
 # ----------------------------------------------------------------------------- the NeRF MLP
 class NeRF(nn.Module):
     """F(x, d) -> (c, sigma) (paper, Fig. 7): D layers of width W on gamma(x), with gamma(x)
     concatenated again after layer `skip`; sigma from the trunk alone, so it does not depend
     on the view; the colour from the trunk's features and gamma(d) through one layer of W/2."""
+
     def __init__(self, cfg, W):
         super().__init__()
         self.L_pos, self.L_dir, self.skip = cfg.L_pos, cfg.L_dir, cfg.skip
         pos_ch, dir_ch = 3 + 6 * cfg.L_pos, 3 + 6 * cfg.L_dir
-        self.pts_layers = nn.ModuleList(nn.Linear(pos_ch if i == 0 else W + (pos_ch if i == cfg.skip + 1 else 0), W) for i in range(cfg.D))
+        widths_in = [pos_ch] + [W + (pos_ch if i == cfg.skip + 1 else 0) for i in range(1, cfg.D)]
+        self.pts_layers = nn.ModuleList(nn.Linear(w_in, W) for w_in in widths_in)
         self.sigma_layer = nn.Linear(W, 1)
         self.feature_layer = nn.Linear(W, W)
         self.dir_layer = nn.Linear(W + dir_ch, W // 2)
         self.rgb_layer = nn.Linear(W // 2, 3)
+
     def trunk(self, x):
         g = h = positional_encoding(x, self.L_pos)
         for i, layer in enumerate(self.pts_layers):
@@ -223,8 +249,10 @@ class NeRF(nn.Module):
             if i == self.skip:
                 h = torch.cat([h, g.to(h.dtype)], -1)
         return h
-    def density(self, x):   # sigma before ReLU at points x [..., 3], without the colour branch
+
+    def density(self, x):  # sigma before ReLU at points x [..., 3], without the colour branch
         return self.sigma_layer(self.trunk(x))[..., 0]
+
     def forward(self, x, d):
         """Raw [..., 4] (rgb logits, sigma before ReLU) at x [..., 3] seen along unit d (one per ray suffices)."""
         h = self.trunk(x)
@@ -233,12 +261,15 @@ class NeRF(nn.Module):
         rgb = self.rgb_layer(F.relu(self.dir_layer(torch.cat([feature, gd], -1))))
         return torch.cat([rgb, self.sigma_layer(h)], -1)
 
+
 def make_model(cfg):
     return nn.ModuleDict({"coarse": NeRF(cfg, cfg.W_coarse or cfg.W), "fine": NeRF(cfg, cfg.W)})
 
+
 # ----------------------------------------------------------------------------- volume rendering
-DELTA_INF = 1e10   # the last sample's interval reaches to infinity (it stays in fp32: > fp16's max)
-SIGMA_MAX = 1e10   # sigma beyond this is opaque anyway; the cap keeps sigma*delta from inf*0 = NaN
+DELTA_INF = 1e10  # the last sample's interval reaches to infinity (it stays in fp32: > fp16's max)
+SIGMA_MAX = 1e10  # sigma beyond this is opaque anyway; the cap keeps sigma*delta from inf*0 = NaN
+
 
 def intervals(z_vals, rays_d, end=None):
     """delta_i = (t_{i+1} - t_i) |d|; the last reaches `end` [R, 1], or infinity (the sentinel is not scaled)."""
@@ -247,19 +278,19 @@ def intervals(z_vals, rays_d, end=None):
     last = torch.full_like(delta[..., :1], DELTA_INF) if end is None else (end - z_vals[..., -1:]).clamp(min=0.0) * norm
     return torch.cat([delta, last], -1)
 
-def volume_render(raw, z_vals, rays_d, white_bkgd=False, delta=None):
+
+def volume_render(raw, z_vals, delta, white_bkgd=False):
     """The quadrature of the paper's Eq. 3 on samples z_vals [R, N] of rays r(t) = o + t d.
 
-        delta_i = (t_{i+1} - t_i) |d|            world-space interval (the last one: infinite)
+        delta_i = (t_{i+1} - t_i) |d|            world-space interval (intervals(); the last one: infinite)
         alpha_i = 1 - exp(-sigma_i delta_i)
         T_i     = exp(-sum_{j<i} sigma_j delta_j) = prod_{j<i} (1 - alpha_j)
         weights = T_i alpha_i,  C = sum_i weights_i c_i  (+ (1 - sum_i weights_i) * white)
     T_i: an exclusive cumsum in log space (exact: no cumprod underflow, no 1e-10 fudge), in fp32.
-    `delta` [R, N] replaces intervals() for the occupancy sampler. Returns rgb_map, depth, weights."""
+    Returns rgb_map, depth, weights."""
     with torch.autocast(raw.device.type, enabled=False):
         raw, z_vals = (x.to(torch.promote_types(x.dtype, torch.float32)) for x in (raw, z_vals))
-        delta = intervals(z_vals, rays_d) if delta is None else delta.to(z_vals.dtype)
-        sigma_delta = F.relu(raw[..., 3]).clamp(max=SIGMA_MAX) * delta
+        sigma_delta = F.relu(raw[..., 3]).clamp(max=SIGMA_MAX) * delta.to(z_vals.dtype)
         alpha = -torch.expm1(-sigma_delta)
         T = torch.exp(-torch.cat([torch.zeros_like(sigma_delta[..., :1]), torch.cumsum(sigma_delta[..., :-1], -1)], -1))
         weights = T * alpha
@@ -270,19 +301,25 @@ def volume_render(raw, z_vals, rays_d, white_bkgd=False, delta=None):
             rgb_map = rgb_map + (1.0 - acc[..., None])
         return rgb_map, depth, weights
 
+
 # ----------------------------------------------------------------------------- hierarchical sampling
 def sample_pdf(bins, weights, N, det=False, u=None):
     """N samples per ray from the piecewise-constant PDF `weights` [R, B] put on the intervals
     between `bins` [R, B+1] (section 5.2), by inverse CDF at u: random, evenly spaced (det) or given."""
     if not torch.isfinite(weights).all():
         raise ValueError("sample_pdf: weights contain NaN or inf (the network's density is not finite)")
-    weights = weights.float() + 1e-5          # the paper's floor: empty bins still get samples
+    weights = weights.float() + 1e-5  # the paper's floor: empty bins still get samples
     cdf = torch.cumsum(weights, -1)
     cdf = torch.cat([torch.zeros_like(cdf[..., :1]), cdf / cdf[..., -1:]], -1)  # ends at exactly 1
     if u is None:
         shape = (*cdf.shape[:-1], N)
-        u = torch.linspace(0.0, 1.0, N, device=cdf.device).expand(shape) if det else torch.rand(shape, device=cdf.device)
+        u = (
+            torch.linspace(0.0, 1.0, N, device=cdf.device).expand(shape)
+            if det
+            else torch.rand(shape, device=cdf.device)
+        )
     return interp(u, cdf, bins)
+
 
 def interp(x, xp, fp):
     """np.interp row by row: through (xp, fp) [R, K] (xp non-decreasing) at x [R, N], holding the
@@ -294,11 +331,13 @@ def interp(x, xp, fp):
     t = ((x - x_b) / torch.where(denom > 0, denom, torch.ones_like(denom))).clamp(0.0, 1.0)
     return f_b + t * (f_a - f_b)
 
+
 # ----------------------------------------------------------------------------- render_rays
-# The stretch of each ray that samples are drawn on, in s from `near` to `far` (floats or [R, 1]): t itself for
-# the paper's sampler; the occupancy sampler's s runs only through occupied cells, mapped to t through the knots
-# (s_knots, t_knots) [R, K], and its last interval ends at `end` [R, 1] (None: at infinity, the paper's).
-Segments = collections.namedtuple("Segments", "rays_o rays_d near far s_knots t_knots end", defaults=(None,) * 3)
+# The stretch of each ray that samples are drawn on, from s_near to s_far (floats or [R, 1]) on a sampling clock s:
+# t itself for the paper's sampler; the occupancy sampler's s runs only through occupied cells, mapped to t through
+# the knots (s_knots, t_knots) [R, K], and its last interval ends at s_end [R, 1] (None: at infinity, the paper's).
+Segments = collections.namedtuple("Segments", "rays_o rays_d s_near s_far s_knots t_knots s_end", defaults=(None,) * 3)
+
 
 def stratified(near, far, R, N, perturb, device):
     """N samples on each of R rays' [near, far] (Eq. 2): evenly spaced, or one uniform in each bin."""
@@ -310,21 +349,24 @@ def stratified(near, far, R, N, perturb, device):
     lower, upper = torch.cat([s[:, :1], mids], -1), torch.cat([mids, s[:, -1:]], -1)
     return lower + (upper - lower) * torch.rand_like(s)
 
-def query_all(net, pts, viewdirs, delta):   # the paper's: the network at every sample [R, N, 3], viewdirs [R, 3]
+
+def query_all(net, pts, viewdirs, delta):  # the paper's: the network at every sample [R, N, 3], viewdirs [R, 3]
     return net(pts, viewdirs[:, None])
+
 
 def render_rays(coarse, fine, seg, N_coarse, N_fine, perturb=True, white_bkgd=True, query=query_all):
     """Hierarchical volume sampling (section 5.2) on the rays of `seg`: the coarse network on
     N_coarse stratified samples, N_fine more from its weights by sample_pdf, the fine network on
     both sets. `query(net, pts, viewdirs, delta)`: query_all, or the occupancy grid's."""
     viewdirs = seg.rays_d / seg.rays_d.norm(dim=-1, keepdim=True)
+
     def shade(net, s):
         t = s if seg.t_knots is None else interp(s, seg.s_knots, seg.t_knots)
-        delta = intervals(s, seg.rays_d, seg.end)
+        delta = intervals(s, seg.rays_d, seg.s_end)
         pts = seg.rays_o[:, None] + seg.rays_d[:, None] * t[..., None]
-        return volume_render(query(net, pts, viewdirs, delta), t, seg.rays_d, white_bkgd, delta)
+        return volume_render(query(net, pts, viewdirs, delta), t, delta, white_bkgd)
 
-    s_c = stratified(seg.near, seg.far, len(seg.rays_o), N_coarse, perturb, seg.rays_o.device)
+    s_c = stratified(seg.s_near, seg.s_far, len(seg.rays_o), N_coarse, perturb, seg.rays_o.device)
     rgb_c, _, w_c = shade(coarse, s_c)
     # the PDF lives on the intervals between the coarse samples' midpoints, weighted by the
     # inner samples; detached: the samples' placement is no path for the coarse gradient
@@ -333,9 +375,11 @@ def render_rays(coarse, fine, seg, N_coarse, N_fine, perturb=True, white_bkgd=Tr
     rgb, depth, w = shade(fine, torch.sort(torch.cat([s_c, s_f], -1), -1).values)
     return {"rgb_c": rgb_c, "rgb": rgb, "depth": depth, "acc": w.sum(-1)}
 
-# ----------------------------------------------------------------------------- the occupancy grid: model only what the scene needs
+
+# ----------------------------------------------------------------------------- occupancy grid: model only what is there
 def ray_box(rays_o, rays_d, bound):
-    """Entry and exit t of rays o + t d through the box [-bound, bound]^3 (slab method; a miss: t_in >= t_out; no 0/0)."""
+    """Entry and exit t of rays o + t d through the box [-bound, bound]^3 (slab method; a miss: t_in >= t_out;
+    a zero direction component divides nothing by zero)."""
     zero = rays_d == 0
     d = torch.where(zero, torch.ones_like(rays_d), rays_d)
     t1, t2 = (-bound - rays_o) / d, (bound - rays_o) / d
@@ -344,25 +388,34 @@ def ray_box(rays_o, rays_d, bound):
     t_hi = torch.where(zero, torch.where(inside, inf, -inf), torch.maximum(t1, t2))
     return t_lo.amax(-1), t_hi.amin(-1)
 
+
+PAD = 1024  # CPU kernels are built per shape: a batch of a new size each step made training 1.5x slower
+
+
 def packed(net, pts, viewdirs, flat, N):
-    """net at pts[flat] (pts [R * N, 3]: N samples a ray) as one batch padded to a multiple of
-    1024: CPU kernels are built per shape, and a new one each step made training 1.5x slower."""
-    pad = torch.cat([flat, flat[-1:].expand(-len(flat) % 1024)])   # repeats of the last point
-    return net(pts[pad], viewdirs[pad // N])[:len(flat)]
+    """net at pts[flat] (pts [R * N, 3]: N samples a ray) as one batch padded to a multiple of PAD."""
+    pad = torch.cat([flat, flat[-1:].expand(-len(flat) % PAD)])  # repeats of the last point
+    return net(pts[pad], viewdirs[pad // N])[: len(flat)]
+
 
 class OccupancyGrid:
     """cells^3 cells over the scene box, each a decayed running maximum of the density measured at
     random points in it (as Instant-NGP, NerfAcc). Occupied: alpha across it, 1 - exp(-sigma *
-    size), could exceed the threshold (all, before the first update); elsewhere sigma is 0."""
+    size), could exceed the threshold (all, before the first update); elsewhere sigma is 0.
+    A cell is named by its flat index (i * cells + j) * cells + k."""
+
     def __init__(self, bound, cells, device):
         self.bound, self.cells = bound, cells
-        self.density = torch.zeros(cells ** 3, device=device)
-        self.occupied = torch.ones(cells ** 3, dtype=torch.bool, device=device)
+        self.density = torch.zeros(cells**3, device=device)
+        self.occupied = torch.ones(cells**3, dtype=torch.bool, device=device)
+
     def cell(self, pts):
         ijk = ((pts + self.bound) * (self.cells / (2 * self.bound))).long().clamp(0, self.cells - 1)
         return (ijk[..., 0] * self.cells + ijk[..., 1]) * self.cells + ijk[..., 2]
+
     def lookup(self, pts):
         return self.occupied[self.cell(pts)] & (pts.abs() <= self.bound).all(-1)
+
     def march(self, rays_o, rays_d, near, far):
         """Each ray's [near, far] ([R, 1]) in `cells` steps, each occupied or not by its midpoint's
         cell: the edges t [R, M+1] and s [R, M+1], the occupied length up to each (a clock)."""
@@ -371,6 +424,7 @@ class OccupancyGrid:
         occ = self.occupied[self.cell(rays_o[:, None] + rays_d[:, None] * mid[..., None])]
         s = torch.cumsum(occ * (t[:, 1:] - t[:, :-1]), -1)
         return t, torch.cat([torch.zeros_like(s[:, :1]), s], -1)
+
     def segments(self, rays_o, rays_d, near, far):
         """The rays that cross an occupied cell (indices [R']) and their Segments on march's clock
         s: samples land in occupied space only, and intervals on s leave out the empty stretches."""
@@ -383,74 +437,69 @@ class OccupancyGrid:
         # the last interval: the paper's infinite one until the grid's first measurement, so a ray's
         # last sample may take the colour it lacks while the geometry forms (+0.8 dB at iteration
         # 1250 against ending at the box, docs/results.md); then beyond the last occupied cell sigma is 0
-        end = None if self.occupied.all() else s_knots[:, -1:]
-        return idx, Segments(rays_o[idx], rays_d[idx], 0.0, s_knots[:, -1:], s_knots, t_knots, end)
+        s_end = None if self.occupied.all() else s_knots[:, -1:]
+        return idx, Segments(rays_o[idx], rays_d[idx], 0.0, s_knots[:, -1:], s_knots, t_knots, s_end)
+
     def query(self, net, pts, viewdirs, delta, T_min=0.0, step=None):
         """The network at the occupied samples, packed, `step` a ray at a time (None: all), front
         to back: a ray stops once T_i < T_min (rendering's early termination; training's is 0)."""
         R, N = pts.shape[:2]
-        step, raw = step or N, pts.new_zeros(R, N, 4)   # samples not queried: sigma 0, no contribution
+        step, raw = step or N, pts.new_zeros(R, N, 4)  # samples not queried: sigma 0, no contribution
         occupied, log_T, log_T_min = self.lookup(pts), pts.new_zeros(R), math.log(T_min) if T_min > 0 else -math.inf
         for k in range(0, N, step):
-            m = occupied[:, k:k + step] & (log_T > log_T_min)[:, None]
-            flat = m.flatten().nonzero()[:, 0]   # the network runs even on none: every weight gets its gradient
-            raw[flat // m.shape[1], k + flat % m.shape[1]] = packed(
-                net, pts[:, k:k + step].reshape(-1, 3), viewdirs, flat, m.shape[1]).float()
+            m = occupied[:, k : k + step] & (log_T > log_T_min)[:, None]
+            flat = m.flatten().nonzero()[:, 0]  # the network runs even on none: every weight gets its gradient
+            sub = pts[:, k : k + step].reshape(-1, 3)
+            raw[flat // m.shape[1], k + flat % m.shape[1]] = packed(net, sub, viewdirs, flat, m.shape[1]).float()
             if T_min > 0:
-                log_T = log_T - (F.relu(raw[:, k:k + step, 3]) * delta[:, k:k + step]).sum(-1)
+                log_T = log_T - (F.relu(raw[:, k : k + step, 3]) * delta[:, k : k + step]).sum(-1)
         return raw
+
     @torch.no_grad()
-    def update(self, density_fn, cells, decay, thresh, rank=0, world=1, chunk=65536):
-        """Re-measure `cells` (flat indices), one uniformly random point in each; each of
-        `world` processes measures every world-th cell, and all hold the summed measurements."""
-        n, mine = self.cells, cells[rank::world]
-        ijk = torch.stack([mine // n ** 2, mine // n % n, mine % n], -1)
+    def measure(self, density_fn, ids, chunk=65536):
+        """sigma at one uniformly random point in each cell of `ids` (flat indices) [len(ids)]."""
+        n = self.cells
+        ijk = torch.stack([ids // n**2, ids // n % n, ids % n], -1)
         pts = (ijk + torch.rand(ijk.shape, device=ijk.device)) * (2 * self.bound / n) - self.bound
-        sigma = torch.zeros(len(cells), device=cells.device)
-        sigma[rank::world] = torch.cat([F.relu(density_fn(pts[k:k + chunk]).float())
-                                        for k in range(0, len(pts), chunk)] or [sigma[:0]])
-        if world > 1:
-            dist.all_reduce(sigma)
-        self.density[cells] = torch.maximum(self.density[cells] * decay, sigma)
-        alpha = -torch.expm1(-self.density * (2 * self.bound / n))
+        sigma = [F.relu(density_fn(pts[k : k + chunk]).float()) for k in range(0, len(pts), chunk)]
+        return torch.cat(sigma) if sigma else pts.new_zeros(0)
+
+    def update(self, ids, sigma, decay, thresh):
+        """Each cell of `ids` keeps the larger of its decayed density and its new measurement
+        `sigma`; then every cell is classified again."""
+        self.density[ids] = torch.maximum(self.density[ids] * decay, sigma)
+        alpha = -torch.expm1(-self.density * (2 * self.bound / self.cells))
         # below the mean too: early, when all density is low, the densest cells stay rather than an
         # empty scene; and a grid that measured nothing (all alpha 0) stays full, so training recovers
         self.occupied = alpha >= min(thresh, alpha.mean().item())
+
     def state_dict(self):
         return {"bound": self.bound, "cells": self.cells, "density": self.density, "occupied": self.occupied}
+
     def load_state_dict(self, state):
-        state = {"cells": state.get("res"), **state}   # "res": the name older checkpoints give cells
         if (state["bound"], state["cells"]) != (self.bound, self.cells):
-            raise ValueError(f"grid of {state['cells']}^3 cells in +-{state['bound']}, not {self.cells}^3 in +-{self.bound}")
+            theirs, ours = f"{state['cells']}^3 cells in +-{state['bound']}", f"{self.cells}^3 in +-{self.bound}"
+            raise ValueError(f"grid of {theirs}, not {ours}")
         self.density.copy_(state["density"])
         self.occupied.copy_(state["occupied"])
 
-def update_grid(grid, density_fn, it, cfg):
-    """After iteration `it`, every occ_every from occ_warmup on: all cells, then 1/64 of them plus as many occupied."""
-    first = cfg.occ_warmup or cfg.occ_every
-    if it < first or (it - first) % cfg.occ_every:
-        return
-    n, device = grid.cells ** 3, grid.density.device
-    if it == first:
-        cells = torch.arange(n, device=device)
-    else:   # drawn from (seed, it): every process picks the same cells
-        g = torch.Generator(device).manual_seed(cfg.seed * 1_000_003 + it)
-        occ, k = grid.occupied.nonzero()[:, 0], max(1, n // 64)
-        cells = torch.cat([torch.randint(n, (k,), device=device, generator=g),
-                           occ[torch.randint(len(occ), (k,), device=device, generator=g)] if len(occ) else occ])
-    grid.update(density_fn, cells, cfg.occ_decay, cfg.occ_thresh, *distributed())
 
 # ----------------------------------------------------------------------------- rendering batches and images
-def render_batch(model, rays_o, rays_d, cfg, grid=None, train=False):
+RENDER_STEP = 8  # rendering queries a ray's samples this many at a time, front to back, to stop it once opaque
+
+
+def render_batch(model, rays_o, rays_d, cfg, grid=None, training=False):
     """The configured sampler on rays [R, 3]: training's random samples, or rendering's with early stops."""
-    kw = dict(N_coarse=cfg.N_coarse, N_fine=cfg.N_fine, perturb=train, white_bkgd=cfg.white_bkgd)
+    kw = dict(N_coarse=cfg.N_coarse, N_fine=cfg.N_fine, perturb=training, white_bkgd=cfg.white_bkgd)
     if grid is None:
         return render_rays(model["coarse"], model["fine"], Segments(rays_o, rays_d, cfg.near, cfg.far), **kw)
-    query = grid.query if train else functools.partial(grid.query, T_min=cfg.T_min, step=8)
+    query = grid.query if training else functools.partial(grid.query, T_min=cfg.T_min, step=RENDER_STEP)
     idx, seg = grid.segments(rays_o, rays_d, cfg.near, cfg.far)
     out = render_rays(model["coarse"], model["fine"], seg, query=query, **kw)
-    bg = 1.0 if cfg.white_bkgd else 0.0   # the colour of the rays not rendered; their depth and acc are 0
-    return {k: v.new_full((len(rays_o), *v.shape[1:]), bg if v.ndim == 2 else 0.0).index_put((idx,), v) for k, v in out.items()}
+    bg = 1.0 if cfg.white_bkgd else 0.0  # the colour of the rays not rendered; their depth and acc are 0
+    unrendered = lambda v: v.new_full((len(rays_o), *v.shape[1:]), bg if v.ndim == 2 else 0.0)
+    return {k: unrendered(v).index_put((idx,), v) for k, v in out.items()}
+
 
 @torch.no_grad()
 def render_image(model, camera, c2w, cfg, dtype, grid=None):
@@ -459,10 +508,11 @@ def render_image(model, camera, c2w, cfg, dtype, grid=None):
     parts = []
     with autocast(rays_o.device, dtype):
         for k in range(0, len(rays_o), cfg.chunk):
-            out = render_batch(model, rays_o[k:k + cfg.chunk], rays_d[k:k + cfg.chunk], cfg, grid)
+            out = render_batch(model, rays_o[k : k + cfg.chunk], rays_d[k : k + cfg.chunk], cfg, grid)
             parts.append(torch.cat([out["rgb"], out["depth"][:, None], out["acc"][:, None]], -1).float().cpu())
     image = torch.cat(parts).reshape(camera.height, camera.width, 5)
     return image[..., :3].clamp(0, 1), image[..., 3], image[..., 4]
+
 
 # ----------------------------------------------------------------------------- data
 # pinhole intrinsics, shared by the views of a split: image size, (fx, fy) and (cx, cy) in pixels
@@ -472,24 +522,17 @@ Camera = collections.namedtuple("Camera", "height width focal center")
 # poses [N, 4, 4] (OpenGL axes: the camera looks down -z), the Camera, and z-depths [N, H, W] (0 where alpha is) or None
 Views = collections.namedtuple("Views", "images alphas poses camera depths", defaults=(None,))
 
-@functools.cache
-def data_script(path):
-    """A script under data/ (beside this file) as a module: the scene readers and makers."""
-    here = os.path.dirname(os.path.abspath(__file__))
-    spec = importlib.util.spec_from_file_location(f"data_{path.replace('/', '_')[:-3]}", os.path.join(here, "data", path))
-    spec.loader.exec_module(module := importlib.util.module_from_spec(spec))
-    return module
 
 def load_blender(scene_dir, split, res, white_bkgd=True, skip=1):
-    """Every skip-th view of a split at width `res`, composited (data/blender.py); "builtin": data/builtin/prepare.py's."""
+    """Every skip-th view of a split at width `res`, composited (data/blender.py); "builtin": the built-in scene."""
     if scene_dir == "builtin":
-        scene_dir = data_script("builtin/prepare.py").prepare(res, "data")   # under ./data, where the program runs
-    reader = data_script("blender.py")
+        scene_dir = builtin_scene.prepare(res, "data")  # under ./data, where the program runs
     try:
-        images, alphas, poses, camera, depths = reader.load(scene_dir, split, res, 1.0 if white_bkgd else 0.0, skip)
-    except reader.DataError as e:
+        images, alphas, poses, camera, depths = blender.load(scene_dir, split, res, 1.0 if white_bkgd else 0.0, skip)
+    except DataError as e:
         raise UserError(str(e)) from None
     return Views(images, alphas, poses, Camera(*camera), depths)
+
 
 def sample_batch(views, n, device, crop_frac=None):
     """n random pixels of the training images (of their central crop_frac, if given), and their rays."""
@@ -504,46 +547,100 @@ def sample_batch(views, n, device, crop_frac=None):
     rays_o, rays_d = pixel_rays(i.float(), j.float(), views.camera.focal, views.camera.center, views.poses[img])
     return rays_o, rays_d, views.images[img, j, i].float()
 
+
+# ----------------------------------------------------------------------------- processes (torchrun)
+def distributed():
+    """(rank, processes) of this process among those torchrun started; (0, 1) without it."""
+    return (dist.get_rank(), dist.get_world_size()) if dist.is_initialized() else (0, 1)
+
+
+def agree(values, device):
+    """Each value's largest over all processes (ints), so that all take the same decision."""
+    values = torch.tensor(values, dtype=torch.float32, device=device)
+    if dist.is_initialized():
+        dist.all_reduce(values, op=dist.ReduceOp.MAX)
+    return [int(v) for v in values.tolist()]
+
+
+def across_ranks(items, fn):
+    """fn of each item, every process doing every world-th one; the results in order, on all."""
+    rank, world = distributed()
+    parts = [[fn(x) for x in items[rank::world]]] * world
+    if world > 1:
+        dist.all_gather_object(parts, parts[0])
+    return [parts[k % world][k // world] for k in range(len(items))]
+
+
+def update_grid(grid, density_fn, it, cfg):
+    """After iteration `it`, every occ_every from occ_warmup on: all cells, then 1/64 of them plus as
+    many occupied. Each process measures every world-th cell, and all hold the summed measurements."""
+    first = cfg.occ_warmup or cfg.occ_every
+    if it < first or (it - first) % cfg.occ_every:
+        return
+    n, device = grid.cells**3, grid.density.device
+    if it == first:
+        ids = torch.arange(n, device=device)
+    else:  # drawn from (seed, it): every process picks the same cells
+        g = torch.Generator(device).manual_seed(cfg.seed * 1_000_003 + it)
+        occ, k = grid.occupied.nonzero()[:, 0], max(1, n // 64)
+        uniform = torch.randint(n, (k,), device=device, generator=g)
+        ids = torch.cat([uniform, occ[torch.randint(len(occ), (k,), device=device, generator=g)] if len(occ) else occ])
+    rank, world = distributed()
+    sigma = torch.zeros(len(ids), device=device)
+    sigma[rank::world] = grid.measure(density_fn, ids[rank::world])
+    if world > 1:
+        dist.all_reduce(sigma)
+    grid.update(ids, sigma, cfg.occ_decay, cfg.occ_thresh)
+
+
 # ----------------------------------------------------------------------------- EMA and LR schedule
 class EMA:
     """Exponential moving average of the weights, with the decay ramped up as min(decay, (1 + n)
     / (10 + n)) after n updates: a short run's is not dominated by the initialisation."""
+
     def __init__(self, model, decay):
         self.decay, self.n = decay, 0
         self.shadow = copy.deepcopy(model).eval().requires_grad_(False)
+
     @torch.no_grad()
     def update(self, model):
         self.n += 1
         d = min(self.decay, (1 + self.n) / (10 + self.n))
         for s, p in zip(self.shadow.parameters(), model.parameters()):
             s.lerp_(p.detach().float(), 1.0 - d)
+
     def state_dict(self):
         return {"n": self.n, "shadow": self.shadow.state_dict()}
+
     def load_state_dict(self, state):
         self.n = state["n"]
         self.shadow.load_state_dict(state["shadow"])
+
 
 def get_lr(i, cfg):
     """Linear warm-up to cfg.lr, times a decay of 10x every lr_decay thousand iterations (the paper's)."""
     warmup = min(1.0, (i + 1) / cfg.warmup_iters) if cfg.warmup_iters > 0 else 1.0
     return cfg.lr * warmup * 0.1 ** (i / (cfg.lr_decay * 1000))
 
+
 # ----------------------------------------------------------------------------- metrics
 def psnr(img, gt):
     return (-10.0 * torch.log10(F.mse_loss(img.float(), gt.float()))).item()
 
+
 def ssim(img, gt):
     """SSIM (Wang et al., 2004): 11x11 Gaussian window, sigma 1.5 (smaller if the image is), K1 =
     0.01, K2 = 0.03. In float64: the variances are differences of nearly equal moments."""
-    x, y = (t.double().permute(2, 0, 1)[:, None] for t in (img, gt))   # [3, 1, H, W]
+    x, y = (t.double().permute(2, 0, 1)[:, None] for t in (img, gt))  # [3, 1, H, W]
     size = min(11, *(n - 1 + n % 2 for n in x.shape[-2:]))
-    g = torch.exp(-(torch.arange(size, dtype=torch.float64) - size // 2) ** 2 / (2 * 1.5 ** 2))
+    g = torch.exp(-((torch.arange(size, dtype=torch.float64) - size // 2) ** 2) / (2 * 1.5**2))
     win = (g[:, None] * g[None, :] / g.sum() ** 2)[None, None]
     mu_x, mu_y, xx, yy, xy = (F.conv2d(t, win) for t in (x, y, x * x, y * y, x * y))
-    var_x, var_y, cov = xx - mu_x ** 2, yy - mu_y ** 2, xy - mu_x * mu_y
-    c1, c2 = 0.01 ** 2, 0.03 ** 2
-    s = ((2 * mu_x * mu_y + c1) * (2 * cov + c2)) / ((mu_x ** 2 + mu_y ** 2 + c1) * (var_x + var_y + c2))
+    var_x, var_y, cov = xx - mu_x**2, yy - mu_y**2, xy - mu_x * mu_y
+    c1, c2 = 0.01**2, 0.03**2
+    s = ((2 * mu_x * mu_y + c1) * (2 * cov + c2)) / ((mu_x**2 + mu_y**2 + c1) * (var_x + var_y + c2))
     return s.mean().item()
+
 
 # ----------------------------------------------------------------------------- checkpoints, logs, images, video
 def write_atomic(path, write):
@@ -560,10 +657,11 @@ def write_atomic(path, write):
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
-    if hasattr(os, "O_DIRECTORY"):   # the rename itself is on disk once the folder is
+    if hasattr(os, "O_DIRECTORY"):  # the rename itself is on disk once the folder is
         fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
         os.fsync(fd)
         os.close(fd)
+
 
 def remove_stale_temporaries(folder):
     """The temporaries that killed processes left behind (their id no longer runs)."""
@@ -574,13 +672,15 @@ def remove_stale_temporaries(folder):
                 os.kill(int(pid), 0)
             except ProcessLookupError:
                 os.remove(os.path.join(folder, name))
-            except PermissionError:   # alive, another user's
+            except PermissionError:  # alive, another user's
                 pass
 
+
 def append_metrics(run, record):
-    if distributed()[0] == 0:   # one log for all processes
+    if distributed()[0] == 0:  # one log for all processes
         with open(os.path.join(run.dir, "metrics.jsonl"), "a") as f:
             f.write(json.dumps({"iter": run.it, "time": run.train_time, **record}) + "\n")
+
 
 def trim_metrics(folder, it):
     """Drop the records after iteration `it` and lines cut short: a resumed run logs them again."""
@@ -591,6 +691,7 @@ def trim_metrics(folder, it):
                 keep += [line] if json.loads(line)["iter"] <= it else []
         write_atomic(path, lambda f: f.write("".join(keep).encode()))
 
+
 def load_checkpoint(path, overrides=None):
     """A checkpoint, and its run's own config with any overrides (from the command line), checked."""
     if not os.path.isfile(path):
@@ -598,21 +699,25 @@ def load_checkpoint(path, overrides=None):
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise UserError(f"checkpoint {path} cannot be read ({type(e).__name__}): is it a truncated or foreign file?")
+        why = f"({type(e).__name__}): is it a truncated or foreign file?"
+        raise UserError(f"checkpoint {path} cannot be read {why}") from None
     if not isinstance(ckpt, dict) or not isinstance(ckpt.get("config"), dict):
         raise UserError(f"checkpoint {path} holds no mini-NeRF config: is it another program's?")
     try:
         cfg = Config(**{**ckpt["config"], **(overrides or {})})
-    except TypeError as e:   # a field this Config does not have
-        raise UserError(f"checkpoint {path} holds no mini-NeRF config ({e})")
+    except TypeError as e:  # a field this Config does not have
+        raise UserError(f"checkpoint {path} holds no mini-NeRF config ({e})") from None
     check_config(cfg)
     return ckpt, cfg
+
 
 def architecture_error(path, e):
     first = (str(e).splitlines() or [type(e).__name__])[0]
     return UserError(f"checkpoint {path} does not match the architecture of its config: {first}")
 
+
 Restored = collections.namedtuple("Restored", "cfg model grid iter device dtype")
+
 
 def restore(path, overrides=None):
     """What eval and render start from: a run's EMA networks and grid, built from its own config, not today's Config."""
@@ -622,124 +727,166 @@ def restore(path, overrides=None):
     try:
         model.load_state_dict(ckpt["ema"]["shadow"])
     except (KeyError, TypeError, RuntimeError) as e:
-        raise architecture_error(path, e)
+        raise architecture_error(path, e) from None
     try:
         if grid is not None:
             grid.load_state_dict(ckpt["grid"])
     except (KeyError, TypeError, ValueError) as e:
-        raise UserError(f"{path} holds no occupancy grid that fits its config ({e})")
+        raise UserError(f"{path} holds no occupancy grid that fits its config ({e})") from None
     return Restored(cfg, model.to(device), grid, ckpt["iter"], device, pick_precision(cfg.precision, device))
+
 
 def to_uint8(img):
     return (img.clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy()
 
+
+VIDEO_FRAMES, VIDEO_FPS = 24, 24  # the orbit videos made during training (render makes its own)
+
+
 def save_video(path, frames, fps):
-    if distributed()[0] == 0:   # the first process writes it
-        height, width = frames[0].shape[:2]   # H.264 in yuv420p needs even sizes: odd ones repeat their last row / column
+    if distributed()[0] == 0:  # the first process writes it
+        # H.264 in yuv420p needs even sizes: odd ones repeat their last row / column
+        height, width = frames[0].shape[:2]
         frames = [np.pad(f, ((0, height % 2), (0, width % 2), (0, 0)), mode="edge") for f in frames]
         imageio.mimwrite(path, frames, fps=fps, quality=8, macro_block_size=1)
 
+
 def log(text):
-    if distributed()[0] == 0:   # one log for all processes
-        tqdm.write(text)        # above the progress bar, if there is one
-        sys.stdout.flush()      # a log file or a cluster job's output shows each line when it is written
+    if distributed()[0] == 0:  # one log for all processes
+        tqdm.write(text)  # above the progress bar, if there is one
+        sys.stdout.flush()  # a log file or a cluster job's output shows each line when it is written
+
 
 # ----------------------------------------------------------------------------- train / eval / render
 class RunError(RuntimeError):
     """Training cannot go on (out of memory, a failing evaluation or video, a full disk): exit 1."""
+
     code = 1
 
+
 class NonFiniteError(RunError):
-    def __str__(self):
-        return super().__str__() + "; the last checkpoint on disk is finite"
+    """Non-finite numbers in the loss, the gradients or the weights: nothing of them is saved."""
+
 
 class Stopped(Exception):
     """SIGINT or SIGTERM stopped training after a step, with a checkpoint: exit 128 + signal."""
+
     def __init__(self, signum, message):
         super().__init__(message)
         self.code = 128 + signum
 
+
+def held_checkpoints(folder):
+    return (
+        sorted(f for f in os.listdir(folder) if f == "latest.pt" or f.startswith("ckpt_"))
+        if os.path.isdir(folder)
+        else []
+    )
+
+
 class Run:
     """A training run: settings, data, networks, optimiser, grid and progress (`saved`: the newest checkpoint's
     iteration). `nets` are what the step calls: under torchrun, DDP wrappers that average the gradients."""
+
     def __init__(self, cfg, resume=None):
         """A fresh run, or the one of the checkpoint `resume` where it stopped."""
         check_config(cfg)
         rank, world = distributed()
-        if cfg.batch_rays % world:   # the batch of all processes together
+        if cfg.batch_rays % world:  # the batch of all processes together
             raise UserError(f"batch_rays must divide by the {world} processes, got {cfg.batch_rays}")
         self.cfg, self.device = cfg, pick_device(cfg.device)
         self.dtype = pick_precision(cfg.precision, self.device)
         views = load_blender(cfg.scene_dir, "train", cfg.res, cfg.white_bkgd)
         # the training images held once, in half precision; rays made per batch, not cached per pixel
-        self.train_views = views._replace(images=views.images.to(self.device, torch.float16), poses=views.poses.to(self.device))
+        images, poses = views.images.to(self.device, torch.float16), views.poses.to(self.device)
+        self.train_views = views._replace(images=images, poses=poses)
         self.holdout_views = load_blender(cfg.scene_dir, cfg.holdout, cfg.res, cfg.white_bkgd, skip=cfg.testskip)
         torch.manual_seed(cfg.seed)
         self.model = make_model(cfg).to(self.device)
-        self.nets = self.model if world == 1 else {name: DDP(net, device_ids=[self.device.index] if self.device.type == "cuda"
-                                                            else None) for name, net in self.model.items()}
+        device_ids = [self.device.index] if self.device.type == "cuda" else None
+        self.nets = self.model if world == 1 else {k: DDP(net, device_ids) for k, net in self.model.items()}
         self.ema = EMA(self.model, cfg.ema_decay)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr, betas=(0.9, 0.999), eps=1e-7)
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.dtype == torch.float16)
         self.grid = OccupancyGrid(cfg.bound, cfg.occ_res, self.device) if cfg.sampler == "occupancy" else None
         self.dir = os.path.join(cfg.out_dir, cfg.run_name or os.path.basename(os.path.normpath(cfg.scene_dir)))
         self.it, self.train_time, self.saved = 0, 0.0, -1
-        torch.manual_seed(cfg.seed + rank)   # each process draws its own rays
+        torch.manual_seed(cfg.seed + rank)  # each process draws its own rays
         if resume:
             self.resume(resume)
-        else:   # a new run never overwrites one that saved a checkpoint
-            held = sorted(f for f in (os.listdir(self.dir) if os.path.isdir(self.dir) else []) if f == "latest.pt" or f.startswith("ckpt_"))
-            if held:
-                raise UserError(f"{self.dir} already holds a run: continue it with --resume "
-                                f"{os.path.join(self.dir, held[-1])}, or give this one another --run_name")
+        elif held := held_checkpoints(self.dir):  # a new run never overwrites one that saved a checkpoint
+            resume_with = os.path.join(self.dir, held[-1])
+            raise UserError(
+                f"{self.dir} already holds a run: continue it with --resume {resume_with}, or another --run_name"
+            )
         os.makedirs(self.dir, exist_ok=True)
-        if rank == 0:   # the log after the checkpoint (all of it, for a new run) goes, and dead processes' temporaries
+        if rank == 0:  # the log after the checkpoint (all of it, for a new run) goes, and dead processes' temporaries
             remove_stale_temporaries(self.dir)
             trim_metrics(self.dir, self.it)
+
     def resume(self, path):
         """Where `path` stopped, in its folder: weights, EMA, optimiser, scaler, grid, random states."""
         (rank, world), device = distributed(), self.device
         self.dir = os.path.dirname(path) or "."
         self.cfg.out_dir, self.cfg.run_name = os.path.split(os.path.abspath(self.dir))
-        state, _ = load_checkpoint(path, asdict(self.cfg))   # with this run's config, checked already
+        state, _ = load_checkpoint(path, asdict(self.cfg))  # with this run's config, checked already
         try:
             if self.grid is not None:
                 self.grid.load_state_dict(state["grid"])
-            for part, key in ((self.model, "model"), (self.ema, "ema"), (self.opt, "optimizer"), (self.scaler, "scaler")):
+            for part, key in (self.model, "model"), (self.ema, "ema"), (self.opt, "optimizer"), (self.scaler, "scaler"):
                 part.load_state_dict(state[key])
             self.it, self.train_time, self.saved = state["iter"], state["train_time"], state["iter"]
-            rngs = state["rng"] if isinstance(state["rng"], list) else [state["rng"]]   # one per process
-            if len(rngs) == world:   # the random states, CPU and device: it draws the rays it would have
+            rngs = state["rng"]  # one per process
+            if len(rngs) == world:  # the random states, CPU and device: it draws the rays it would have
                 torch.set_rng_state(rngs[rank]["cpu"])
                 if device.type != "cpu" and device.type in rngs[rank]:
                     getattr(torch, device.type).set_rng_state(rngs[rank][device.type])
-            else:                    # written by another number of processes: new draws
+            else:  # written by another number of processes: new draws
                 torch.manual_seed(self.cfg.seed + rank + self.it)
         except (KeyError, TypeError, ValueError, RuntimeError) as e:
-            raise architecture_error(path, e)
+            raise architecture_error(path, e) from None
+
     def save(self):
         """ckpt_<iter>.pt of the whole run, and latest.pt a copy of it, by the first process."""
         if not all(torch.isfinite(p).all() for p in [*self.model.parameters(), *self.ema.shadow.parameters()]):
-            raise NonFiniteError(f"iteration {self.it}: non-finite weights, checkpoint not written")
-        device = self.device.type
-        rng = across_ranks(list(range(distributed()[1])), lambda _: {   # one per process
-            "cpu": torch.get_rng_state(), **({device: getattr(torch, device).get_rng_state()} if device != "cpu" else {})})
+            raise NonFiniteError(f"iteration {self.it}: non-finite weights, checkpoint not written; {FINITE}")
+        rng = across_ranks(list(range(distributed()[1])), lambda _: self.rng_state())  # one per process
         path, latest = os.path.join(self.dir, f"ckpt_{self.it:06d}.pt"), os.path.join(self.dir, "latest.pt")
         if distributed()[0] == 0:
-            state = {"iter": self.it, "train_time": self.train_time, "config": asdict(self.cfg), "rng": rng,
-                     "model": self.model.state_dict(), "ema": self.ema.state_dict(), "optimizer": self.opt.state_dict(),
-                     "scaler": self.scaler.state_dict(), **({"grid": self.grid.state_dict()} if self.grid is not None else {})}
+            parts = {
+                "model": self.model,
+                "ema": self.ema,
+                "optimizer": self.opt,
+                "scaler": self.scaler,
+                "grid": self.grid,
+            }
+            state = {"iter": self.it, "train_time": self.train_time, "config": asdict(self.cfg), "rng": rng}
+            state.update({k: part.state_dict() for k, part in parts.items() if part is not None})
             try:
                 write_atomic(path, lambda f: torch.save(state, f))
                 with open(path, "rb") as src:
                     write_atomic(latest, lambda f: shutil.copyfileobj(src, f))
-            except OSError as e:   # a full disk or a read-only folder: the newest checkpoint is intact
+            except OSError as e:  # a full disk or a read-only folder: the newest checkpoint is intact
                 raise RunError(f"iteration {self.it}: cannot write {path} ({e.strerror or e}){self.hint()}") from None
         self.saved = self.it
+
+    def rng_state(self):  # this process's random states, CPU and device
+        device = self.device.type
+        return {
+            "cpu": torch.get_rng_state(),
+            **({device: getattr(torch, device).get_rng_state()} if device != "cpu" else {}),
+        }
+
     def hint(self):
         latest = os.path.join(self.dir, "latest.pt")
-        return (f"; {latest} holds iteration {self.saved}: resume with python nerf_single.py train --resume {latest}"
-                if self.saved >= 0 else "; no checkpoint was written yet")
+        if self.saved < 0:
+            return "; no checkpoint was written yet"
+        return f"; {latest} holds iteration {self.saved}: resume with python nerf_single.py train --resume {latest}"
+
+
+FINITE = "the last checkpoint on disk is finite"
+OVERFLOW = "try --precision fp32 or a lower --lr"
+
 
 def train_step(run, i):
     """Iteration i: one step of Adam on L = |C_c - C|^2 + |C_f - C|^2 (Eq. 6, means over a batch
@@ -751,41 +898,45 @@ def train_step(run, i):
     crop = cfg.precrop_frac if i < cfg.precrop_iters and cfg.precrop_frac < 1 else None
     rays_o, rays_d, target = sample_batch(run.train_views, cfg.batch_rays // distributed()[1], run.device, crop)
     with autocast(run.device, run.dtype):
-        out = render_batch(run.nets, rays_o, rays_d, cfg, run.grid, train=True)
+        out = render_batch(run.nets, rays_o, rays_d, cfg, run.grid, training=True)
     loss_f = F.mse_loss(out["rgb"].float(), target)
     loss = F.mse_loss(out["rgb_c"].float(), target) + loss_f
-    if agree([not torch.isfinite(loss)], run.device)[0]:   # decided together, before the backward's all-reduce
+    if agree([not torch.isfinite(loss)], run.device)[0]:  # decided together, before the backward's all-reduce
         whose = f"is {loss.item()}" if not torch.isfinite(loss) else "of another process is not finite"
-        raise NonFiniteError(f"iteration {i + 1}: the loss {whose}; the network's output "
-                             f"overflowed (try --precision fp32 or a lower --lr)")
+        raise NonFiniteError(
+            f"iteration {i + 1}: the loss {whose}; the network's output overflowed ({OVERFLOW}); {FINITE}"
+        )
     run.opt.zero_grad(set_to_none=True)
     run.scaler.scale(loss).backward()
     # with fp16 the GradScaler skips steps with inf gradients and lowers its scale
     if not run.scaler.is_enabled():
         grads = [p.grad.norm() for p in run.model.parameters() if p.grad is not None]
         if grads and not torch.isfinite(torch.stack(grads).sum()):
-            raise NonFiniteError(f"iteration {i + 1}: non-finite gradients with a finite loss "
-                                 f"(try --precision fp32 or a lower --lr)")
+            raise NonFiniteError(f"iteration {i + 1}: non-finite gradients with a finite loss ({OVERFLOW}); {FINITE}")
     run.scaler.step(run.opt)
     run.scaler.update()
     return loss, loss_f, lr
+
 
 def evaluate(model, views, cfg, dtype, grid=None, image_dir=None):
     """PSNR, SSIM and, with ground-truth depth, the mean z-depth error where its alpha > 0.5, of
     renders of views (shared by the processes); with image_dir, prediction | truth | depth PNGs."""
     device = next(model.parameters()).device
+
     def score(k):
         t0 = time.perf_counter()
         rgb, depth, acc = render_image(model, views.camera, views.poses[k].to(device), cfg, dtype, grid)
         gt, opaque = views.images[k], views.alphas[k] > 0.5
-        view = {"view": k * cfg.testskip, "psnr": psnr(rgb, gt), "ssim": ssim(rgb, gt), "seconds": time.perf_counter() - t0}
+        view = {"view": k * cfg.testskip, "psnr": psnr(rgb, gt), "ssim": ssim(rgb, gt)}
+        view["seconds"] = time.perf_counter() - t0
         if views.depths is not None and opaque.any():
             view["depth_mae"] = (depth[opaque] - views.depths[k][opaque]).abs().mean().item()
         if image_dir:
-            disp = (1.0 - (depth - cfg.near) / (cfg.far - cfg.near)).clamp(0, 1) * acc   # near: bright
+            disp = (1.0 - (depth - cfg.near) / (cfg.far - cfg.near)).clamp(0, 1) * acc  # near: bright
             side = torch.cat([rgb, gt, disp[..., None].expand(-1, -1, 3)], 1)
             imageio.imwrite(os.path.join(image_dir, f"r_{k * cfg.testskip:03d}.png"), to_uint8(side))
         return view
+
     per_view = across_ranks(list(range(len(views.poses))), score)
     result = {m: float(np.mean([v[m] for v in per_view])) for m in ("psnr", "ssim")}
     result.update(seconds_per_image=float(np.mean([v["seconds"] for v in per_view])))
@@ -793,53 +944,94 @@ def evaluate(model, views, cfg, dtype, grid=None, image_dir=None):
         result["depth_mae"] = float(np.mean([v["depth_mae"] for v in per_view if "depth_mae" in v]))
     return {**result, "views": per_view}
 
+
 def result_text(result):
     depth = f" | depth error {result['depth_mae']:.3f}" if "depth_mae" in result else ""
-    return f"PSNR {result['psnr']:.2f} dB | SSIM {result['ssim']:.4f}{depth} | {result['seconds_per_image']:.2f} s/image"
+    return (
+        f"PSNR {result['psnr']:.2f} dB | SSIM {result['ssim']:.4f}{depth} | {result['seconds_per_image']:.2f} s/image"
+    )
+
 
 def orbit(model, camera, cfg, dtype, n_frames, grid=None):
     """A 360-degree orbit at elevation -30 degrees, radius 4, as uint8 frames."""
     device = next(model.parameters()).device
-    return across_ranks(list(np.linspace(-180.0, 180.0, n_frames + 1)[:-1]), lambda theta: to_uint8(render_image(
-        model, camera, pose_spherical(float(theta), -30.0, 4.0).to(device), cfg, dtype, grid)[0]))
+    poses = [pose_spherical(float(theta), -30.0, 4.0).to(device) for theta in np.linspace(-180, 180, n_frames + 1)[:-1]]
+    return across_ranks(poses, lambda c2w: to_uint8(render_image(model, camera, c2w, cfg, dtype, grid)[0]))
+
 
 def log_progress(run, losses, loss, lr, rays_s, background):
     """A log line and metrics record; at collapse_check, a warning if training fits only the background."""
     train_psnr = float(np.mean([-10.0 * math.log10(max(x, 1e-10)) for x in losses]))
     occupied = {"occupied": run.grid.occupied.float().mean().item()} if run.grid is not None else {}
-    log(f"iter {run.it:06d} | loss {loss:.4f} | train-batch psnr {train_psnr:.2f} dB | lr {lr:.2e} | "
-        f"{run.train_time:.0f}s | {rays_s:.0f} rays/s" + (f" | {occupied['occupied']:.1%} of cells occupied" if occupied else ""))
+    cells = f" | {occupied['occupied']:.1%} of cells occupied" if occupied else ""
+    speed = f"{run.train_time:.0f}s | {rays_s:.0f} rays/s"
+    log(f"iter {run.it:06d} | loss {loss:.4f} | train-batch psnr {train_psnr:.2f} dB | lr {lr:.2e} | {speed}{cells}")
     append_metrics(run, {"loss": loss, "train_psnr": train_psnr, "lr": lr, **occupied})
     if run.cfg.collapse_check <= run.it < run.cfg.collapse_check + run.cfg.i_print and train_psnr < background + 1.0:
-        log(f"warning: train PSNR {train_psnr:.2f} dB after {run.it} iterations is at the background-only level "
-            f"({background:.2f} dB): the scene may have collapsed to empty space; try a longer --precrop_iters or another --seed")
+        log(
+            f"warning: train PSNR {train_psnr:.2f} dB after {run.it} iterations is at the background-only level "
+            f"({background:.2f} dB): the scene may have collapsed to empty space; try a longer --precrop_iters "
+            "or another --seed"
+        )
+
 
 def log_holdout(run):
     """The EMA weights scored on the held-out views: a log line, and val_psnr ... (or test_) records."""
     split, result = run.cfg.holdout, evaluate(run.ema.shadow, run.holdout_views, run.cfg, run.dtype, run.grid)
-    log(f"iter {run.it:06d} | {split.upper()} {result_text(result)} (EMA weights, {len(run.holdout_views.poses)} {split} views)")
-    append_metrics(run, {f"{split}_{k}" if k != "seconds_per_image" else k: v for k, v in result.items() if k != "views"})
+    n = len(run.holdout_views.poses)
+    log(f"iter {run.it:06d} | {split.upper()} {result_text(result)} (EMA weights, {n} {split} views)")
+    append_metrics(
+        run, {k if k == "seconds_per_image" else f"{split}_{k}": v for k, v in result.items() if k != "views"}
+    )
+
 
 @contextlib.contextmanager
 def stop_signals(stop):
     """SIGINT, SIGTERM: stop after this step (`stop` gets the signal); a second stops at once (not under torchrun)."""
+
     def ask(signum, frame):
         if stop and not dist.is_initialized():
             raise KeyboardInterrupt
         stop.append(signum)
-        if distributed()[0] == 0:   # os.write: a print could be the one this signal interrupted
+        if distributed()[0] == 0:  # os.write: a print could be the one this signal interrupted
             os.write(2, f"{signal.Signals(signum).name}: stopping after this step, with a checkpoint\n".encode())
-    old = ({sig: signal.signal(sig, ask) for sig in (signal.SIGINT, signal.SIGTERM)}
-           if threading.current_thread() is threading.main_thread() else {})   # signals reach the main thread only
+
+    old = {}
+    if threading.current_thread() is threading.main_thread():  # signals reach the main thread only
+        old = {sig: signal.signal(sig, ask) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
         for sig, handler in old.items():
             signal.signal(sig, handler)
 
+
 def out_of_memory(e):
-    return isinstance(e, (torch.OutOfMemoryError, MemoryError)) or any(
-        m in str(e) for m in ("out of memory", "can't allocate memory"))
+    messages = ("out of memory", "can't allocate memory")
+    return isinstance(e, (torch.OutOfMemoryError, MemoryError)) or any(m in str(e) for m in messages)
+
+
+@contextlib.contextmanager
+def phase(run, what, lower, only_out_of_memory=False):
+    """Training's phase `what`: an exception in it stops the run with a RunError, after saving what
+    was not saved yet; with only_out_of_memory (a training step), other exceptions are bugs, raised
+    as they are (with their traceback). `lower`: the setting that bounds its memory."""
+    try:
+        yield
+    except (RunError, Stopped):
+        raise
+    except Exception as e:
+        if only_out_of_memory and not out_of_memory(e):
+            raise
+        if run.saved < run.it:
+            run.save()
+        why = f"out of memory: lower {lower}" if out_of_memory(e) else f"{type(e).__name__}: {first_line(e)}"
+        raise RunError(f"iteration {run.it}: {what} failed ({why}){run.hint()}") from e
+
+
+def first_line(e):
+    return (str(e).splitlines() or [""])[0]
+
 
 def timed_step(run, i):
     """Iteration i on the training clock: train_step, the EMA and the grid's schedule."""
@@ -855,58 +1047,48 @@ def timed_step(run, i):
     run.train_time += time.perf_counter() - t0
     return loss, loss_f, lr
 
-def failure(run, e, doing):
-    """A RunError for an exception in `doing`, after saving what was not saved yet."""
-    if run.saved < run.it:
-        run.save()
-    lower = f"lower --batch_rays (now {run.cfg.batch_rays})" if doing == "a training step" else f"lower --chunk (now {run.cfg.chunk})"
-    what = f"out of memory: {lower}" if out_of_memory(e) else f"{type(e).__name__}: {(str(e).splitlines() or [''])[0]}"
-    return RunError(f"iteration {run.it}: {doing} failed ({what}){run.hint()}")
 
 def train(cfg, resume=None):
     """Train, log, save, test and film; whatever stops it, what was not saved is saved first."""
     run = Run(cfg, resume)
     background = psnr(torch.full_like(run.train_views.images, 1.0 if cfg.white_bkgd else 0.0), run.train_views.images)
     views, camera = run.train_views, run.train_views.camera
-    log(f"mini-NeRF | {run.device.type} {precision_name(run.dtype)} | {cfg.sampler} sampler | {len(views.poses)} train views "
-        f"{camera.width}x{camera.height} | {len(run.holdout_views.poses)} {cfg.holdout} views | run dir {run.dir}")
-    start, start_time, losses, stop, doing = run.it, run.train_time, [], [], "a training step"
-    bar = tqdm(range(run.it, cfg.n_iters), initial=run.it, total=cfg.n_iters, dynamic_ncols=True,
-               disable=not sys.stderr.isatty() or distributed()[0] > 0)   # in a log file, the log lines carry the progress
-    try:
-        with stop_signals(stop):
-            for i in bar:
-                doing = "a training step"
+    log(
+        f"mini-NeRF | {run.device.type} {precision_name(run.dtype)} | {cfg.sampler} sampler | {len(views.poses)} "
+        f"train views {camera.width}x{camera.height} | {len(run.holdout_views.poses)} {cfg.holdout} views | "
+        f"run dir {run.dir}"
+    )
+    start, start_time, losses, stop = run.it, run.train_time, [], []
+    quiet = not sys.stderr.isatty() or distributed()[0] > 0  # in a log file, the log lines carry the progress
+    bar = tqdm(range(run.it, cfg.n_iters), initial=run.it, total=cfg.n_iters, dynamic_ncols=True, disable=quiet)
+    with stop_signals(stop), bar:
+        for i in bar:
+            with phase(run, "a training step", f"--batch_rays (now {cfg.batch_rays})", only_out_of_memory=True):
                 loss, loss_f, lr = timed_step(run, i)
-                losses.append(loss_f.item())
-                signum, out_of_time = agree([stop[0] if stop else 0, 0 < cfg.time_budget <= run.train_time], run.device)
-                last = run.it == cfg.n_iters or out_of_time
-                if run.it % cfg.i_print == 0 or last:
-                    rays_s = (run.it - start) * cfg.batch_rays / max(run.train_time - start_time, 1e-9)
-                    bar.set_postfix(loss=f"{loss.item():.4f}", rays_s=f"{rays_s:.0f}")
-                    log_progress(run, losses, loss.item(), lr, rays_s, background)
-                    losses = []
-                if run.it % cfg.i_save == 0 or last or signum:   # the checkpoint first: nothing after it can lose it
-                    run.save()
-                if signum:
-                    raise Stopped(signum, f"{signal.Signals(signum).name} at iteration {run.it}{run.hint()}")
-                if run.it % cfg.i_test == 0 or last:
-                    doing = f"the {cfg.holdout} evaluation"
+            losses.append(loss_f.item())
+            signum, out_of_time = agree([stop[0] if stop else 0, 0 < cfg.time_budget <= run.train_time], run.device)
+            last = run.it == cfg.n_iters or out_of_time
+            if run.it % cfg.i_print == 0 or last:
+                rays_s = (run.it - start) * cfg.batch_rays / max(run.train_time - start_time, 1e-9)
+                bar.set_postfix(loss=f"{loss.item():.4f}", rays_s=f"{rays_s:.0f}")
+                log_progress(run, losses, loss.item(), lr, rays_s, background)
+                losses = []
+            if run.it % cfg.i_save == 0 or last or signum:  # the checkpoint first: nothing after it can lose it
+                run.save()
+            if signum:
+                raise Stopped(signum, f"{signal.Signals(signum).name} at iteration {run.it}{run.hint()}")
+            if run.it % cfg.i_test == 0 or last:
+                with phase(run, f"the {cfg.holdout} evaluation", f"--chunk (now {cfg.chunk})"):
                     log_holdout(run)
-                if run.it % cfg.i_video == 0 or last:
-                    doing = "the video"
-                    save_video(os.path.join(run.dir, f"video_{run.it:06d}.mp4"),
-                               orbit(run.ema.shadow, run.holdout_views.camera, cfg, run.dtype, 24, run.grid), fps=24)
-                if out_of_time:
-                    log(f"time budget of {cfg.time_budget:.0f}s of training reached at iteration {run.it}")
-                    break
-    except Exception as e:
-        if isinstance(e, (RunError, Stopped)) or doing == "a training step" and not out_of_memory(e):
-            raise   # ours, or a bug (with its traceback)
-        raise failure(run, e, doing) from e
-    finally:
-        bar.close()
+            if run.it % cfg.i_video == 0 or last:
+                with phase(run, "the video", f"--chunk (now {cfg.chunk})"):
+                    frames = orbit(run.ema.shadow, run.holdout_views.camera, cfg, run.dtype, VIDEO_FRAMES, run.grid)
+                    save_video(os.path.join(run.dir, f"video_{run.it:06d}.mp4"), frames, VIDEO_FPS)
+            if out_of_time:
+                log(f"time budget of {cfg.time_budget:.0f}s of training reached at iteration {run.it}")
+                break
     return run.dir
+
 
 def run_eval(path, overrides=None):
     r = restore(path, overrides)
@@ -920,6 +1102,7 @@ def run_eval(path, overrides=None):
     log(f"test {result_text(result)} | {len(views.poses)} views -> {image_dir}")
     return result
 
+
 def run_render(path, overrides=None, n_frames=120, fps=30):
     if n_frames < 1 or fps < 1:
         raise UserError(f"--n_frames and --fps must be positive, got {n_frames} and {fps}")
@@ -931,26 +1114,34 @@ def run_render(path, overrides=None, n_frames=120, fps=30):
     log(f"wrote {video} ({n_frames} frames at {fps} fps)")
     return video
 
+
 # ----------------------------------------------------------------------------- command line
 class ArgumentParser(argparse.ArgumentParser):
-    def error(self, message):   # one line and exit code 2, like every other user error
+    def error(self, message):  # one line and exit code 2, like every other user error
         raise UserError(message)
+
 
 def bool_value(text):
     if text.lower() not in ("1", "true", "yes", "on", "0", "false", "no", "off"):
         raise argparse.ArgumentTypeError(f"expects true or false, got {text!r}")
     return text.lower() in ("1", "true", "yes", "on")
 
+
 def parse_args(argv):
     """(command, its options, Config overrides); no command is train. Config's comments are the options' help."""
     if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help")):
         argv = ["train", *argv]
     comments = dict(re.findall(r"^ +(\w+): \w+ = .+?# (.+)$", inspect.getsource(Config), re.M))
-    parser = ArgumentParser(prog="nerf_single.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(
+        prog="nerf_single.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     commands = parser.add_subparsers(dest="command", required=True)
-    subs = {name: commands.add_parser(name, help=about, description=about) for name, about in [
-        ("train", "train from scratch (also what no command means), or resume"),
-        ("eval", "score a checkpoint on the test views"), ("render", "a 360-degree orbit video of a checkpoint")]}
+    about = {
+        "train": "train from scratch (also what no command means), or resume",
+        "eval": "score a checkpoint on the test views",
+        "render": "a 360-degree orbit video of a checkpoint",
+    }
+    subs = {name: commands.add_parser(name, help=text, description=text) for name, text in about.items()}
     subs["train"].add_argument("--resume", metavar="PATH", help="continue the run of this checkpoint")
     subs["train"].add_argument("--preset", choices=PRESETS, help="a named set of settings, under the ones given")
     for name in ("eval", "render"):
@@ -960,11 +1151,15 @@ def parse_args(argv):
     for sub in subs.values():
         group = sub.add_argument_group("settings: the fields of Config (on top of a checkpoint's own)")
         for f in fields(Config):
-            group.add_argument(f"--{f.name}", type=bool_value if f.type is bool else f.type, default=argparse.SUPPRESS,
-                               metavar=f.type.__name__.upper(), help=f"{comments[f.name]} [{f.default!r}]".replace("%", "%%"))
+            kind, text = bool_value if f.type is bool else f.type, f"{comments[f.name]} [{f.default!r}]"
+            help = text.replace("%", "%%")
+            group.add_argument(
+                f"--{f.name}", type=kind, default=argparse.SUPPRESS, metavar=f.type.__name__.upper(), help=help
+            )
     args, names = vars(parser.parse_args(argv)), {f.name for f in fields(Config)}
-    return (args.pop("command"), {k: v for k, v in args.items() if k not in names and v is not None},
-            {k: v for k, v in args.items() if k in names})
+    opts = {k: v for k, v in args.items() if k not in names and k != "command" and v is not None}
+    return args["command"], opts, {k: v for k, v in args.items() if k in names}
+
 
 def main(argv=None):
     """Run a command; the exit code says how it ended. Under torchrun, join the group first."""
@@ -977,7 +1172,7 @@ def main(argv=None):
             run_eval(opts["checkpoint"], overrides)
         elif command == "render":
             run_render(opts["checkpoint"], overrides, opts["n_frames"], opts["fps"])
-        elif "resume" in opts:   # a resumed run keeps its own config, plus any overrides
+        elif "resume" in opts:  # a resumed run keeps its own config, plus any overrides
             if "preset" in opts:
                 raise UserError("--preset is for a new run: a resumed run keeps the settings of its checkpoint")
             train(load_checkpoint(opts["resume"], overrides)[1], opts["resume"])
@@ -985,13 +1180,15 @@ def main(argv=None):
             train(Config(**{**PRESETS.get(opts.get("preset"), {}), **overrides}))
         return 0
     except (UserError, RunError, Stopped) as e:
-        if rank == 0 or type(e) is RunError:   # an agreed outcome is said once; a RunError may be this process's alone
-            what = {UserError: "error", Stopped: "stopped"}.get(type(e), f"error: {f'process {rank}: ' if rank else ''}training stopped")
+        if rank == 0 or type(e) is RunError:  # an agreed outcome is said once; a RunError may be this process's alone
+            process = f"process {rank}: " if rank else ""
+            what = {UserError: "error", Stopped: "stopped"}.get(type(e), f"error: {process}training stopped")
             print(f"{what}: {e}", file=sys.stderr)
         return e.code
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()
+
 
 if __name__ == "__main__":
     sys.exit(main())

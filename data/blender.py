@@ -6,46 +6,30 @@ nerf_single.py reads every scene through load: read_split, then composited on th
 and downsampled, with the cameras scaled to match. Bad input is a DataError naming the file
 and the frame.
 """
+
 import argparse
 import json
 import math
 import os
 import sys
 
-import imageio.v2 as imageio
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-
-class DataError(Exception):
-    """A scene that cannot be read as it is: reported as one line, exit code 2."""
-
-
-def read_rgba(fname):
-    """An image file as float32 RGBA [H, W, 4] in [0, 1]. Grey and RGB images are opaque;
-    integer pixels are scaled by their type's maximum (16-bit PNGs keep their precision)."""
-    try:
-        img = np.asarray(imageio.imread(fname))
-    except Exception as e:
-        raise DataError(f"{fname} cannot be read as an image ({type(e).__name__}): is it truncated or not an image?")
-    if img.dtype not in (np.bool_, np.uint8, np.uint16):
-        raise DataError(f"{fname} has {img.dtype} pixels: only 8- and 16-bit integer images can be read")
-    img = img[..., None] if img.ndim == 2 else img
-    if img.ndim != 3 or img.shape[-1] not in (1, 2, 3, 4):
-        raise DataError(f"{fname} has shape {img.shape}: expected grey, grey+alpha, RGB or RGBA pixels")
-    x = img.astype(np.float32) / (1.0 if img.dtype == np.bool_ else np.iinfo(img.dtype).max)
-    rgb = x[..., :3] if x.shape[-1] >= 3 else np.repeat(x[..., :1], 3, -1)
-    alpha = x[..., -1:] if x.shape[-1] in (2, 4) else np.ones_like(x[..., :1])
-    return np.concatenate([rgb, alpha], -1)
+if __package__ in (None, ""):  # run as a script: the project root holds the data package
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from data import DataError, read_rgba  # noqa: E402
 
 
 def read_transforms(scene_dir, split):
     """transforms_<split>.json as a dict with a non-empty list of frames, and its path."""
     if not os.path.isdir(scene_dir):
-        raise DataError(f"scene directory {scene_dir!r} not found: download the NeRF synthetic scenes "
-                        f"(python data/nerf_synthetic/prepare.py lego) or put lego there by hand "
-                        f"(data/README.md explains the layout), or try --scene_dir builtin")
+        raise DataError(
+            f"scene directory {scene_dir!r} not found: download the NeRF synthetic scenes "
+            f"(python data/nerf_synthetic/prepare.py lego) or put lego there by hand "
+            f"(data/README.md explains the layout), or try --scene_dir builtin"
+        )
     path = os.path.join(scene_dir, f"transforms_{split}.json")
     if not os.listdir(scene_dir):
         raise DataError(f"scene directory {scene_dir!r} is empty: {path} not found")
@@ -55,9 +39,9 @@ def read_transforms(scene_dir, split):
         with open(path) as f:
             meta = json.load(f)
     except (ValueError, UnicodeDecodeError) as e:
-        raise DataError(f"{path} is not valid JSON ({str(e).splitlines()[0]})")
+        raise DataError(f"{path} is not valid JSON ({str(e).splitlines()[0]})") from None
     if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list) or not meta["frames"]:
-        raise DataError(f"{path} has no \"frames\" list: not a Blender-format transforms file")
+        raise DataError(f'{path} has no "frames" list: not a Blender-format transforms file')
     return meta, path
 
 
@@ -88,14 +72,18 @@ def intrinsics(meta, path, width, height):
         elif "camera_angle_x" in meta:
             angle = float(meta["camera_angle_x"])
             if not 0 < angle < math.pi:
-                hint = f" (in degrees? {angle:g} degrees is {math.radians(angle):.4f} radians)" if math.pi <= angle < 180 else ""
+                hint = (
+                    f" (in degrees? {angle:g} degrees is {math.radians(angle):.4f} radians)"
+                    if math.pi <= angle < 180
+                    else ""
+                )
                 raise DataError(f"{path}: camera_angle_x must be an angle in (0, pi) radians, got {angle:g}{hint}")
             fx = fy = 0.5 * width / math.tan(0.5 * angle)
         else:
             raise DataError(f"{path} has neither camera_angle_x nor fl_x: the focal length is unknown")
         cx, cy = float(meta.get("cx", width / 2)), float(meta.get("cy", height / 2))
     except (TypeError, ValueError) as e:
-        raise DataError(f"{path}: the camera intrinsics are not numbers ({e})")
+        raise DataError(f"{path}: the camera intrinsics are not numbers ({e})") from None
     if (w, h) != (width, height):
         raise DataError(f"{path} says the images are {w:g}x{h:g} (w x h) but they are {width}x{height}")
     if not (fx > 0 and fy > 0 and math.isfinite(fx) and math.isfinite(fy)):
@@ -114,13 +102,15 @@ def read_pose(path, k, frame, tol=1e-3):
     try:
         pose = pose.astype(np.float64)
     except (TypeError, ValueError):
-        raise DataError(f"{path}: frame {k}'s transform_matrix is not numbers")
+        raise DataError(f"{path}: frame {k}'s transform_matrix is not numbers") from None
     R = pose[:3, :3]
     if not np.isfinite(pose).all():
         raise DataError(f"{path}: frame {k}'s transform_matrix holds NaN or inf")
     if np.abs(R.T @ R - np.eye(3)).max() > tol:
-        raise DataError(f"{path}: frame {k}'s rotation is not orthonormal (scaled or sheared): R^T R is off "
-                        f"the identity by {np.abs(R.T @ R - np.eye(3)).max():.3g}")
+        raise DataError(
+            f"{path}: frame {k}'s rotation is not orthonormal (scaled or sheared): R^T R is off "
+            f"the identity by {np.abs(R.T @ R - np.eye(3)).max():.3g}"
+        )
     if np.linalg.det(R) < 0:
         raise DataError(f"{path}: frame {k}'s rotation has determinant -1: a mirrored camera")
     if not np.array_equal(pose[3], [0, 0, 0, 1]):
@@ -140,8 +130,10 @@ def read_split(scene_dir, split, skip=1):
         fname = frame_file(scene_dir, path, k, frame)
         img = read_rgba(fname)
         if rgba and img.shape != rgba[0].shape:
-            raise DataError(f"{fname} is {img.shape[1]}x{img.shape[0]} but the split's first image is "
-                            f"{rgba[0].shape[1]}x{rgba[0].shape[0]}: all images of a split must be one size")
+            raise DataError(
+                f"{fname} is {img.shape[1]}x{img.shape[0]} but the split's first image is "
+                f"{rgba[0].shape[1]}x{rgba[0].shape[0]}: all images of a split must be one size"
+            )
         poses.append(read_pose(path, k, frame))
         rgba.append(img)
         if with_depth:
@@ -149,13 +141,18 @@ def read_split(scene_dir, split, skip=1):
             try:
                 depth = np.load(dname, allow_pickle=False)
             except Exception as e:
-                raise DataError(f"{dname} cannot be read as a depth map ({type(e).__name__})")
+                raise DataError(f"{dname} cannot be read as a depth map ({type(e).__name__})") from None
             if depth.shape != img.shape[:2]:
                 raise DataError(f"{dname} is {depth.shape} but its image {fname} is {img.shape[:2]}")
             depths.append(depth.astype(np.float32))
     focal, center = intrinsics(meta, path, rgba[0].shape[1], rgba[0].shape[0])
-    return {"rgba": np.stack(rgba), "poses": np.stack(poses), "focal": focal, "center": center,
-            "depths": np.stack(depths) if with_depth else None}
+    return {
+        "rgba": np.stack(rgba),
+        "poses": np.stack(poses),
+        "focal": focal,
+        "center": center,
+        "depths": np.stack(depths) if with_depth else None,
+    }
 
 
 def load(scene_dir, split, res, background, skip=1):
@@ -176,12 +173,18 @@ def load(scene_dir, split, res, background, skip=1):
     if scene["depths"] is not None:
         x = torch.cat([x, torch.from_numpy(scene["depths"])[..., None] * a], -1)
     if res != width:
-        x = F.interpolate(x.permute(0, 3, 1, 2), size=(round(height * res / width), res), mode="area").permute(0, 2, 3, 1)
+        x = F.interpolate(x.permute(0, 3, 1, 2), size=(round(height * res / width), res), mode="area").permute(
+            0, 2, 3, 1
+        )
     alpha = x[..., 3].contiguous()
     depths = (x[..., 4] / alpha.clamp(min=1e-6) * (alpha > 0)).contiguous() if x.shape[-1] > 4 else None
     sx, sy = res / width, x.shape[1] / height
-    camera = (x.shape[1], res, (scene["focal"][0] * sx, scene["focal"][1] * sy),
-              (scene["center"][0] * sx, scene["center"][1] * sy))
+    camera = (
+        x.shape[1],
+        res,
+        (scene["focal"][0] * sx, scene["focal"][1] * sy),
+        (scene["center"][0] * sx, scene["center"][1] * sy),
+    )
     return x[..., :3].contiguous(), alpha, torch.from_numpy(scene["poses"]), camera, depths
 
 
@@ -193,9 +196,11 @@ def main(argv=None):
         for split in ("train", "val", "test"):
             s = read_split(args.scene_dir, split)
             n, h, w = s["rgba"].shape[:3]
-            print(f"{split}: {n} views of {w}x{h}, focal {s['focal'][0]:.2f} x {s['focal'][1]:.2f} px, "
-                  f"principal point ({s['center'][0]:g}, {s['center'][1]:g})"
-                  + (", with depth" if s["depths"] is not None else ""))
+            print(
+                f"{split}: {n} views of {w}x{h}, focal {s['focal'][0]:.2f} x {s['focal'][1]:.2f} px, "
+                f"principal point ({s['center'][0]:g}, {s['center'][1]:g})"
+                + (", with depth" if s["depths"] is not None else "")
+            )
     except DataError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -9,6 +9,7 @@ empty:     the second process's rays all miss the scene box (no occupied sample)
            must still complete on both; saves gradients as in step
 nonfinite: the whole program, with the second process's targets NaN from its 3rd batch on
 """
+
 import os
 import sys
 
@@ -17,7 +18,7 @@ import torch.distributed as dist
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import nerf_single as ns  # noqa: E402
-from conftest import deterministic_samples, fixed_grid, step_config  # noqa: E402
+from conftest import cli_flags, deterministic_samples, fixed_grid, step_config  # noqa: E402
 
 mode, out, scene = sys.argv[1:4]
 if mode == "nonfinite":
@@ -27,9 +28,10 @@ if mode == "nonfinite":
         rays_o, rays_d, target = sample(*a, **k)
         calls.append(1)
         return rays_o, rays_d, target * float("nan") if len(calls) >= 3 and dist.get_rank() == 1 else target
+
     ns.sample_batch = poisoned
     cfg = step_config(scene, out, "uniform", n_iters=10, i_save=2)
-    sys.exit(ns.main(["train"] + [a for k, v in vars(cfg).items() for a in (f"--{k}", str(v))]))
+    sys.exit(ns.main(["train", *cli_flags(cfg)]))
 
 
 def work(mode, out, scene):
@@ -37,7 +39,7 @@ def work(mode, out, scene):
     group) are freed when it returns: left for the interpreter's exit, gloo's threads can abort it."""
     rank, world, sample = dist.get_rank(), dist.get_world_size(), ns.sample_batch
     deterministic_samples()
-    for sampler in (("uniform", "occupancy") if mode == "step" else ("occupancy",)):
+    for sampler in ("uniform", "occupancy") if mode == "step" else ("occupancy",):
         cfg = step_config(scene, out, sampler)
         run = ns.Run(cfg)
         if mode == "grid":
@@ -47,15 +49,22 @@ def work(mode, out, scene):
             continue
         if run.grid is not None:
             run.grid.occupied = fixed_grid(cfg)
-        torch.manual_seed(123)                       # the same batch on every process ...
+        torch.manual_seed(123)  # the same batch on every process ...
         rays_o, rays_d, target = sample(run.train_views, cfg.batch_rays, run.device)
-        if mode == "empty" and rank == 1:            # ... but here every ray points away from the box
+        if mode == "empty" and rank == 1:  # ... but here every ray points away from the box
             rays_o, rays_d = torch.full_like(rays_o, 5.0), torch.ones_like(rays_d)
         half = slice(rank * cfg.batch_rays // world, (rank + 1) * cfg.batch_rays // world)
-        ns.sample_batch = lambda *a, **k: (rays_o[half], rays_d[half], target[half])
+        batch = rays_o[half], rays_d[half], target[half]
+        ns.sample_batch = lambda *a, batch=batch, **k: batch
         loss, _, _ = ns.train_step(run, 0)
-        torch.save({"grads": {k: p.grad for k, p in run.model.named_parameters()}, "params": run.model.state_dict(),
-                    "loss": loss.item()}, f"{out}/{sampler}_rank{rank}.pt")
+        torch.save(
+            {
+                "grads": {k: p.grad for k, p in run.model.named_parameters()},
+                "params": run.model.state_dict(),
+                "loss": loss.item(),
+            },
+            f"{out}/{sampler}_rank{rank}.pt",
+        )
 
 
 dist.init_process_group("gloo")

@@ -2,6 +2,7 @@
 processes with gloo: the gradients of a step equal one process's on the whole batch, the
 occupancy grids stay identical, checkpoints move between 1 and 2 processes, and nothing
 hangs (every launch has a timeout)."""
+
 import json
 import os
 import signal
@@ -13,14 +14,21 @@ import pytest
 import torch
 
 import nerf_single as ns
-from conftest import ROOT, builtin, deterministic_samples, fixed_grid, step_config
+from conftest import ROOT, cli_flags, deterministic_samples, fixed_grid, step_config, tiny_config
+from data.builtin import prepare as builtin
 
 TORCHRUN = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
 
 
 def torchrun(*args, cwd, timeout=120):
-    return subprocess.run([*TORCHRUN, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout,
-                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    return subprocess.run(
+        [*TORCHRUN, *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
 
 
 def worker(mode, out, scene):
@@ -30,7 +38,7 @@ def worker(mode, out, scene):
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
-    return builtin().write_scene(str(tmp_path_factory.mktemp("scene")), 16, splits={"train": 4, "val": 2, "test": 2})
+    return builtin.write_scene(str(tmp_path_factory.mktemp("scene")), 16, splits={"train": 4, "val": 2, "test": 2})
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +50,7 @@ def steps(scene, tmp_path_factory):
 
 def single_process_step(scene, out, sampler, monkeypatch):
     """The same step on one process, given the whole batch."""
-    monkeypatch.setattr(ns, "stratified", ns.stratified)    # undone after the test
+    monkeypatch.setattr(ns, "stratified", ns.stratified)  # undone after the test
     monkeypatch.setattr(ns, "sample_pdf", ns.sample_pdf)
     deterministic_samples()
     cfg = step_config(scene, out, sampler)
@@ -61,12 +69,14 @@ def single_process_step(scene, out, sampler, monkeypatch):
 
 
 @pytest.mark.parametrize("sampler", ["uniform", "occupancy"])
-def test_two_processes_with_half_a_batch_each_step_like_one_with_all_of_it(steps, scene, tmp_path, monkeypatch, sampler):
+def test_two_processes_with_half_a_batch_each_step_like_one_with_all_of_it(
+    steps, scene, tmp_path, monkeypatch, sampler
+):
     run = single_process_step(scene, tmp_path, sampler, monkeypatch)
     ranks = [torch.load(steps / f"{sampler}_rank{r}.pt", weights_only=True) for r in range(2)]
-    assert ranks[0]["loss"] != ranks[1]["loss"]                    # each process saw other rays ...
+    assert ranks[0]["loss"] != ranks[1]["loss"]  # each process saw other rays ...
     for name, p in run.model.named_parameters():
-        for r in ranks:                                            # ... yet the averaged gradient is the whole batch's
+        for r in ranks:  # ... yet the averaged gradient is the whole batch's
             torch.testing.assert_close(r["grads"][name], p.grad, rtol=1e-5, atol=1e-9)
             torch.testing.assert_close(r["params"][name], p.detach(), rtol=1e-6, atol=1e-9)
         assert torch.equal(ranks[0]["grads"][name], ranks[1]["grads"][name])
@@ -92,27 +102,49 @@ def iterations_logged(run):
 
 
 def tiny_flags(**kw):
-    cfg = dict(scene_dir="builtin", res=16, W=16, D=2, skip=0, L_pos=4, L_dir=2, N_coarse=8, N_fine=8, batch_rays=128,
-               warmup_iters=2, precrop_iters=0, testskip=20, i_print=1, i_test=1000, i_video=1000, i_save=4,
-               occ_res=16, occ_warmup=2, occ_every=2, device="cpu", precision="fp32", **kw)
-    return [a for k, v in cfg.items() for a in (f"--{k}", str(v))]
+    """A tiny occupancy run of the built-in scene into checkpoints/<run_name or builtin>."""
+    settings = dict(res=16, batch_rays=128, testskip=20, i_print=1, i_save=4, occ_res=16, occ_warmup=2, occ_every=2)
+    return cli_flags(
+        tiny_config("builtin", "checkpoints", **{**settings, "sampler": "occupancy", "run_name": "", **kw})
+    )
 
 
 def test_torchrun_trains_saves_once_and_checkpoints_move_between_process_counts(tmp_path):
     p = torchrun(os.path.join(ROOT, "nerf_single.py"), "train", *tiny_flags(n_iters=8, run_name="two"), cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-8000:]
     two = tmp_path / "checkpoints" / "two"
-    assert sorted(os.listdir(two)) == ["ckpt_000004.pt", "ckpt_000008.pt", "latest.pt", "metrics.jsonl",
-                                       "video_000008.mp4"]
+    assert sorted(os.listdir(two)) == [
+        "ckpt_000004.pt",
+        "ckpt_000008.pt",
+        "latest.pt",
+        "metrics.jsonl",
+        "video_000008.mp4",
+    ]
     assert iterations_logged(two) == list(range(1, 9))
-    assert [l[:11] for l in p.stdout.splitlines() if l.startswith("iter ") and "| VAL" not in l] == \
-        [f"iter {k:06d}" for k in range(1, 9)]                    # one log, not one per process
+    assert [line[:11] for line in p.stdout.splitlines() if line.startswith("iter ") and "| VAL" not in line] == [
+        f"iter {k:06d}" for k in range(1, 9)
+    ]  # one log, not one per process
     assert len(torch.load(two / "latest.pt", weights_only=True)["rng"]) == 2
     # the 2-process checkpoint resumes on 1 process, and evaluates alike on 1 and on 2
-    one = subprocess.run([sys.executable, os.path.join(ROOT, "nerf_single.py"), "train", "--resume",
-                          str(two / "latest.pt"), "--n_iters", "10"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    one = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(ROOT, "nerf_single.py"),
+            "train",
+            "--resume",
+            str(two / "latest.pt"),
+            "--n_iters",
+            "10",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert one.returncode == 0, one.stderr[-8000:]
-    assert torch.load(two / "latest.pt", weights_only=True)["iter"] == 10 and iterations_logged(two) == list(range(1, 11))
+    assert torch.load(two / "latest.pt", weights_only=True)["iter"] == 10 and iterations_logged(two) == list(
+        range(1, 11)
+    )
     r1 = ns.run_eval(str(two / "latest.pt"))
     p = torchrun(os.path.join(ROOT, "nerf_single.py"), "eval", "--checkpoint", str(two / "latest.pt"), cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-8000:]
@@ -120,11 +152,23 @@ def test_torchrun_trains_saves_once_and_checkpoints_move_between_process_counts(
     assert [v["view"] for v in r2["views"]] == [v["view"] for v in r1["views"]]
     assert r2["psnr"] == pytest.approx(r1["psnr"], abs=1e-4)
     # and a 1-process checkpoint resumes on 2
-    p = subprocess.run([sys.executable, os.path.join(ROOT, "nerf_single.py"), "train",
-                        *tiny_flags(n_iters=4, run_name="one")], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    p = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "nerf_single.py"), "train", *tiny_flags(n_iters=4, run_name="one")],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert p.returncode == 0, p.stderr[-8000:]
-    p = torchrun(os.path.join(ROOT, "nerf_single.py"), "train", "--resume",
-                 str(tmp_path / "checkpoints" / "one" / "latest.pt"), "--n_iters", "8", cwd=tmp_path)
+    p = torchrun(
+        os.path.join(ROOT, "nerf_single.py"),
+        "train",
+        "--resume",
+        str(tmp_path / "checkpoints" / "one" / "latest.pt"),
+        "--n_iters",
+        "8",
+        cwd=tmp_path,
+    )
     assert p.returncode == 0, p.stderr[-8000:]
     assert torch.load(tmp_path / "checkpoints" / "one" / "latest.pt", weights_only=True)["iter"] == 8
 
@@ -133,16 +177,23 @@ def test_a_non_finite_loss_on_one_process_stops_both(scene, tmp_path):
     t0 = time.time()
     p = torchrun(os.path.join(ROOT, "tests", "ddp_worker.py"), "nonfinite", str(tmp_path), str(scene), cwd=tmp_path)
     assert p.returncode != 0 and time.time() - t0 < 60
-    errors = [l for l in p.stderr.splitlines() if l.startswith("error:")]
-    assert errors == ["error: training stopped: iteration 3: the loss of another process is not finite; the network's "
-                      "output overflowed (try --precision fp32 or a lower --lr); the last checkpoint on disk is finite"]
+    errors = [line for line in p.stderr.splitlines() if line.startswith("error:")]
+    assert errors == [
+        "error: training stopped: iteration 3: the loss of another process is not finite; the network's "
+        "output overflowed (try --precision fp32 or a lower --lr); the last checkpoint on disk is finite"
+    ]
     assert torch.load(tmp_path / "run" / "latest.pt", weights_only=True)["iter"] == 2
 
 
 def test_sigterm_to_the_launcher_stops_every_process_with_a_checkpoint(tmp_path):
-    proc = subprocess.Popen([*TORCHRUN, os.path.join(ROOT, "nerf_single.py"), "train", *tiny_flags(n_iters=10 ** 6)],
-                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    proc = subprocess.Popen(
+        [*TORCHRUN, os.path.join(ROOT, "nerf_single.py"), "train", *tiny_flags(n_iters=10**6)],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
     seen, deadline = 0, time.time() + 90
     while seen < 3 and time.time() < deadline:
         line = proc.stdout.readline()

@@ -1,9 +1,8 @@
-"""The occupancy sampler: the ray-box clip, the occupancy grid, render_rays with a grid and
-early ray termination against analytic fields, training with the grid (schedule,
-checkpoints, exact resume), and the lean batch of rays made from (image, pixel) indices."""
+"""The occupancy sampler: the ray-box clip, the grid (cells, measurements, the schedule), render_rays
+with a grid and early ray termination against analytic fields, and the packed batches."""
+
 import math
 
-import imageio.v2 as imageio
 import numpy as np
 import pytest
 import torch
@@ -11,43 +10,47 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import nerf_single as ns
-from conftest import builtin, tiny_config
-from test_core import run_cli
+from conftest import occ_config
 
 INF = math.inf
 
 
-def render(coarse, fine, rays_o, rays_d, N_coarse, N_fine, grid, train=False, **settings):
+def render(coarse, fine, rays_o, rays_d, N_coarse, N_fine, grid, training=False, **settings):
     """render_batch with these networks and settings: the occupancy sampler where grid is given."""
     cfg = ns.Config(N_coarse=N_coarse, N_fine=N_fine, sampler="occupancy" if grid else "uniform", **settings)
-    return ns.render_batch({"coarse": coarse, "fine": fine}, rays_o, rays_d, cfg, grid, train)
+    return ns.render_batch({"coarse": coarse, "fine": fine}, rays_o, rays_d, cfg, grid, training)
 
 
-# ---------------------------------------------------------------- ray_box
-@pytest.mark.parametrize("o, d, t_in, t_out", [
-    ((-3, 0, 0), (1, 0, 0), 2, 4),            # along x; y and z are zero inside their slabs
-    ((-3, 0, 0), (2, 0, 0), 1, 2),            # t is in units of d, not of distance
-    ((3, 0.5, -0.5), (-1, 0, 0), 2, 4),       # negative direction
-    ((-2, -3, 0.5), (1, 1, 0), 2, 3),         # oblique: enters through y, leaves through x
-    ((0, 0, -3), (0.1, 0.2, 1), 2, 4),        # all components non-zero
-    ((0.5, 3, 0), (0, -1, 0.4), 2, 2.5),      # leaves through z
-    ((0, 0, 0), (1, 0, 0), -1, 1),            # starts inside: t_in < 0
-    ((0.2, -0.3, 0.9), (0, 0, 0), -INF, INF),  # no direction at all, inside: every t
-    ((-3, 1, 0), (1, 0, 0), 2, 4),            # on the boundary of the y slab counts as inside
-])
+@pytest.mark.parametrize(
+    "o, d, t_in, t_out",
+    [
+        ((-3, 0, 0), (1, 0, 0), 2, 4),  # along x; y and z are zero inside their slabs
+        ((-3, 0, 0), (2, 0, 0), 1, 2),  # t is in units of d, not of distance
+        ((3, 0.5, -0.5), (-1, 0, 0), 2, 4),  # negative direction
+        ((-2, -3, 0.5), (1, 1, 0), 2, 3),  # oblique: enters through y, leaves through x
+        ((0, 0, -3), (0.1, 0.2, 1), 2, 4),  # all components non-zero
+        ((0.5, 3, 0), (0, -1, 0.4), 2, 2.5),  # leaves through z
+        ((0, 0, 0), (1, 0, 0), -1, 1),  # starts inside: t_in < 0
+        ((0.2, -0.3, 0.9), (0, 0, 0), -INF, INF),  # no direction at all, inside: every t
+        ((-3, 1, 0), (1, 0, 0), 2, 4),  # on the boundary of the y slab counts as inside
+    ],
+)
 def test_ray_box_entry_and_exit(o, d, t_in, t_out):
     for dtype in (torch.float32, torch.float64):
         a, b = ns.ray_box(torch.tensor([o], dtype=dtype), torch.tensor([d], dtype=dtype), 1.0)
         assert a.item() == pytest.approx(t_in, rel=1e-6) and b.item() == pytest.approx(t_out, rel=1e-6), (a, b)
 
 
-@pytest.mark.parametrize("o, d", [
-    ((-3, 2, 0), (1, 0, 0)),        # parallel to y's slab, outside it
-    ((-3, 0, 1.01), (1, 0, 0)),
-    ((-2, -2, -2), (1, 2, 4)),      # oblique: the slabs' intervals [1,3], [.5,1.5], [.25,.75] do not meet
-    ((0, 0, -3), (1, 0, 0.2)),      # passes beside the box
-    ((3, 3, 3), (0, 0, 0)),         # no direction, outside
-])
+@pytest.mark.parametrize(
+    "o, d",
+    [
+        ((-3, 2, 0), (1, 0, 0)),  # parallel to y's slab, outside it
+        ((-3, 0, 1.01), (1, 0, 0)),
+        ((-2, -2, -2), (1, 2, 4)),  # oblique: the slabs' intervals [1,3], [.5,1.5], [.25,.75] do not meet
+        ((0, 0, -3), (1, 0, 0.2)),  # passes beside the box
+        ((3, 3, 3), (0, 0, 0)),  # no direction, outside
+    ],
+)
 def test_ray_box_misses(o, d):
     t_in, t_out = ns.ray_box(torch.tensor([o], dtype=torch.float32), torch.tensor([d], dtype=torch.float32), 1.0)
     assert not torch.isnan(t_in).any() and not torch.isnan(t_out).any()
@@ -67,7 +70,6 @@ def test_ray_box_batch_with_negative_zero():
     torch.testing.assert_close(t_out, torch.tensor([4.5, 2.75]))
 
 
-# ---------------------------------------------------------------- analytic fields
 def ball_sigma(x, r=0.5, sigma=100.0):
     return torch.where(x.norm(dim=-1) < r, torch.full_like(x[..., 0], sigma), torch.zeros_like(x[..., 0]))
 
@@ -107,19 +109,23 @@ def camera_rays(H=16, W=16, theta=30.0, phi=-30.0, focal=24.0):
     return o.reshape(-1, 3), d.reshape(-1, 3)
 
 
+def measure_and_update(grid, sigma_fn, ids, decay, thresh):
+    grid.update(ids, grid.measure(sigma_fn, ids), decay, thresh)
+
+
 def ball_grid(sigma_fn, res=16, bound=1.5, updates=1):
     torch.manual_seed(0)
     g = ns.OccupancyGrid(bound, res, "cpu")
     for _ in range(updates):
-        g.update(sigma_fn, torch.arange(res ** 3), decay=0.95, thresh=0.01)
+        measure_and_update(g, sigma_fn, torch.arange(res**3), decay=0.95, thresh=0.01)
     return g
 
 
-# ---------------------------------------------------------------- OccupancyGrid
 def test_cell_indices_of_known_points():
-    g = ns.OccupancyGrid(1.0, 4, "cpu")      # cells of 0.5: index ((i * 4) + j) * 4 + k
-    pts = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [0.0, 0.0, 0.0], [-0.9, 0.1, 0.6],
-                        [0.99, -0.99, 0.49], [-1.0, 1.0, -1.0]])
+    g = ns.OccupancyGrid(1.0, 4, "cpu")  # cells of 0.5: index ((i * 4) + j) * 4 + k
+    pts = torch.tensor(
+        [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [0.0, 0.0, 0.0], [-0.9, 0.1, 0.6], [0.99, -0.99, 0.49], [-1.0, 1.0, -1.0]]
+    )
     assert g.cell(pts).tolist() == [0, 63, 42, 11, 50, 12]
 
 
@@ -127,7 +133,7 @@ def test_lookup_is_false_outside_the_box_and_reads_the_cell():
     g = ns.OccupancyGrid(1.0, 4, "cpu")
     pts = torch.tensor([[0.99, 0, 0], [1.01, 0, 0], [0, -1.2, 0], [0, 0, 5], [0.1, 0.1, 0.1], [-0.1, 0.1, 0.1]])
     assert g.lookup(pts).tolist() == [True, False, False, False, True, True]
-    g.occupied[42] = False                   # the cell of (0.1, 0.1, 0.1)
+    g.occupied[42] = False  # the cell of (0.1, 0.1, 0.1)
     assert g.lookup(pts).tolist() == [True, False, False, False, False, True]
 
 
@@ -146,7 +152,7 @@ def test_update_marks_the_cells_a_ball_covers():
     torch.manual_seed(0)
     res, bound = 16, 1.0
     g = ns.OccupancyGrid(bound, res, "cpu")
-    g.update(ball_sigma, torch.arange(res ** 3), decay=0.95, thresh=0.01)
+    measure_and_update(g, ball_sigma, torch.arange(res**3), decay=0.95, thresh=0.01)
     near, far = cell_corner_distances(res, bound)
     inside, outside = far < 0.5, near > 0.5
     assert inside.sum() >= 32 and outside.sum() > 3000
@@ -163,18 +169,18 @@ def test_update_keeps_a_decayed_running_maximum_of_the_cells_it_measures():
     g = ns.OccupancyGrid(1.0, 2, "cpu")
     cells = torch.tensor([0, 3, 5])
     rest = torch.tensor([1, 2, 4, 6, 7])
-    g.update(lambda x: torch.full_like(x[..., 0], 10.0), cells, decay=0.9, thresh=0.01)
+    measure_and_update(g, lambda x: torch.full_like(x[..., 0], 10.0), cells, decay=0.9, thresh=0.01)
     assert g.density[cells].tolist() == pytest.approx([10.0] * 3) and (g.density[rest] == 0).all()
-    g.update(lambda x: torch.zeros_like(x[..., 0]), cells, decay=0.9, thresh=0.01)
+    measure_and_update(g, lambda x: torch.zeros_like(x[..., 0]), cells, decay=0.9, thresh=0.01)
     assert g.density[cells].tolist() == pytest.approx([9.0] * 3)
-    g.update(lambda x: torch.full_like(x[..., 0], 8.0), cells, decay=0.9, thresh=0.01)
-    assert g.density[cells].tolist() == pytest.approx([8.1] * 3)        # 0.9 * 9 beats 8
-    g.update(lambda x: torch.full_like(x[..., 0], -5.0), cells[:1], decay=0.5, thresh=0.01)
+    measure_and_update(g, lambda x: torch.full_like(x[..., 0], 8.0), cells, decay=0.9, thresh=0.01)
+    assert g.density[cells].tolist() == pytest.approx([8.1] * 3)  # 0.9 * 9 beats 8
+    measure_and_update(g, lambda x: torch.full_like(x[..., 0], -5.0), cells[:1], decay=0.5, thresh=0.01)
     assert g.density[cells].tolist() == pytest.approx([4.05, 8.1, 8.1])  # negative density is zero
-    g.update(lambda x: torch.full_like(x[..., 0], 20.0), cells[1:], decay=0.5, thresh=0.01)
+    measure_and_update(g, lambda x: torch.full_like(x[..., 0], 20.0), cells[1:], decay=0.5, thresh=0.01)
     assert g.density[cells].tolist() == pytest.approx([4.05, 20.0, 20.0])
-    assert (g.density[rest] == 0).all()                                 # cells not measured do not decay
-    g.update(lambda x: torch.full_like(x[..., 0], -5.0), rest, decay=0.9, thresh=0.01)
+    assert (g.density[rest] == 0).all()  # cells not measured do not decay
+    measure_and_update(g, lambda x: torch.full_like(x[..., 0], -5.0), rest, decay=0.9, thresh=0.01)
     assert (g.density[rest] == 0).all()
     assert g.occupied.tolist() == [True, False, False, True, False, True, False, False]
 
@@ -184,27 +190,27 @@ def test_low_density_keeps_the_densest_cells_occupied():
     torch.manual_seed(0)
     res = 16
     g = ns.OccupancyGrid(1.0, res, "cpu")
-    g.update(lambda x: 1e-4 + 1e-3 * (x.norm(dim=-1) < 0.5), torch.arange(res ** 3), decay=0.95, thresh=0.01)
+    measure_and_update(g, lambda x: 1e-4 + 1e-3 * (x.norm(dim=-1) < 0.5), torch.arange(res**3), decay=0.95, thresh=0.01)
     alpha_max = -math.expm1(-1.1e-3 * 2 / res)
-    assert alpha_max < 0.01                                   # every cell is below the threshold ...
+    assert alpha_max < 0.01  # every cell is below the threshold ...
     near, far = cell_corner_distances(res, 1.0)
-    assert g.occupied[far < 0.5].all() and not g.occupied[near > 0.5].any()   # ... yet the ball stays
+    assert g.occupied[far < 0.5].all() and not g.occupied[near > 0.5].any()  # ... yet the ball stays
 
 
 def test_a_grid_that_measured_no_density_stays_fully_occupied():
     """A network with zero density everywhere must not empty the grid: with every ray
     skipped, nothing could ever be learnt again."""
     g = ns.OccupancyGrid(1.0, 8, "cpu")
-    g.update(lambda x: torch.zeros_like(x[..., 0]), torch.arange(8 ** 3), decay=0.95, thresh=0.01)
+    measure_and_update(g, lambda x: torch.zeros_like(x[..., 0]), torch.arange(8**3), decay=0.95, thresh=0.01)
     assert g.occupied.all()
-    g.update(lambda x: 50.0 * (x.norm(dim=-1) < 0.5), torch.arange(8 ** 3), decay=0.95, thresh=0.01)
-    assert 0 < g.occupied.sum() < 8 ** 3                      # once density is seen, empty cells go
+    measure_and_update(g, lambda x: 50.0 * (x.norm(dim=-1) < 0.5), torch.arange(8**3), decay=0.95, thresh=0.01)
+    assert 0 < g.occupied.sum() < 8**3  # once density is seen, empty cells go
 
 
 def test_grid_state_dict_round_trip_and_mismatch(tmp_path):
     torch.manual_seed(0)
     a = ns.OccupancyGrid(1.5, 8, "cpu")
-    a.update(lambda x: ball_sigma(x, 0.8), torch.arange(8 ** 3), decay=0.95, thresh=0.01)
+    measure_and_update(a, lambda x: ball_sigma(x, 0.8), torch.arange(8**3), decay=0.95, thresh=0.01)
     torch.save(a.state_dict(), tmp_path / "g.pt")
     b = ns.OccupancyGrid(1.5, 8, "cpu")
     b.load_state_dict(torch.load(tmp_path / "g.pt", weights_only=True))
@@ -219,27 +225,46 @@ def test_grid_state_dict_round_trip_and_mismatch(tmp_path):
 
 def test_update_grid_measures_every_cell_first_then_random_and_occupied_ones():
     cfg = ns.Config(occ_res=16, occ_warmup=4)
-    n = cfg.occ_res ** 3
+    n = cfg.occ_res**3
     measured = []
 
     def ball(x):
         measured.append(x.clone())
         return ball_sigma(x)
+
     grid = ns.OccupancyGrid(cfg.bound, cfg.occ_res, "cpu")
     torch.manual_seed(0)
     ns.update_grid(grid, ball, cfg.occ_warmup, cfg)
     pts = torch.cat(measured)
     assert len(pts) == n and sorted(grid.cell(pts).tolist()) == list(range(n))
     occupied = grid.occupied.clone()
-    assert 0 < occupied.sum() < n // 8            # few occupied cells: a random pick is rarely one
+    assert 0 < occupied.sum() < n // 8  # few occupied cells: a random pick is rarely one
     measured.clear()
     ns.update_grid(grid, ball, cfg.occ_warmup + cfg.occ_every, cfg)
     cells = grid.cell(torch.cat(measured))
     assert len(cells) == 2 * (n // 64)
-    assert occupied[cells[n // 64:]].all() and not occupied[cells[:n // 64]].all()
+    assert occupied[cells[n // 64 :]].all() and not occupied[cells[: n // 64]].all()
 
 
-# ---------------------------------------------------------------- render_rays with a grid
+def test_without_a_warm_up_the_first_update_still_measures_every_cell():
+    """occ_warmup 0: the first update (at occ_every) is the full sweep, not a sample of 1/64
+    that would leave every other cell empty."""
+    cfg = ns.Config(occ_res=8, occ_warmup=0, occ_every=4)
+    grid, measured = ns.OccupancyGrid(cfg.bound, cfg.occ_res, "cpu"), []
+
+    def ball(x):
+        measured.append(x.clone())
+        return ball_sigma(x, 1.0)
+
+    for it in range(1, 4):
+        ns.update_grid(grid, ball, it, cfg)
+    assert not measured and grid.occupied.all()
+    ns.update_grid(grid, ball, 4, cfg)
+    assert sorted(grid.cell(torch.cat(measured)).tolist()) == list(range(8**3))
+    near, far = cell_corner_distances(8, 1.5)
+    assert grid.occupied[far < 1.0].all() and not grid.occupied[near > 1.0].any()
+
+
 @pytest.mark.parametrize("white_bkgd", [True, False])
 def test_rays_that_miss_the_box_or_cross_only_empty_cells_are_not_evaluated(white_bkgd):
     grid = ball_grid(ball_sigma)
@@ -254,7 +279,10 @@ def test_rays_that_miss_the_box_or_cross_only_empty_cells_are_not_evaluated(whit
         assert torch.equal(out[k], torch.full((4, 3), bg))
     assert torch.equal(out["acc"], torch.zeros(4)) and torch.equal(out["depth"], torch.zeros(4))
     # and beside them, a ray through the ball is rendered
-    rays_o, rays_d = torch.cat([rays_o, torch.tensor([[0.0, 0.0, 4.0]])]), torch.cat([rays_d, torch.tensor([[0.0, 0.0, -1.0]])])
+    rays_o, rays_d = (
+        torch.cat([rays_o, torch.tensor([[0.0, 0.0, 4.0]])]),
+        torch.cat([rays_d, torch.tensor([[0.0, 0.0, -1.0]])]),
+    )
     out = render(coarse, fine, rays_o, rays_d, 16, 16, grid, white_bkgd=white_bkgd)
     assert torch.equal(out["rgb"][:4], torch.full((4, 3), bg))
     assert out["acc"][4] > 0.999 and out["depth"][4] == pytest.approx(3.5, abs=0.25)
@@ -276,48 +304,6 @@ def test_march_measures_the_occupied_length_of_each_ray():
     torch.testing.assert_close(s[0], (z[0] - 3.0).clamp(min=0.0))
 
 
-def test_interp_is_linear_on_each_segment_and_holds_the_ends():
-    torch.manual_seed(0)
-    xp = torch.cumsum(torch.rand(3, 9) * (torch.rand(3, 9) > 0.3), -1).double()   # with flat stretches
-    fp = torch.cumsum(torch.rand(3, 9), -1).double()
-    x = torch.rand(3, 50).double() * (xp[:, -1:] + 1.0) - 0.5                     # beyond both ends too
-    got = ns.interp(x, xp, fp)
-    for r in range(3):
-        for n in range(50):
-            v, a, f = x[r, n].item(), xp[r].tolist(), fp[r].tolist()
-            if v < a[0]:
-                ref = f[0]
-            elif v >= a[-1]:
-                ref = f[-1]
-            else:   # the segment a[i] <= v < a[i+1]; a flat stretch is never one
-                i = max(k for k in range(8) if a[k] <= v < a[k + 1])
-                ref = f[i] + (v - a[i]) / (a[i + 1] - a[i]) * (f[i + 1] - f[i])
-            assert got[r, n].item() == pytest.approx(ref, abs=1e-12)
-    # exactly on a flat stretch: its far end
-    xp = torch.tensor([[0.0, 1.0, 1.0, 1.0, 2.0]])
-    fp = torch.tensor([[0.0, 1.0, 5.0, 7.0, 8.0]])
-    assert ns.interp(torch.tensor([[1.0]]), xp, fp).item() == 7.0
-
-
-def test_volume_render_skips_the_gaps_between_given_intervals():
-    """Two dense samples with empty space between them: rendering them with the intervals
-    the occupancy clock gives (the gap left out) equals rendering them side by side."""
-    raw = torch.tensor([[[2.0, -1.0, 0.0, 3.0], [0.0, 1.0, -2.0, 5.0], [0.0, 0.0, 0.0, 0.0]]])
-    d = torch.tensor([[0.0, 0.0, -2.0]])
-    side_by_side = torch.tensor([[2.0, 2.1, 2.3]])
-    gap = torch.tensor([[2.0, 3.5, 3.7]])          # the second sample 1.4 further, behind empty space
-    delta = torch.tensor([[0.1, 0.2, 0.0]]) * 2.0   # occupied length after each sample, world units
-    contiguous = ns.intervals(side_by_side, d, end=torch.tensor([[2.3]]))
-    ref = ns.volume_render(raw, side_by_side, d, white_bkgd=True, delta=contiguous)
-    got = ns.volume_render(raw, gap, d, white_bkgd=True, delta=delta)
-    torch.testing.assert_close(got[0], ref[0])
-    torch.testing.assert_close(got[2], ref[2])
-    # the depth is still where the samples are
-    assert got[1].item() == pytest.approx(((ref[2] * gap).sum() / ref[2].sum()).item())
-    # and without the given intervals the gap would count as dense: a different colour
-    assert not torch.allclose(ns.volume_render(raw, gap, d, white_bkgd=True)[0], ref[0], atol=1e-3)
-
-
 def test_packed_evaluates_exactly_the_selected_points_in_padded_batches():
     torch.manual_seed(0)
     net = ns.NeRF(ns.Config(D=3, skip=0, L_pos=2, L_dir=1), 16)
@@ -332,21 +318,16 @@ def test_packed_evaluates_exactly_the_selected_points_in_padded_batches():
     torch.testing.assert_close(got, net(pts[flat], viewdirs[flat // N]))
 
 
-def test_intervals_end_at_a_given_point_instead_of_infinity():
-    z = torch.tensor([[0.0, 0.5, 1.5]])
-    d = torch.tensor([[0.0, 2.0, 0.0]])
-    torch.testing.assert_close(ns.intervals(z, d, end=torch.tensor([[2.0]])), torch.tensor([[1.0, 2.0, 1.0]]))
-    assert ns.intervals(z, d)[0, -1] == ns.DELTA_INF
-
-
 def test_last_interval_is_infinite_until_the_grid_excludes_a_cell():
     """Fog of density 0.2 fills the box. A grid that holds only the cube [-0.75, 0.75]^3 of
     its 16^3 cells ends the last interval at the cube's back face: rays along z through the
     cube have acc = 1 - exp(-0.2 * 1.5), up to the stretch before the first (stratified)
     sample. A grid not yet measured excludes nothing: the last interval is the paper's
     infinite one, and the fog makes every ray opaque."""
+
     def fog(x):
         return torch.where((x.abs() <= 1.5).all(-1), 0.2, 0.0)
+
     rays_o = torch.tensor([[0.1, 0.2, 4.0], [-0.5, 0.3, 4.0], [0.6, -0.6, 4.0]])
     rays_d = torch.tensor([[0.0, 0.0, -1.0]]).expand(3, 3)
     fresh, cube = ns.OccupancyGrid(1.5, 16, "cpu"), ns.OccupancyGrid(1.5, 16, "cpu")
@@ -354,17 +335,21 @@ def test_last_interval_is_infinite_until_the_grid_excludes_a_cell():
     cube.occupied = (inside[:, None, None] & inside[None, :, None] & inside[None, None, :]).flatten()
     torch.manual_seed(0)
     for grid, acc, atol in ((cube, 1 - math.exp(-0.2 * 1.5), 1e-2), (fresh, 1.0, 1e-6)):
-        out = render(Field(fog), Field(fog), rays_o, rays_d, 16, 32, grid, train=True)
+        out = render(Field(fog), Field(fog), rays_o, rays_d, 16, 32, grid, training=True)
         torch.testing.assert_close(out["acc"], torch.full((3,), acc), atol=atol, rtol=0)
-        torch.testing.assert_close(out["rgb"], torch.tensor([0.2, 0.5, 0.8]) * out["acc"][:, None]
-                                   + (1 - out["acc"][:, None]), atol=1e-5, rtol=0)
+        torch.testing.assert_close(
+            out["rgb"],
+            torch.tensor([0.2, 0.5, 0.8]) * out["acc"][:, None] + (1 - out["acc"][:, None]),
+            atol=1e-5,
+            rtol=0,
+        )
 
 
 def test_samples_lie_only_in_occupied_cells_and_match_the_masked_field():
     """Every coarse sample of a ray that crosses the ball's cells lies in an occupied cell;
     the render equals a dense uniform render of the grid-masked field on the clipped rays."""
     grid = ball_grid(ball_sigma)
-    rays_o, rays_d = camera_rays(32, 32, focal=16.0)    # wide: some rays miss the box
+    rays_o, rays_d = camera_rays(32, 32, focal=16.0)  # wide: some rays miss the box
     coarse, fine = Field(ball_sigma), Field(ball_sigma)
     out = render(coarse, fine, rays_o, rays_d, 32, 32, grid, T_min=0.0)
 
@@ -385,9 +370,11 @@ def test_samples_lie_only_in_occupied_cells_and_match_the_masked_field():
 
     def masked(x):
         return ball_sigma(x) * grid.lookup(x)
+
     def uniform(n):
         seg = ns.Segments(rays_o[box], rays_d[box], near[box, None], far[box, None])
         return ns.render_rays(Field(masked), Field(masked), seg, n, n, perturb=False)
+
     ref, same_counts = uniform(512), uniform(32)
     assert (ref["acc"] > 0.99).sum() > 5
     for k in ("rgb", "acc"):
@@ -404,8 +391,10 @@ def test_occupancy_render_agrees_with_the_uniform_render_and_the_closed_form():
     """A ball of radius 0.6, density 100 and constant colour: a ray at distance b from its
     centre has acc = 1 - exp(-100 * 2 sqrt(0.36 - b^2)). The grid is measured four times, as
     training does, so that its running maximum also holds the cells the ball only grazes."""
+
     def ball(x):
         return ball_sigma(x, 0.6, 100.0)
+
     rays_o, rays_d = camera_rays(24, 24, focal=30.0)
     cfg = ns.Config(N_coarse=64, N_fine=128, sampler="occupancy", occ_res=64)
     grid = ball_grid(ball, res=cfg.occ_res, updates=4)
@@ -421,8 +410,11 @@ def test_occupancy_render_agrees_with_the_uniform_render_and_the_closed_form():
     assert (acc > 0.5).sum() > 40 and (acc < 0.5).sum() > 400
     exact = torch.tensor([0.2, 0.5, 0.8]) * acc[:, None] + (1 - acc[:, None])
     uni, occ = renders["uniform"]["rgb"], renders["occupancy"]["rgb"]
-    assert ns.psnr(occ, uni) > 35 and ns.psnr(occ, exact) > 35 and ns.psnr(uni, exact) > 35, \
-        (ns.psnr(occ, uni), ns.psnr(occ, exact), ns.psnr(uni, exact))
+    assert ns.psnr(occ, uni) > 35 and ns.psnr(occ, exact) > 35 and ns.psnr(uni, exact) > 35, (
+        ns.psnr(occ, uni),
+        ns.psnr(occ, exact),
+        ns.psnr(uni, exact),
+    )
     assert (occ - uni).abs().max() < 0.02
     assert counts["occupancy"] < 0.1 * counts["uniform"], counts
 
@@ -431,15 +423,17 @@ def test_rendering_stops_rays_behind_an_opaque_surface_and_training_does_not():
     """Rendering (T_min > 0) stops each ray at the front of an opaque ball, with the colour
     and depth of the full render; T_min = 0 renders it whole, and training (stratified
     samples, gradients) queries every occupied sample whatever T_min says."""
+
     def opaque(x):
         return ball_sigma(x, 0.5, 1000.0)
+
     grid = ball_grid(opaque)
     rays_o = torch.tensor([[0.0, 0.0, 4.0]]).expand(9, 3)
     rays_d = torch.stack([torch.tensor([0.05 * a, 0.05 * b, -1.0]) for a in (-1, 0, 1) for b in (-1, 0, 1)])
     runs = {}
-    for name, T_min, train in (("full", 0.0, False), ("early", 1e-4, False), ("train", 1e-4, True)):
+    for name, T_min, training in (("full", 0.0, False), ("early", 1e-4, False), ("train", 1e-4, True)):
         coarse, fine = Field(opaque), Field(opaque)
-        runs[name] = render(coarse, fine, rays_o, rays_d, 64, 128, grid, train=train, T_min=T_min), coarse, fine
+        runs[name] = render(coarse, fine, rays_o, rays_d, 64, 128, grid, training=training, T_min=T_min), coarse, fine
     (full, c0, f0), (early, c1, f1), (_, c2, f2) = runs["full"], runs["early"], runs["train"]
     assert (full["acc"] > 0.999).all()
     torch.testing.assert_close(early["rgb"], full["rgb"], atol=1e-3, rtol=0)
@@ -452,131 +446,16 @@ def test_rendering_stops_rays_behind_an_opaque_surface_and_training_does_not():
         assert (net.seen()[:, 2] < -0.1).sum() > 9 * 3
 
 
-# ---------------------------------------------------------------- training with the grid
-def occ_config(root, out, **kw):
-    base = dict(res=8, sampler="occupancy", occ_res=16, occ_warmup=4, occ_every=2, batch_rays=128,
-                lr=5e-3, n_iters=8, i_save=1)
-    base.update(kw)
-    return tiny_config(root, out, **base)
-
-
-@pytest.fixture(scope="module")
-def builtin_root(tmp_path_factory):
-    return builtin().write_scene(str(tmp_path_factory.mktemp("builtin")), 8, splits={"train": 6, "val": 2, "test": 2})
-
-
 def test_grid_schedule_and_checkpoints(builtin_root, tmp_path):
     cfg = occ_config(builtin_root, tmp_path)
     ns.train(cfg)
     grids = {it: torch.load(tmp_path / "run" / f"ckpt_{it:06d}.pt", weights_only=True)["grid"] for it in range(1, 9)}
-    for it in range(1, 4):                   # before occ_warmup: not measured, every cell occupied
+    for it in range(1, 4):  # before occ_warmup: not measured, every cell occupied
         assert grids[it]["occupied"].all() and (grids[it]["density"] == 0).all()
     g4 = grids[4]
     assert (g4["bound"], g4["cells"]) == (1.5, 16)
     assert (g4["density"] > 0).any() and not g4["occupied"].all() and g4["occupied"].any()
     alpha = -torch.expm1(-g4["density"] * 3.0 / 16)
     assert torch.equal(g4["occupied"], alpha > min(cfg.occ_thresh, alpha.mean().item()))
-    for a, b, changed in ((4, 5, False), (5, 6, True), (6, 7, False), (7, 8, True)):   # every occ_every
+    for a, b, changed in ((4, 5, False), (5, 6, True), (6, 7, False), (7, 8, True)):  # every occ_every
         assert torch.equal(grids[a]["density"], grids[b]["density"]) != changed, (a, b)
-
-
-def test_occupancy_resume_is_exact(builtin_root, tmp_path):
-    ns.train(occ_config(builtin_root, tmp_path / "a", i_save=8))
-    ns.train(occ_config(builtin_root, tmp_path / "b", n_iters=5, i_save=5))
-    ns.train(occ_config(builtin_root, tmp_path / "b", i_save=8), resume=str(tmp_path / "b" / "run" / "latest.pt"))
-    a = torch.load(tmp_path / "a" / "run" / "latest.pt", weights_only=True)
-    b = torch.load(tmp_path / "b" / "run" / "latest.pt", weights_only=True)
-    assert a["iter"] == b["iter"] == 8
-    for k in a["model"]:
-        assert torch.equal(a["model"][k], b["model"][k]), k
-        assert torch.equal(a["ema"]["shadow"][k], b["ema"]["shadow"][k]), k
-    assert torch.equal(a["grid"]["density"], b["grid"]["density"])
-    assert torch.equal(a["grid"]["occupied"], b["grid"]["occupied"])
-    five = torch.load(tmp_path / "b" / "run" / "ckpt_000005.pt", weights_only=True)
-    assert not torch.equal(five["grid"]["density"], b["grid"]["density"])   # updates after the resume
-
-
-def test_eval_and_render_from_an_occupancy_checkpoint(builtin_root, tmp_path):
-    ns.train(occ_config(builtin_root, tmp_path, i_save=8))
-    path = str(tmp_path / "run" / "latest.pt")
-    r = ns.run_eval(path, {})
-    restored, ckpt = ns.restore(path), torch.load(path, weights_only=True)
-    cfg, grid = restored.cfg, restored.grid
-    assert torch.equal(grid.occupied, ckpt["grid"]["occupied"]) and not grid.occupied.all()
-    views = ns.load_blender(builtin_root, "test", 8, skip=cfg.testskip)
-    again = ns.evaluate(restored.model, views, cfg, None, grid=grid)
-    assert r["psnr"] == pytest.approx(again["psnr"], abs=1e-6) and math.isfinite(r["psnr"])
-    assert "depth_mae" in r
-    frames = ns.run_render(path, {}, n_frames=2, fps=5)
-    assert frames.endswith("orbit_000008.mp4") and len(imageio.mimread(frames)) == 2
-    with pytest.raises(ns.UserError, match="occupancy grid"):
-        ns.run_eval(path, {"occ_res": 4})
-    del ckpt["grid"]
-    torch.save(ckpt, tmp_path / "nogrid.pt")
-    with pytest.raises(ns.UserError, match="nogrid.pt holds no occupancy grid"):
-        ns.run_eval(str(tmp_path / "nogrid.pt"), {})
-    # the uniform sampler reads the same weights without a grid: its score is that of its
-    # own renders, as the written images show, and not the occupancy sampler's
-    uniform = ns.run_eval(str(tmp_path / "nogrid.pt"), {"sampler": "uniform"})
-    gt = views.images[0].numpy()
-    side = imageio.imread(tmp_path / "eval_000008" / "r_000.png").astype(np.float32) / 255
-    assert uniform["views"][0]["psnr"] == pytest.approx(-10 * np.log10(((side[:, :8] - gt) ** 2).mean()), abs=0.1)
-    assert abs(uniform["psnr"] - r["psnr"]) > 0.01
-
-
-# ---------------------------------------------------------------- the lean batch
-def test_sample_batch_reads_half_precision_images_as_float32():
-    """Each pixel's colour names its (image, row, column), exactly in float16, beside a
-    random float16 value that the target must carry unchanged."""
-    N, H, W = 3, 8, 16
-    torch.manual_seed(0)
-    k, j, i = torch.meshgrid(torch.arange(N), torch.arange(H), torch.arange(W), indexing="ij")
-    images = torch.stack([k / 4 + j / 32, i / W, torch.rand(N, H, W)], -1).half()
-    poses = torch.stack([ns.pose_spherical(120.0 * n, -30.0, 4.0) for n in range(N)])
-    views = ns.Views(images, torch.ones(N, H, W), poses, ns.Camera(H, W, (9.0, 11.0), (7.0, 4.5)))
-    rays_o, rays_d, target = ns.sample_batch(views, 2000, torch.device("cpu"))
-    assert target.dtype == torch.float32 and rays_o.dtype == rays_d.dtype == torch.float32
-    kk, jj = (target[:, 0] * 4).floor().long(), ((target[:, 0] * 32) % 8).round().long()
-    ii = (target[:, 1] * W).round().long()
-    assert len(set(zip(kk.tolist(), jj.tolist(), ii.tolist()))) > 350
-    assert torch.equal(target, images[kk, jj, ii].float())
-    for n in range(N):
-        o, d = ns.get_rays(H, W, views.camera.focal, poses[n], views.camera.center)
-        m = kk == n
-        assert m.sum() > 100
-        torch.testing.assert_close(rays_d[m], d[jj[m], ii[m]])
-        torch.testing.assert_close(rays_o[m], o[jj[m], ii[m]])
-
-
-# ---------------------------------------------------------------- settings
-def test_bad_sampler_is_a_one_line_error(tmp_path):
-    p = run_cli("train", "--sampler", "grid", cwd=tmp_path)
-    assert p.returncode == 2
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error:") and "sampler" in lines[0] and "'grid'" in lines[0], p.stderr
-
-
-@pytest.mark.parametrize("field, value", [("bound", 0.0), ("occ_res", 0), ("occ_every", 0), ("occ_decay", 1.5),
-                                          ("occ_thresh", -0.1), ("T_min", 1.0)])
-def test_bad_occupancy_settings_are_user_errors(field, value):
-    with pytest.raises(ns.UserError):
-        ns.check_config(ns.Config(**{field: value}))
-    ns.check_config(ns.Config(sampler="occupancy"))
-
-
-def test_without_a_warm_up_the_first_update_still_measures_every_cell():
-    """occ_warmup 0: the first update (at occ_every) is the full sweep, not a sample of 1/64
-    that would leave every other cell empty."""
-    cfg = ns.Config(occ_res=8, occ_warmup=0, occ_every=4)
-    grid, measured = ns.OccupancyGrid(cfg.bound, cfg.occ_res, "cpu"), []
-
-    def ball(x):
-        measured.append(x.clone())
-        return ball_sigma(x, 1.0)
-    for it in range(1, 4):
-        ns.update_grid(grid, ball, it, cfg)
-    assert not measured and grid.occupied.all()
-    ns.update_grid(grid, ball, 4, cfg)
-    assert sorted(grid.cell(torch.cat(measured)).tolist()) == list(range(8 ** 3))
-    near, far = cell_corner_distances(8, 1.5)
-    assert grid.occupied[far < 1.0].all() and not grid.occupied[near > 1.0].any()

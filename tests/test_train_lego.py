@@ -1,6 +1,7 @@
 """End to end on the real lego scene, downsampled to 25x25: a tiny network must learn
 the held-out test views far beyond what an untrained one gives, and bf16 training must
 reach the test PSNR of fp32 training."""
+
 import pytest
 import torch
 
@@ -9,10 +10,28 @@ from conftest import LEGO, needs_lego
 
 
 def lego_config(out_dir, precision):
-    return ns.Config(scene_dir=LEGO, out_dir=str(out_dir), res=25, W=64, D=4, skip=2, N_coarse=16,
-                     N_fine=16, batch_rays=512, n_iters=400, warmup_iters=50, precrop_iters=0,
-                     testskip=20, i_print=100, i_test=10_000, i_video=10_000, i_save=10_000,
-                     device="cpu", precision=precision, sampler="uniform")
+    return ns.Config(
+        scene_dir=LEGO,
+        out_dir=str(out_dir),
+        res=25,
+        W=64,
+        D=4,
+        skip=2,
+        N_coarse=16,
+        N_fine=16,
+        batch_rays=512,
+        n_iters=400,
+        warmup_iters=50,
+        precrop_iters=0,
+        testskip=20,
+        i_print=100,
+        i_test=10_000,
+        i_video=10_000,
+        i_save=10_000,
+        device="cpu",
+        precision=precision,
+        sampler="uniform",
+    )
 
 
 @pytest.fixture(scope="module")

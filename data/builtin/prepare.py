@@ -12,6 +12,7 @@ where alpha is 0): the z-depth that volume rendering estimates. The cameras are 
 here from their definition (a pinhole looking at the origin, OpenGL axes), not taken from
 nerf_single.py, so the scene checks the renderer's cameras rather than repeating them.
 """
+
 import argparse
 import json
 import math
@@ -24,18 +25,18 @@ import torch
 
 # every shape lies within radius 1.9 of the origin: seen from radius 4, each hit is inside
 # the default near = 2, far = 6
-SPHERES = [   # centre, radius, look
+SPHERES = [  # centre, radius, look
     ((-0.45, -0.3, -0.15), 0.5, "checker"),
-    ((0.5, 0.4, -0.25), 0.4, "glossy"),       # a highlight that moves with the view direction
+    ((0.5, 0.4, -0.25), 0.4, "glossy"),  # a highlight that moves with the view direction
 ]
-BOXES = [     # min corner, max corner, look
+BOXES = [  # min corner, max corner, look
     ((-1.0, -1.0, -0.95), (1.0, 1.0, -0.65), "tiles"),
     ((0.15, -0.85, -0.65), (0.75, -0.25, 0.05), "stripes"),
-    ((-0.04, 0.55, -0.65), (0.04, 0.63, 0.95), "pole"),    # thin: about 3 pixels wide at 100x100
+    ((-0.04, 0.55, -0.65), (0.04, 0.63, 0.95), "pole"),  # thin: about 3 pixels wide at 100x100
 ]
 LIGHT = (0.4, -0.3, 0.85)
 SPLITS = {"train": 100, "val": 40, "test": 40}
-CAMERA_ANGLE_X = 0.6911   # lego's
+CAMERA_ANGLE_X = 0.6911  # lego's
 RADIUS = 4.0
 
 
@@ -55,8 +56,9 @@ def look_at(eye):
 def pinhole_rays(c2w, width, height, focal, center):
     """Rays through the pixel centres (column i + 0.5, row j + 0.5; row 0 at the top) with
     direction components (x, y, -1) in camera space: [height * width, 3] each."""
-    j, i = torch.meshgrid(torch.arange(height, dtype=torch.float64), torch.arange(width, dtype=torch.float64),
-                          indexing="ij")
+    j, i = torch.meshgrid(
+        torch.arange(height, dtype=torch.float64), torch.arange(width, dtype=torch.float64), indexing="ij"
+    )
     cam = torch.stack([(i + 0.5 - center[0]) / focal, -(j + 0.5 - center[1]) / focal, -torch.ones_like(i)], -1)
     rays_d = cam.reshape(-1, 3) @ c2w[:3, :3].T
     return c2w[:3, 3].expand_as(rays_d), rays_d
@@ -100,18 +102,20 @@ def shade(look, p, n, d):
 
     def two(mask, a, b):
         return torch.where(mask[:, None], torch.tensor(a, dtype=p.dtype), torch.tensor(b, dtype=p.dtype))
-    if look == "checker":   # 8 x 4 squares in longitude and latitude
+
+    if look == "checker":  # 8 x 4 squares in longitude and latitude
         lon, lat = torch.atan2(n[:, 1], n[:, 0]), torch.asin(n[:, 2].clamp(-1, 1))
         odd = (torch.floor(lon / (math.pi / 4)) + torch.floor(lat / (math.pi / 4))) % 2 == 1
         base = two(odd, (0.95, 0.55, 0.1), (0.35, 0.12, 0.05))
     elif look == "tiles":
-        base = two((torch.floor(p[:, 0] / 0.25) + torch.floor(p[:, 1] / 0.25)) % 2 == 1,
-                   (0.8, 0.78, 0.7), (0.3, 0.55, 0.35))
+        base = two(
+            (torch.floor(p[:, 0] / 0.25) + torch.floor(p[:, 1] / 0.25)) % 2 == 1, (0.8, 0.78, 0.7), (0.3, 0.55, 0.35)
+        )
     elif look == "stripes":
         base = two(torch.sin(2 * math.pi * p[:, 2] / 0.2) > 0, (0.85, 0.15, 0.15), (0.95, 0.85, 0.3))
     elif look == "pole":
         base = torch.tensor((0.12, 0.12, 0.15), dtype=p.dtype).expand_as(p)
-    else:                   # glossy
+    else:  # glossy
         base = torch.tensor((0.15, 0.3, 0.85), dtype=p.dtype).expand_as(p)
     rgb = base * diffuse
     if look == "glossy":
@@ -123,8 +127,9 @@ def shade(look, p, n, d):
 
 def cast(rays_o, rays_d):
     """Nearest hit among the shapes: (t [R], rgb [R, 3], hit [R]), in float64."""
-    shapes = ([(hit_sphere(rays_o, rays_d, c, r), look) for c, r, look in SPHERES] +
-              [(hit_box(rays_o, rays_d, lo, hi), look) for lo, hi, look in BOXES])
+    shapes = [(hit_sphere(rays_o, rays_d, c, r), look) for c, r, look in SPHERES] + [
+        (hit_box(rays_o, rays_d, lo, hi), look) for lo, hi, look in BOXES
+    ]
     t, nearest = torch.stack([t for (t, _), _ in shapes]).min(0)
     hit = torch.isfinite(t)
     rgb = torch.zeros_like(rays_o)
@@ -146,18 +151,33 @@ def write_scene(root, width=100, height=None, center=None, seed=0, splits=None):
         frames = []
         for k in range(n):
             azimuth, z = rng.uniform(-math.pi, math.pi), rng.uniform(0.1, 0.95)
-            eye = RADIUS * np.array([math.sqrt(1 - z * z) * math.cos(azimuth), math.sqrt(1 - z * z) * math.sin(azimuth), z])
+            eye = RADIUS * np.array(
+                [math.sqrt(1 - z * z) * math.cos(azimuth), math.sqrt(1 - z * z) * math.sin(azimuth), z]
+            )
             c2w = look_at(eye.tolist())
             t, rgb, hit = cast(*pinhole_rays(c2w, width, height, f, (cx, cy)))
             rgba = torch.cat([rgb, hit[:, None].double()], -1).reshape(height, width, 4)
             name = f"{split}/r_{k}"
             imageio.imwrite(os.path.join(root, name + ".png"), (rgba.numpy() * 255 + 0.5).astype(np.uint8))
             np.save(os.path.join(root, name + "_depth.npy"), t.reshape(height, width).float().numpy())
-            frames.append({"file_path": "./" + name, "depth_file_path": f"./{name}_depth.npy",
-                           "transform_matrix": c2w.tolist()})
+            frames.append(
+                {"file_path": "./" + name, "depth_file_path": f"./{name}_depth.npy", "transform_matrix": c2w.tolist()}
+            )
         with open(os.path.join(root, f"transforms_{split}.json"), "w") as fh:
-            json.dump({"camera_angle_x": CAMERA_ANGLE_X, "fl_x": f, "fl_y": f, "cx": cx, "cy": cy,
-                       "w": width, "h": height, "frames": frames}, fh, indent=1)
+            json.dump(
+                {
+                    "camera_angle_x": CAMERA_ANGLE_X,
+                    "fl_x": f,
+                    "fl_y": f,
+                    "cx": cx,
+                    "cy": cy,
+                    "w": width,
+                    "h": height,
+                    "frames": frames,
+                },
+                fh,
+                indent=1,
+            )
     return root
 
 
@@ -173,9 +193,9 @@ def prepare(res, data_dir="data"):
             write_scene(tmp, res)
             os.rename(tmp, root)
         except OSError:
-            if not os.path.isdir(root):   # another process may have renamed its copy first
+            if not os.path.isdir(root):  # another process may have renamed its copy first
                 raise
-        finally:                          # also when interrupted
+        finally:  # also when interrupted
             shutil.rmtree(tmp, ignore_errors=True)
     return root
 

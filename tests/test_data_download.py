@@ -1,6 +1,7 @@
 """data/nerf_synthetic/prepare.py: against a local HTTP server serving a small archive built
 here. The transfer is cut part-way and resumed with a Range request; the scene is verified,
 extracted alone and atomically, and trains."""
+
 import io
 import os
 import socket
@@ -14,8 +15,8 @@ import torch
 
 import nerf_single as ns
 from conftest import tiny_config, write_scene
+from data.nerf_synthetic import prepare
 
-prepare = ns.data_script("nerf_synthetic/prepare.py")
 TRIES = prepare.TRIES
 
 
@@ -31,7 +32,7 @@ class Archive(BaseHTTPRequestHandler):
         s.requests.append(self.headers.get("Range"))
         etag = f'"{zlib.crc32(s.data):08x}"'
         ranged = s.ranges and self.headers.get("Range") and self.headers.get("If-Range") == etag
-        start = int(self.headers["Range"][len("bytes="):-1]) + s.skew if ranged else 0
+        start = int(self.headers["Range"][len("bytes=") : -1]) + s.skew if ranged else 0
         if start >= len(s.data):
             self.send_response(416)
             self.send_header("Content-Range", f"bytes */{len(s.data)}")
@@ -47,8 +48,8 @@ class Archive(BaseHTTPRequestHandler):
         self.end_headers()
         if s.drops > 0:
             s.drops -= 1
-            body = body[:s.cut]
-        self.wfile.write(body[:max(0, len(body) - s.short)])
+            body = body[: s.cut]
+        self.wfile.write(body[: max(0, len(body) - s.short)])
         self.close_connection = True
 
     def log_message(self, *args):
@@ -86,21 +87,26 @@ def make_archive(tmp_path, drop=None, seed=0):
 
 
 def tree(root):
-    return {os.path.relpath(os.path.join(d, f), root): open(os.path.join(d, f), "rb").read()
-            for d, _, files in os.walk(root) for f in files}
+    return {
+        os.path.relpath(os.path.join(d, f), root): open(os.path.join(d, f), "rb").read()
+        for d, _, files in os.walk(root)
+        for f in files
+    }
 
 
 def download(capsys, url):
     """Exit code and the error lines (stderr also carries the progress bar)."""
     rc = prepare.main(["lego", "--data_url", url])
     lines = capsys.readouterr().err.strip().splitlines()
-    errors = [l for l in lines if "error" in l]
-    assert errors == lines[-1:] or not errors, lines   # an error is the last line, alone
+    errors = [line for line in lines if "error" in line]
+    assert errors == lines[-1:] or not errors, lines  # an error is the last line, alone
     return rc, errors
 
 
 @pytest.mark.parametrize("ranges", [True, False])
-def test_download_resumes_verifies_extracts_the_scene_alone_and_it_trains(tmp_path, monkeypatch, capsys, server, ranges):
+def test_download_resumes_verifies_extracts_the_scene_alone_and_it_trains(
+    tmp_path, monkeypatch, capsys, server, ranges
+):
     server.data, lego = make_archive(tmp_path)
     server.ranges, server.drops, server.cut = ranges, 1, len(server.data) // 3
     monkeypatch.chdir(tmp_path)
@@ -111,13 +117,14 @@ def test_download_resumes_verifies_extracts_the_scene_alone_and_it_trains(tmp_pa
     assert open("data/nerf_example_data.zip", "rb").read() == server.data
     assert tree("data/nerf_synthetic/lego") == tree(lego)
     assert sorted(os.listdir("data")) == ["nerf_example_data.zip", "nerf_synthetic"]
-    assert os.listdir("data/nerf_synthetic") == ["lego"]       # no fern, no temporary folder
+    assert os.listdir("data/nerf_synthetic") == ["lego"]  # no fern, no temporary folder
     cfg = tiny_config("data/nerf_synthetic/lego", tmp_path / "runs", n_iters=6, i_save=6)
     run = ns.train(cfg)
     ckpt = torch.load(os.path.join(run, "latest.pt"), weights_only=True)
     assert ckpt["iter"] == 6
-    torch.testing.assert_close(ns.load_blender("data/nerf_synthetic/lego", "train", 8).images,
-                               ns.load_blender(str(lego), "train", 8).images)
+    torch.testing.assert_close(
+        ns.load_blender("data/nerf_synthetic/lego", "train", 8).images, ns.load_blender(str(lego), "train", 8).images
+    )
     # again: the scene is there, nothing is fetched
     rc, _ = download(capsys, server.url)
     assert rc == 0 and len(server.requests) == 2
@@ -139,13 +146,16 @@ def test_download_cut_every_time_keeps_the_part_and_resumes_on_the_next_run(tmp_
     assert tree("data/nerf_synthetic/lego") == tree(lego)
 
 
-@pytest.mark.parametrize("archive, words", [
-    ("not a zip", ["not a zip archive", "removed"]),
-    ("lacks an image", ["incomplete", "nerf_synthetic/lego/test/r_1"]),
-    ("lacks a split", ["transforms_val.json"]),
-    ("no lego", ["no scene 'lego'", "fern"]),
-    ("damaged", ["damaged", "Bad CRC"]),      # found while extracting: after other files were written
-])
+@pytest.mark.parametrize(
+    "archive, words",
+    [
+        ("not a zip", ["not a zip archive", "removed"]),
+        ("lacks an image", ["incomplete", "nerf_synthetic/lego/test/r_1"]),
+        ("lacks a split", ["transforms_val.json"]),
+        ("no lego", ["no scene 'lego'", "fern"]),
+        ("damaged", ["damaged", "Bad CRC"]),  # found while extracting: after other files were written
+    ],
+)
 def test_a_bad_archive_is_a_clear_error_and_leaves_no_scene(tmp_path, monkeypatch, capsys, server, archive, words):
     if archive == "not a zip":
         server.data = b"<html>moved</html>" * 10
@@ -158,19 +168,21 @@ def test_a_bad_archive_is_a_clear_error_and_leaves_no_scene(tmp_path, monkeypatc
         server.data = buf.getvalue()
     elif archive == "damaged":
         server.data, lego = make_archive(tmp_path)
-        last = open(lego / "val" / "r_2.png", "rb").read()     # the last file extracted
+        last = open(lego / "val" / "r_2.png", "rb").read()  # the last file extracted
         at = server.data.index(last) + len(last) // 2
-        server.data = server.data[:at] + bytes([server.data[at] ^ 0xFF]) + server.data[at + 1:]
+        server.data = server.data[:at] + bytes([server.data[at] ^ 0xFF]) + server.data[at + 1 :]
     else:
-        drop = {"lacks an image": "nerf_synthetic/lego/test/r_1.png",
-                "lacks a split": "nerf_synthetic/lego/transforms_val.json"}[archive]
+        drop = {
+            "lacks an image": "nerf_synthetic/lego/test/r_1.png",
+            "lacks a split": "nerf_synthetic/lego/transforms_val.json",
+        }[archive]
         server.data, _ = make_archive(tmp_path, drop)
     monkeypatch.chdir(tmp_path)
     rc, err = download(capsys, server.url)
     assert rc == 2 and len(err) == 1, err
     for w in words:
         assert w in err[0], err[0]
-    assert os.listdir("data/nerf_synthetic") == []          # no scene, whole or half, no temporary folder
+    assert os.listdir("data/nerf_synthetic") == []  # no scene, whole or half, no temporary folder
     assert os.path.exists("data/nerf_example_data.zip") == (archive != "not a zip")
 
 
@@ -178,7 +190,7 @@ def test_no_network_says_so_in_one_sentence(tmp_path, monkeypatch, capsys):
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
-    sock.close()                                               # nothing listens there now
+    sock.close()  # nothing listens there now
     monkeypatch.chdir(tmp_path)
     rc, err = download(capsys, f"http://127.0.0.1:{port}/nerf_example_data.zip")
     assert rc == 2 and len(err) == 1, err
@@ -214,21 +226,21 @@ def test_a_file_that_changed_between_tries_is_fetched_anew_not_spliced(tmp_path,
     assert old != new
     server.data, server.drops, server.cut = old, TRIES, 1000
     monkeypatch.chdir(tmp_path)
-    rc, _ = download(capsys, server.url)          # cut every time: the part holds old bytes
+    rc, _ = download(capsys, server.url)  # cut every time: the part holds old bytes
     assert rc == 2 and os.path.getsize("data/nerf_example_data.zip.part") == 1000 * TRIES
-    server.data = new                             # the file changes on the server
+    server.data = new  # the file changes on the server
     rc, err = download(capsys, server.url)
     assert rc == 0, err
-    assert server.requests[-1] == f"bytes={1000 * TRIES}-"   # asked to resume, under If-Range ...
-    assert open("data/nerf_example_data.zip", "rb").read() == new   # ... and got the new file whole
+    assert server.requests[-1] == f"bytes={1000 * TRIES}-"  # asked to resume, under If-Range ...
+    assert open("data/nerf_example_data.zip", "rb").read() == new  # ... and got the new file whole
     assert tree("data/nerf_synthetic/lego") == tree(lego)
 
 
 @pytest.mark.parametrize("case", ["short body", "no Content-Length"])
 def test_a_body_that_ends_early_is_kept_as_part_never_renamed(tmp_path, monkeypatch, capsys, server, case):
     server.data, _ = make_archive(tmp_path)
-    server.short = 100                            # every reply ends 100 bytes before its end ...
-    server.length = case == "short body"          # ... which Content-Length says, or nothing does
+    server.short = 100  # every reply ends 100 bytes before its end ...
+    server.length = case == "short body"  # ... which Content-Length says, or nothing does
     monkeypatch.chdir(tmp_path)
     rc, err = download(capsys, server.url)
     assert rc == 2 and "run the same command again to resume" in err[0], err
@@ -246,7 +258,7 @@ def test_a_malformed_data_url_is_exit_2(tmp_path, monkeypatch, capsys, url):
 
 def test_a_member_above_the_size_limit_is_refused(tmp_path, monkeypatch, capsys, server):
     server.data, _ = make_archive(tmp_path)
-    monkeypatch.setattr(prepare, "MAX_MEMBER", 500)   # the scene's PNGs are larger than this
+    monkeypatch.setattr(prepare, "MAX_MEMBER", 500)  # the scene's PNGs are larger than this
     monkeypatch.chdir(tmp_path)
     rc, err = download(capsys, server.url)
     assert rc == 2 and "would unpack to" in err[0] and "refused" in err[0], err

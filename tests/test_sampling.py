@@ -1,0 +1,174 @@
+"""Sampling along rays: inverse-CDF sampling against its closed form and a KS test, its hard cases,
+np.interp's twin, and hierarchical sampling in render_rays (the slice of the coarse weights, the
+detach)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import nerf_single as ns
+from conftest import PRECISIONS
+
+
+def piecewise_cdf(bins, weights):
+    """The CDF sample_pdf inverts, in float64: linear between bins, with the 1e-5 floor."""
+    w = np.asarray(weights, dtype=np.float64) + 1e-5
+    return np.concatenate([[0.0], np.cumsum(w) / w.sum()])
+
+
+BINS = [2.0, 2.3, 2.35, 3.0, 4.2, 4.4, 6.0]
+
+
+WEIGHTS = [0.1, 0.8, 0.05, 0.5, 0.0, 0.3]
+
+
+def test_sample_pdf_deterministic_is_the_inverse_cdf():
+    bins, w = torch.tensor([BINS]), torch.tensor([WEIGHTS])
+    cdf = piecewise_cdf(BINS, WEIGHTS)
+    s = ns.sample_pdf(bins, w, 33, det=True)
+    np.testing.assert_allclose(s[0].numpy(), np.interp(np.linspace(0, 1, 33), cdf, BINS), atol=1e-5)
+    u = torch.rand(1, 50, generator=torch.Generator().manual_seed(0))
+    s = ns.sample_pdf(bins, w, 50, u=u)
+    np.testing.assert_allclose(s[0].numpy(), np.interp(u[0].double().numpy(), cdf, BINS), atol=1e-5)
+    # and the CDF at the sample gives back u
+    np.testing.assert_allclose(np.interp(s[0].double().numpy(), BINS, cdf), u[0].numpy(), atol=1e-5)
+
+
+def ks_statistic(x, cdf):
+    """Kolmogorov-Smirnov distance between the empirical CDF of x and a CDF function."""
+    x = np.sort(x)
+    F = cdf(x)
+    n = len(x)
+    return max((np.arange(1, n + 1) / n - F).max(), (F - np.arange(n) / n).max())
+
+
+def test_sample_pdf_random_passes_ks_test():
+    torch.manual_seed(0)
+    n = 20_000
+    s = ns.sample_pdf(torch.tensor([BINS]), torch.tensor([WEIGHTS]), n)[0].double().numpy()
+    assert s.min() >= BINS[0] and s.max() <= BINS[-1]
+    cdf = piecewise_cdf(BINS, WEIGHTS)
+    critical = 1.63 / math.sqrt(n)  # 1% level
+    assert ks_statistic(s, lambda x: np.interp(x, BINS, cdf)) < critical
+    # the test has power: the uniform distribution on the same range is rejected
+    assert ks_statistic(s, lambda x: (x - BINS[0]) / (BINS[-1] - BINS[0])) > 10 * critical
+
+
+@pytest.mark.parametrize("precision", PRECISIONS)
+def test_sample_pdf_hard_cases(precision):
+    device, dtype = precision
+    low = dtype or torch.float32
+    B = 8
+    bins = torch.linspace(2.0, 6.0, B + 1, device=device).expand(3, B + 1)
+    with ns.autocast(torch.device(device), dtype):
+        # all-zero weights: the floor makes the PDF uniform
+        s = ns.sample_pdf(bins, torch.zeros(3, B, device=device, dtype=low), 9, det=True)
+        torch.testing.assert_close(s, torch.linspace(2.0, 6.0, 9, device=device).expand(3, 9), atol=1e-5, rtol=0)
+        # one non-zero weight: every inner sample falls in its bin
+        w = torch.zeros(3, B, device=device, dtype=low)
+        w[:, 5] = 0.3
+        s = ns.sample_pdf(bins, w, 64, det=True)
+        assert ((s[:, 1:-1] >= 4.5) & (s[:, 1:-1] <= 5.0)).all()
+        # u exactly 0 and 1 give the end points
+        u = torch.tensor([[0.0, 1.0]], device=device).expand(3, 2)
+        s = ns.sample_pdf(bins, w, 2, u=u)
+        assert torch.equal(s, torch.tensor([[2.0, 6.0]], device=device).expand(3, 2))
+        # N = 1
+        s = ns.sample_pdf(bins, torch.rand(3, B, device=device).to(low), 1)
+        assert s.shape == (3, 1) and ((s >= 2.0) & (s <= 6.0)).all()
+        # random samples of peaked weights stay in range and finite
+        w = torch.rand(3, B, device=device).to(low) ** 8
+        s = ns.sample_pdf(bins, w, 1000)
+        assert torch.isfinite(s).all() and ((s >= 2.0) & (s <= 6.0)).all()
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_sample_pdf_non_finite_weights_are_a_clear_error(bad):
+    w = torch.rand(2, 6)
+    w[1, 3] = bad
+    with pytest.raises(ValueError, match="NaN or inf"):
+        ns.sample_pdf(torch.linspace(2, 6, 7).expand(2, 7), w, 16)
+
+
+def test_interp_is_linear_on_each_segment_and_holds_the_ends():
+    torch.manual_seed(0)
+    xp = torch.cumsum(torch.rand(3, 9) * (torch.rand(3, 9) > 0.3), -1).double()  # with flat stretches
+    fp = torch.cumsum(torch.rand(3, 9), -1).double()
+    x = torch.rand(3, 50).double() * (xp[:, -1:] + 1.0) - 0.5  # beyond both ends too
+    got = ns.interp(x, xp, fp)
+    for r in range(3):
+        for n in range(50):
+            v, a, f = x[r, n].item(), xp[r].tolist(), fp[r].tolist()
+            if v < a[0]:
+                ref = f[0]
+            elif v >= a[-1]:
+                ref = f[-1]
+            else:  # the segment a[i] <= v < a[i+1]; a flat stretch is never one
+                i = max(k for k in range(8) if a[k] <= v < a[k + 1])
+                ref = f[i] + (v - a[i]) / (a[i + 1] - a[i]) * (f[i + 1] - f[i])
+            assert got[r, n].item() == pytest.approx(ref, abs=1e-12)
+    # exactly on a flat stretch: its far end
+    xp = torch.tensor([[0.0, 1.0, 1.0, 1.0, 2.0]])
+    fp = torch.tensor([[0.0, 1.0, 5.0, 7.0, 8.0]])
+    assert ns.interp(torch.tensor([[1.0]]), xp, fp).item() == 7.0
+
+
+class Slab(torch.nn.Module):
+    """Density 50 for t in [3.9, 4.1] along rays down -z from z = 6 (so t = 6 - z), else 0;
+    white colour; a learnable scale so gradients have somewhere to go."""
+
+    def __init__(self):
+        super().__init__()
+        self.scale = torch.nn.Parameter(torch.tensor(1.0))
+
+    def forward(self, x, d):
+        t = 6.0 - x[..., 2]
+        sigma = torch.where((t > 3.9) & (t < 4.1), 50.0, 0.0) * self.scale
+        return torch.cat([torch.full_like(x, 3.0) * self.scale, sigma[..., None]], -1)
+
+
+def test_fine_samples_come_from_the_coarse_weights_of_the_inner_samples():
+    """Deterministic coarse samples at t = 2, 2.5, ..., 6: only the one at t = 4 (index 4)
+    has weight, so the PDF puts its mass in its own bin between the midpoints, [3.75, 4.25].
+    The neighbouring slices of the coarse weights would put it one bin off."""
+    rays_o, rays_d = torch.tensor([[0.0, 0.0, 6.0]]), torch.tensor([[0.0, 0.0, -1.0]])
+    seen = []
+
+    class Fine(Slab):
+        def forward(self, x, d):
+            seen.append(6.0 - x[..., 2].detach())
+            return super().forward(x, d)
+
+    out = ns.render_rays(Slab(), Fine(), ns.Segments(rays_o, rays_d, 2.0, 6.0), 9, 64, perturb=False)
+    t = seen[0][0]
+    coarse = torch.linspace(2.0, 6.0, 9)
+    fine = t[~torch.isin(t, coarse)]
+    assert len(fine) >= 60
+    assert ((fine > 3.75) & (fine < 4.25)).float().mean() > 0.95
+    assert out["depth"].item() == pytest.approx(4.0, abs=0.1)
+
+
+def test_the_fine_loss_sends_no_gradient_to_the_coarse_network():
+    """The samples' placement is detached: the fine colour depends on the coarse network only
+    through where the fine samples are, and that path carries no gradient."""
+    rays_o, rays_d = torch.tensor([[0.0, 0.0, 6.0]] * 4), torch.tensor([[0.0, 0.0, -1.0]] * 4)
+    coarse, fine = Slab(), Slab()
+    torch.manual_seed(0)
+    out = ns.render_rays(coarse, fine, ns.Segments(rays_o, rays_d, 2.0, 6.0), 16, 32, perturb=True)
+    out["rgb"].sum().backward()
+    assert coarse.scale.grad is None or coarse.scale.grad == 0
+    assert fine.scale.grad != 0
+    out = ns.render_rays(coarse, fine, ns.Segments(rays_o, rays_d, 2.0, 6.0), 16, 32, perturb=True)
+    out["rgb_c"].sum().backward()
+    assert coarse.scale.grad != 0
+
+
+def test_smallest_valid_sample_counts_render():
+    cfg = ns.Config(W=8, D=2, skip=0, L_pos=2, L_dir=1, N_coarse=3, N_fine=1)
+    ns.check_config(cfg)
+    torch.manual_seed(0)
+    m = ns.make_model(cfg)
+    out = ns.render_rays(m["coarse"], m["fine"], ns.Segments(torch.zeros(4, 3), torch.randn(4, 3), 2.0, 6.0), 3, 1)
+    assert torch.isfinite(out["rgb"]).all() and ((out["acc"] >= 0) & (out["acc"] <= 1 + 1e-6)).all()

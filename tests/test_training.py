@@ -1,0 +1,264 @@
+"""The training step: the batch of rays (pre-crop, half-precision images), the two-term loss, the
+learning rate Adam uses, the LR schedule, the EMA, and the guards against non-finite numbers and a
+scene collapsed to empty space."""
+
+import math
+import os
+
+import imageio.v2 as imageio
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+import nerf_single as ns
+from conftest import cli_flags, cpu_fp16_autocast, tiny_config, write_scene
+
+
+def test_sample_batch_reads_half_precision_images_as_float32():
+    """Each pixel's colour names its (image, row, column), exactly in float16, beside a
+    random float16 value that the target must carry unchanged."""
+    N, H, W = 3, 8, 16
+    torch.manual_seed(0)
+    k, j, i = torch.meshgrid(torch.arange(N), torch.arange(H), torch.arange(W), indexing="ij")
+    images = torch.stack([k / 4 + j / 32, i / W, torch.rand(N, H, W)], -1).half()
+    poses = torch.stack([ns.pose_spherical(120.0 * n, -30.0, 4.0) for n in range(N)])
+    views = ns.Views(images, torch.ones(N, H, W), poses, ns.Camera(H, W, (9.0, 11.0), (7.0, 4.5)))
+    rays_o, rays_d, target = ns.sample_batch(views, 2000, torch.device("cpu"))
+    assert target.dtype == torch.float32 and rays_o.dtype == rays_d.dtype == torch.float32
+    kk, jj = (target[:, 0] * 4).floor().long(), ((target[:, 0] * 32) % 8).round().long()
+    ii = (target[:, 1] * W).round().long()
+    assert len(set(zip(kk.tolist(), jj.tolist(), ii.tolist()))) > 350
+    assert torch.equal(target, images[kk, jj, ii].float())
+    for n in range(N):
+        o, d = ns.get_rays(H, W, views.camera.focal, poses[n], views.camera.center)
+        m = kk == n
+        assert m.sum() > 100
+        torch.testing.assert_close(rays_d[m], d[jj[m], ii[m]])
+        torch.testing.assert_close(rays_o[m], o[jj[m], ii[m]])
+
+
+def test_precrop_samples_only_the_centre():
+    N, H, W = 3, 6, 10
+    j, i = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    images = torch.stack([torch.stack([j / H, i / W, torch.full((H, W), k / N)], -1) for k in range(N)]).float()
+    poses = torch.stack([ns.pose_spherical(120.0 * k, -30.0, 4.0) for k in range(N)])
+    views = ns.Views(images, torch.ones(N, H, W), poses, ns.Camera(H, W, (7.0, 7.0), (W / 2, H / 2)))
+    torch.manual_seed(0)
+    for frac, rows, cols in [(0.5, range(2, 4), range(3, 7)), (None, range(H), range(W))]:
+        rays_o, rays_d, target = ns.sample_batch(views, 3000, torch.device("cpu"), frac)
+        jj, ii, kk = ((target[:, c] * n).round().long() for c, n in enumerate((H, W, N)))
+        assert set(zip(jj.tolist(), ii.tolist())) == {(a, b) for a in rows for b in cols}
+        for k in range(N):  # and each ray is its pixel's ray
+            o, d = ns.get_rays(H, W, views.camera.focal, poses[k])
+            m = kk == k
+            torch.testing.assert_close(rays_d[m], d[jj[m], ii[m]])
+            torch.testing.assert_close(rays_o[m], o[jj[m], ii[m]])
+
+
+def test_train_precrops_the_first_iterations(tmp_path, monkeypatch):
+    write_scene(tmp_path / "scene")
+    crops = []
+    sample = ns.sample_batch
+
+    def recording(views, n, device, crop_frac=None):
+        crops.append(crop_frac)
+        return sample(views, n, device, crop_frac)
+
+    monkeypatch.setattr(ns, "sample_batch", recording)
+    ns.train(tiny_config(tmp_path / "scene", tmp_path / "out", n_iters=8, precrop_iters=3, precrop_frac=0.5))
+    assert crops == [0.5] * 3 + [None] * 5
+
+
+@pytest.fixture
+def run(tmp_path):
+    write_scene(tmp_path / "scene")
+    return ns.Run(tiny_config(tmp_path / "scene", tmp_path / "out", warmup_iters=10, lr_decay=1))
+
+
+def test_the_loss_is_the_coarse_plus_the_fine_error_and_both_networks_learn(run):
+    """The step's loss equals |C_c - C|^2 + |C_f - C|^2 recomputed from the same rays, and
+    the coarse network's gradient is that of its own term alone."""
+    state = torch.get_rng_state()
+    rays_o, rays_d, target = ns.sample_batch(run.train_views, run.cfg.batch_rays, run.device)
+    out = ns.render_batch(run.model, rays_o, rays_d, run.cfg, training=True)
+    loss_c, loss_f = F.mse_loss(out["rgb_c"], target), F.mse_loss(out["rgb"], target)
+    grads = torch.autograd.grad(loss_c, list(run.model["coarse"].parameters()))
+    torch.set_rng_state(state)
+    loss, fine_loss, _ = ns.train_step(run, 0)
+    assert loss.item() == pytest.approx((loss_c + loss_f).item(), rel=1e-6)
+    assert fine_loss.item() == pytest.approx(loss_f.item(), rel=1e-6)
+    for g, p in zip(grads, run.model["coarse"].parameters()):
+        torch.testing.assert_close(p.grad, g)
+    assert any(p.grad.abs().sum() > 0 for p in run.model["fine"].parameters())
+
+
+def test_the_optimiser_steps_with_the_scheduled_learning_rate(run):
+    """Warm-up over 10 iterations, then 10x less every 1000 (lr_decay 1): the rate Adam
+    uses at each step is the schedule's."""
+    for i in (0, 4, 9, 10, 500, 1000, 2000):
+        ns.train_step(run, i)
+        expected = 5e-4 * min(1.0, (i + 1) / 10) * 0.1 ** (i / 1000)
+        assert run.opt.param_groups[0]["lr"] == pytest.approx(expected, rel=1e-12)
+
+
+def test_lr_schedule_warmup_then_exponential_decay():
+    cfg = ns.Config(lr=5e-4, warmup_iters=1000, lr_decay=250)
+    assert ns.get_lr(0, cfg) == pytest.approx(5e-4 / 1000 * 0.1 ** (0 / 250_000))
+    assert ns.get_lr(499, cfg) == pytest.approx(5e-4 * 0.5 * 0.1 ** (499 / 250_000))
+    assert ns.get_lr(250_000, cfg) == pytest.approx(5e-5)
+    assert ns.get_lr(500_000, cfg) == pytest.approx(5e-6)
+    lrs = [ns.get_lr(i, cfg) for i in range(0, 3000, 10)]
+    peak = int(np.argmax(lrs))
+    assert 98 <= peak <= 100  # rises to step ~1000, then falls
+    assert all(a < b for a, b in zip(lrs[:peak], lrs[1 : peak + 1]))
+    assert all(a > b for a, b in zip(lrs[peak:], lrs[peak + 1 :]))
+
+
+def test_ema_warm_up_follows_its_formula_and_reaches_the_decay():
+    model = torch.nn.Linear(1, 1, bias=False)
+    ema = ns.EMA(model, 0.9)
+    assert not ema.shadow.weight.requires_grad  # a copy the optimiser never sees
+    expected = ema.shadow.weight.item()
+    for n in range(1, 120):
+        with torch.no_grad():
+            model.weight.fill_(float(n))
+        ema.update(model)
+        d = min(0.9, (1 + n) / (10 + n))  # 0.9 from n = 80 on
+        expected = d * expected + (1 - d) * n
+        assert ema.shadow.weight.item() == pytest.approx(expected, rel=1e-5), n
+
+
+def all_finite(state):
+    if isinstance(state, dict):
+        return all(all_finite(v) for v in state.values())
+    return not torch.is_tensor(state) or not state.is_floating_point() or bool(torch.isfinite(state).all())
+
+
+def poison_batches(monkeypatch, at):
+    """Targets of the `at`-th training batch (1-based) are NaN: the loss of that step is."""
+    calls = []
+    sample = ns.sample_batch
+
+    def poisoned(*a, **k):
+        rays_o, rays_d, target = sample(*a, **k)
+        calls.append(1)
+        return rays_o, rays_d, target * float("nan") if len(calls) == at else target
+
+    monkeypatch.setattr(ns, "sample_batch", poisoned)
+
+
+def test_non_finite_loss_stops_at_its_iteration(tmp_path, monkeypatch):
+    write_scene(tmp_path / "scene")
+    poison_batches(monkeypatch, 4)
+    cfg = tiny_config(tmp_path / "scene", tmp_path / "out", n_iters=10, i_save=2)
+    with pytest.raises(ns.NonFiniteError, match=r"iteration 4: the loss is nan"):
+        ns.train(cfg)
+    run = tmp_path / "out" / "run"
+    assert sorted(f for f in os.listdir(run) if f != "metrics.jsonl") == ["ckpt_000002.pt", "latest.pt"]
+    latest = torch.load(run / "latest.pt", weights_only=True)
+    assert latest["iter"] == 2 and all_finite(latest)
+
+
+def test_non_finite_loss_message_on_the_command_line(tmp_path, monkeypatch, capsys):
+    write_scene(tmp_path / "scene")
+    poison_batches(monkeypatch, 3)
+    cfg = tiny_config(tmp_path / "scene", tmp_path / "out")
+    assert ns.main(["train", *cli_flags(cfg)]) == 1
+    err = capsys.readouterr().err
+    errors = [line for line in err.splitlines() if "error" in line]  # the rest is the progress bar
+    assert len(errors) == 1 and "Traceback" not in err, err
+    assert errors[0].startswith("error: training stopped: iteration 3: the loss is nan") and "--lr" in errors[0]
+
+
+def hook_gradients(monkeypatch, at):
+    """Gradients of one weight are inf in the `at`-th backward pass (1-based), loss finite."""
+    make = ns.make_model
+
+    def make_model(cfg):
+        model = make(cfg)
+        calls = []
+
+        def hook(g):
+            calls.append(1)
+            return g * float("inf") if len(calls) == at else g
+
+        model["fine"].rgb_layer.weight.register_hook(hook)
+        return model
+
+    monkeypatch.setattr(ns, "make_model", make_model)
+
+
+def test_non_finite_gradient_stops_at_its_iteration(tmp_path, monkeypatch):
+    write_scene(tmp_path / "scene")
+    hook_gradients(monkeypatch, 3)
+    cfg = tiny_config(tmp_path / "scene", tmp_path / "out", n_iters=10, i_save=2)
+    with pytest.raises(ns.NonFiniteError, match="iteration 3: non-finite gradients"):
+        ns.train(cfg)
+    assert torch.load(tmp_path / "out" / "run" / "latest.pt", weights_only=True)["iter"] == 2
+
+
+@pytest.mark.skipif(not cpu_fp16_autocast(), reason="this PyTorch has no fp16 autocast on the CPU")
+def test_fp16_grad_scaler_skips_a_non_finite_gradient(tmp_path, monkeypatch):
+    """With fp16 the documented choice is the GradScaler's: skip the step, lower the scale."""
+    write_scene(tmp_path / "scene")
+    hook_gradients(monkeypatch, 3)
+    cfg = tiny_config(tmp_path / "scene", tmp_path / "out", n_iters=6, i_save=6, precision="fp16")
+    ns.train(cfg)
+    state = torch.load(tmp_path / "out" / "run" / "latest.pt", weights_only=True)
+    assert state["iter"] == 6 and all_finite(state)
+    assert state["scaler"]["scale"] < 2.0**16  # at least the poisoned step was skipped
+
+
+def test_non_finite_weights_never_reach_a_checkpoint(tmp_path, monkeypatch):
+    write_scene(tmp_path / "scene")
+    update = ns.EMA.update
+
+    def poisoned_update(self, model):
+        update(self, model)
+        if self.n == 4:  # after the 4th optimiser step
+            with torch.no_grad():
+                model["coarse"].sigma_layer.bias.fill_(float("nan"))
+
+    monkeypatch.setattr(ns.EMA, "update", poisoned_update)
+    cfg = tiny_config(tmp_path / "scene", tmp_path / "out", n_iters=10, i_save=2)
+    with pytest.raises(ns.NonFiniteError, match="iteration 4: non-finite weights, checkpoint not written"):
+        ns.train(cfg)
+    run = tmp_path / "out" / "run"
+    assert sorted(f for f in os.listdir(run) if f != "metrics.jsonl") == ["ckpt_000002.pt", "latest.pt"]
+    assert all_finite(torch.load(run / "latest.pt", weights_only=True))
+
+
+def grey_scene(root, n=4, H=8, W=8):
+    """Opaque mid-grey images: predicting only the white background scores 6.05 dB."""
+    write_scene(root, n=n, H=H, W=W)
+    for split in ("train", "val", "test"):
+        for k in range(n):
+            imageio.imwrite(os.path.join(root, split, f"r_{k}.png"), np.full((H, W, 4), (128, 128, 128, 255), np.uint8))
+
+
+def test_collapse_warning_fires_when_the_scene_is_empty(tmp_path, monkeypatch, capsys):
+    grey_scene(tmp_path / "scene")
+    make = ns.make_model
+
+    def collapsed(cfg):  # density 0 everywhere: only background
+        model = make(cfg)
+        for net in model.values():
+            torch.nn.init.constant_(net.sigma_layer.bias, -100.0)
+        return model
+
+    monkeypatch.setattr(ns, "make_model", collapsed)
+    cfg = tiny_config(tmp_path / "scene", tmp_path / "out", n_iters=20, i_print=5, collapse_check=10, lr=1e-9)
+    ns.train(cfg)
+    out = capsys.readouterr().out
+    warnings = [line for line in out.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 1 and "after 10 iterations" in warnings[0] and "collapsed" in warnings[0], out
+    assert f"({-20 * math.log10(1 - 128 / 255):.2f} dB)" in warnings[0]
+
+
+def test_no_collapse_warning_when_training_beats_the_background(tmp_path, capsys):
+    grey_scene(tmp_path / "scene")
+    cfg = tiny_config(tmp_path / "scene", tmp_path / "out", n_iters=20, i_print=5, collapse_check=10, lr=5e-3)
+    ns.train(cfg)
+    out = capsys.readouterr().out
+    assert "iter 000010" in out and "warning:" not in out, out

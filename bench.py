@@ -35,7 +35,7 @@ CONFIGS = {  # name: Config overrides; every run also gets the scene, resolution
     "uniform-bf16": dict(SMALL, sampler="uniform", precision="bf16"),
     # the sampler alone changed: the occupancy sampler puts its 12 + 24 samples into occupied space only
     "occupancy-bf16": dict(SMALL, sampler="occupancy", precision="bf16", N_coarse=12, N_fine=24),
-    "cpu-preset": {
+    "cpu": {
         k: v
         for k, v in ns.PRESETS["cpu"].items()
         if k not in ("time_budget", "res", "device", "n_iters") and not k.startswith("i_")
@@ -43,7 +43,7 @@ CONFIGS = {  # name: Config overrides; every run also gets the scene, resolution
     "paper-uniform": dict(sampler="uniform", precision="bf16"),  # python nerf_single.py, with the paper's sampler
     "paper-occupancy": dict(sampler="occupancy", precision="bf16"),  # python nerf_single.py
 }
-DEFAULT = ["uniform-fp32", "uniform-bf16", "occupancy-bf16", "cpu-preset"]
+DEFAULT = ["uniform-fp32", "uniform-bf16", "occupancy-bf16", "cpu"]
 RUN = dict(i_print=50, i_save=10**9, i_video=10**9, testskip=8, n_iters=10**7)
 
 
@@ -265,7 +265,7 @@ def processes(args):
     gloo), the same settings and the same global batch; and the bytes all-reduced per step."""
 
     settings = {
-        **CONFIGS["cpu-preset"],
+        **CONFIGS["cpu"],
         **RUN,
         "scene_dir": args.scene_dir,
         "res": args.res,

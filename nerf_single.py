@@ -3,7 +3,7 @@ for View Synthesis") in one file of PyTorch.
 
     python nerf_single.py --preset demo         # the built-in scene on a CPU: train, then test
     python data/nerf_synthetic/prepare.py lego  # download lego into data/nerf_synthetic/lego
-    python nerf_single.py [--preset cpu]        # lego: the paper's settings (a GPU), or 100x100 in 10 minutes on a CPU
+    python nerf_single.py [--preset cpu]        # lego at 400x400 (a GPU), or 100x100 in 10 minutes on a CPU
     python nerf_single.py train --resume checkpoints/lego/latest.pt --n_iters 300000   # any Config field: --name value
     python nerf_single.py eval --checkpoint checkpoints/lego/latest.pt                 # score the test views
     python nerf_single.py render --checkpoint checkpoints/lego/latest.pt               # a 360-degree video
@@ -15,6 +15,7 @@ import contextlib
 import copy
 import functools
 import inspect
+import itertools
 import json
 import math
 import os
@@ -24,6 +25,7 @@ import signal
 import sys
 import threading
 import time
+import traceback
 from dataclasses import asdict, dataclass, fields
 
 import imageio.v2 as imageio
@@ -93,9 +95,15 @@ class Config:
     i_save: int = 10_000  # iterations between checkpoints (and at the end)
 
 
-# --preset NAME: a named set of Config overrides, under the settings given; without one, the paper's
+# --preset NAME: a named set of Config overrides, under the settings given
 # fmt: off
 PRESETS = {
+    # the paper's training (section 5.3, Appendix A): the uniform sampler, 64 + 128 samples, 4,096 rays, Adam at
+    # 5e-4 decaying to 5e-5 over 200k iterations with no warm-up, the raw weights evaluated (an EMA of decay 0 is
+    # them), fp32, lego at 800x800. As in the original code, the encoding omits pi; unlike it, no centre crops
+    # (its lego config pre-crops 500 iterations: add --precrop_iters 500 should the scene collapse to white)
+    "paper": dict(sampler="uniform", N_coarse=64, N_fine=128, batch_rays=4096, lr=5e-4, lr_decay=200, warmup_iters=0,
+                  n_iters=200_000, ema_decay=0.0, precision="fp32", res=800, precrop_iters=0),
     # lego at 100x100 for 10 minutes on a 2-core CPU: the benchmark's best, chosen on val (docs/results.md)
     "cpu": dict(res=100, W=128, W_coarse=64, N_coarse=12, N_fine=24, batch_rays=512, lr=4e-3, lr_decay=12,
                 warmup_iters=30, precrop_iters=100, time_budget=600.0, n_iters=10**7, i_print=250, i_test=10**7,
@@ -303,11 +311,15 @@ def volume_render(raw, z_vals, delta, white_bkgd=False):
 
 
 # ----------------------------------------------------------------------------- hierarchical sampling
+class NonFiniteWeights(ValueError):
+    """sample_pdf's weights hold NaN or inf: the network's density is not finite."""
+
+
 def sample_pdf(bins, weights, N, det=False, u=None):
     """N samples per ray from the piecewise-constant PDF `weights` [R, B] put on the intervals
     between `bins` [R, B+1] (section 5.2), by inverse CDF at u: random, evenly spaced (det) or given."""
     if not torch.isfinite(weights).all():
-        raise ValueError("sample_pdf: weights contain NaN or inf (the network's density is not finite)")
+        raise NonFiniteWeights("sample_pdf: weights contain NaN or inf (the network's density is not finite)")
     weights = weights.float() + 1e-5  # the paper's floor: empty bins still get samples
     cdf = torch.cumsum(weights, -1)
     cdf = torch.cat([torch.zeros_like(cdf[..., :1]), cdf / cdf[..., -1:]], -1)  # ends at exactly 1
@@ -562,13 +574,52 @@ def agree(values, device):
     return [int(v) for v in values.tolist()]
 
 
+class Failed(Exception):
+    """An exception of process `rank` that every process learnt of at the same point, so that all can
+    take part in what follows (a checkpoint). `error` is the exception itself, on its own process."""
+
+    def __init__(self, rank, cause, kind, error=None):
+        super().__init__(cause)
+        self.rank, self.cause, self.kind, self.error = rank, cause, kind, error
+
+
+def failure(error):
+    """What the other processes learn of this one's exception (None: it has none): its rank, the
+    cause in a line, and its kind."""
+    if error is None:
+        return None
+    kind = "out of memory" if out_of_memory(error) else "not finite" if isinstance(error, NonFiniteWeights) else "error"
+    return distributed()[0], f"{type(error).__name__}: {first_line(error)}", kind
+
+
+def raise_together(failures, error):
+    """On every process, Failed for the first of `failures` (those of all processes, gathered)."""
+    rank, cause, kind = next(f for f in failures if f is not None)
+    raise Failed(rank, cause, kind, error if rank == distributed()[0] else None) from error
+
+
 def across_ranks(items, fn):
-    """fn of each item, every process doing every world-th one; the results in order, on all."""
+    """fn of each item, every process doing every world-th one; the results in order, on all. An
+    exception on one process is raised on all (raise_together), once each has done its share."""
     rank, world = distributed()
-    parts = [[fn(x) for x in items[rank::world]]] * world
+    try:
+        mine, error = [fn(x) for x in items[rank::world]], None
+    except Exception as e:
+        mine, error = None, e
+    parts = [(mine, failure(error))] * world
     if world > 1:
         dist.all_gather_object(parts, parts[0])
-    return [parts[k % world][k // world] for k in range(len(items))]
+    if any(f is not None for _, f in parts):
+        raise_together([f for _, f in parts], error)
+    return [parts[k % world][0][k // world] for k in range(len(items))]
+
+
+def on_first(fn):
+    """fn() on the first process, its result on every process."""
+    result = [fn() if distributed()[0] == 0 else None]
+    if dist.is_initialized():
+        dist.broadcast_object_list(result, src=0)
+    return result[0]
 
 
 def update_grid(grid, density_fn, it, cfg):
@@ -644,14 +695,14 @@ def ssim(img, gt):
 
 # ----------------------------------------------------------------------------- checkpoints, logs, images, video
 def write_atomic(path, write):
-    """write(f) to a temporary beside path (its name holds the process id: never shared),
-    synced, then renamed over path: a crash leaves the old file or the new, never half of one."""
-    folder = os.path.dirname(path) or "."
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.tmp")
+    """write(tmp) to a temporary beside path (its name holds the process id, never shared, and keeps
+    path's ending, which image and video writers read), synced, then renamed over path: a crash leaves
+    the old file or the new, never half of one."""
+    folder, (stem, ending) = os.path.dirname(path) or ".", os.path.splitext(os.path.basename(path))
+    tmp = os.path.join(folder, f".{stem}.{os.getpid()}.tmp{ending}")
     try:
-        with open(tmp, "wb") as f:
-            write(f)
-            f.flush()
+        write(tmp)
+        with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
     finally:
@@ -663,13 +714,21 @@ def write_atomic(path, write):
         os.close(fd)
 
 
+def write_text(path, text):
+    def write(tmp):
+        with open(tmp, "w") as f:
+            f.write(text)
+
+    write_atomic(path, write)
+
+
 def remove_stale_temporaries(folder):
     """The temporaries that killed processes left behind (their id no longer runs)."""
     for name in os.listdir(folder):
-        pid = name.rsplit(".", 2)[-2] if name.startswith(".") and name.endswith(".tmp") else ""
-        if pid.isdigit() and int(pid) != os.getpid():
+        pid = re.fullmatch(r"\..*\.(\d+)\.tmp(\.\w+)?", name)
+        if pid and int(pid[1]) != os.getpid():
             try:
-                os.kill(int(pid), 0)
+                os.kill(int(pid[1]), 0)
             except ProcessLookupError:
                 os.remove(os.path.join(folder, name))
             except PermissionError:  # alive, another user's
@@ -689,7 +748,7 @@ def trim_metrics(folder, it):
         for line in open(path):
             with contextlib.suppress(ValueError, KeyError, TypeError):
                 keep += [line] if json.loads(line)["iter"] <= it else []
-        write_atomic(path, lambda f: f.write("".join(keep).encode()))
+        write_text(path, "".join(keep))
 
 
 def load_checkpoint(path, overrides=None):
@@ -748,7 +807,11 @@ def save_video(path, frames, fps):
         # H.264 in yuv420p needs even sizes: odd ones repeat their last row / column
         height, width = frames[0].shape[:2]
         frames = [np.pad(f, ((0, height % 2), (0, width % 2), (0, 0)), mode="edge") for f in frames]
-        imageio.mimwrite(path, frames, fps=fps, quality=8, macro_block_size=1)
+        write_atomic(path, lambda tmp: imageio.mimwrite(tmp, frames, fps=fps, quality=8, macro_block_size=1))
+
+
+def save_image(path, img):
+    write_atomic(path, lambda tmp: imageio.imwrite(tmp, to_uint8(img)))
 
 
 def log(text):
@@ -757,11 +820,24 @@ def log(text):
         sys.stdout.flush()  # a log file or a cluster job's output shows each line when it is written
 
 
+def new_folder(parent, name):
+    """parent/name, or name_2, name_3, ...: the first that is not there yet, made."""
+    for k in itertools.count(1):
+        with contextlib.suppress(FileExistsError):
+            os.makedirs(path := os.path.join(parent, name if k == 1 else f"{name}_{k}"))
+            return path
+
+
 # ----------------------------------------------------------------------------- train / eval / render
 class RunError(RuntimeError):
-    """Training cannot go on (out of memory, a failing evaluation or video, a full disk): exit 1."""
+    """Training cannot go on (out of memory, a failing evaluation or video, a full disk): exit 1.
+    `agreed`: every process raised it at the same point (the first alone says it)."""
 
     code = 1
+
+    def __init__(self, message, agreed=False):
+        super().__init__(message)
+        self.agreed = agreed
 
 
 class NonFiniteError(RunError):
@@ -769,11 +845,15 @@ class NonFiniteError(RunError):
 
 
 class Stopped(Exception):
-    """SIGINT or SIGTERM stopped training after a step, with a checkpoint: exit 128 + signal."""
+    """A signal (SIGINT, SIGTERM, SIGHUP; SIGPIPE for a closed output) stopped training after a step,
+    with a checkpoint: exit 128 + signal."""
 
     def __init__(self, signum, message):
         super().__init__(message)
         self.code = 128 + signum
+
+
+BUG = 3  # the exit code of an exception none of the above: a bug, with its traceback
 
 
 def held_checkpoints(folder):
@@ -863,9 +943,8 @@ class Run:
             state = {"iter": self.it, "train_time": self.train_time, "config": asdict(self.cfg), "rng": rng}
             state.update({k: part.state_dict() for k, part in parts.items() if part is not None})
             try:
-                write_atomic(path, lambda f: torch.save(state, f))
-                with open(path, "rb") as src:
-                    write_atomic(latest, lambda f: shutil.copyfileobj(src, f))
+                write_atomic(path, lambda tmp: torch.save(state, tmp))
+                write_atomic(latest, lambda tmp: shutil.copyfile(path, tmp))
             except OSError as e:  # a full disk or a read-only folder: the newest checkpoint is intact
                 raise RunError(f"iteration {self.it}: cannot write {path} ({e.strerror or e}){self.hint()}") from None
         self.saved = self.it
@@ -876,6 +955,10 @@ class Run:
             "cpu": torch.get_rng_state(),
             **({device: getattr(torch, device).get_rng_state()} if device != "cpu" else {}),
         }
+
+    def save_unsaved(self):
+        if self.saved < self.it:
+            self.save()
 
     def hint(self):
         latest = os.path.join(self.dir, "latest.pt")
@@ -897,14 +980,22 @@ def train_step(run, i):
         g["lr"] = lr
     crop = cfg.precrop_frac if i < cfg.precrop_iters and cfg.precrop_frac < 1 else None
     rays_o, rays_d, target = sample_batch(run.train_views, cfg.batch_rays // distributed()[1], run.device, crop)
-    with autocast(run.device, run.dtype):
-        out = render_batch(run.nets, rays_o, rays_d, cfg, run.grid, training=True)
-    loss_f = F.mse_loss(out["rgb"].float(), target)
-    loss = F.mse_loss(out["rgb_c"].float(), target) + loss_f
-    if agree([not torch.isfinite(loss)], run.device)[0]:  # decided together, before the backward's all-reduce
+    error = loss = None
+    try:  # an exception here is this process's alone until the agreement below, before any collective
+        with autocast(run.device, run.dtype):
+            out = render_batch(run.nets, rays_o, rays_d, cfg, run.grid, training=True)
+        loss_f = F.mse_loss(out["rgb"].float(), target)
+        loss = F.mse_loss(out["rgb_c"].float(), target) + loss_f
+    except Exception as e:
+        error = e
+    # decided together, before the backward's all-reduce: every process stops at the same point
+    failed, nonfinite = agree([error is not None, error is None and not torch.isfinite(loss)], run.device)
+    if failed:
+        raise_together(across_ranks(list(range(distributed()[1])), lambda _: failure(error)), error)
+    if nonfinite:
         whose = f"is {loss.item()}" if not torch.isfinite(loss) else "of another process is not finite"
         raise NonFiniteError(
-            f"iteration {i + 1}: the loss {whose}; the network's output overflowed ({OVERFLOW}); {FINITE}"
+            f"iteration {i + 1}: the loss {whose}; the network's output overflowed ({OVERFLOW}); {FINITE}", agreed=True
         )
     run.opt.zero_grad(set_to_none=True)
     run.scaler.scale(loss).backward()
@@ -934,7 +1025,7 @@ def evaluate(model, views, cfg, dtype, grid=None, image_dir=None):
         if image_dir:
             disp = (1.0 - (depth - cfg.near) / (cfg.far - cfg.near)).clamp(0, 1) * acc  # near: bright
             side = torch.cat([rgb, gt, disp[..., None].expand(-1, -1, 3)], 1)
-            imageio.imwrite(os.path.join(image_dir, f"r_{k * cfg.testskip:03d}.png"), to_uint8(side))
+            save_image(os.path.join(image_dir, f"r_{k * cfg.testskip:03d}.png"), side)
         return view
 
     per_view = across_ranks(list(range(len(views.poses))), score)
@@ -975,30 +1066,45 @@ def log_progress(run, losses, loss, lr, rays_s, background):
         )
 
 
-def log_holdout(run):
-    """The EMA weights scored on the held-out views: a log line, and val_psnr ... (or test_) records."""
-    split, result = run.cfg.holdout, evaluate(run.ema.shadow, run.holdout_views, run.cfg, run.dtype, run.grid)
-    n = len(run.holdout_views.poses)
+def log_holdout(run, result):
+    """The EMA weights' score on the held-out views: a log line, and val_psnr ... (or test_) records."""
+    split, n = run.cfg.holdout, len(run.holdout_views.poses)
     log(f"iter {run.it:06d} | {split.upper()} {result_text(result)} (EMA weights, {n} {split} views)")
     append_metrics(
         run, {k if k == "seconds_per_image" else f"{split}_{k}": v for k, v in result.items() if k != "views"}
     )
 
 
+def log_expected_time(run, steps, seconds):
+    """After the first steps on a CPU: how long the run will take, where that is more than an hour."""
+    left = (run.cfg.n_iters - run.it) * seconds / steps
+    if run.cfg.time_budget > 0:
+        left = min(left, run.cfg.time_budget - run.train_time)
+    if left > 3600:
+        took = f"{seconds / steps:.2f} s a step on this CPU"
+        days = f"{left / 86400:.1f} days" if left > 86400 else f"{left / 3600:.1f} hours"
+        log(f"note: {took}, the rest of the run would take {days}; --preset cpu trains lego in 10 minutes")
+
+
+STOP_SIGNALS = [signal.SIGINT, signal.SIGTERM] + [signal.SIGHUP] * hasattr(signal, "SIGHUP")
+
+
 @contextlib.contextmanager
 def stop_signals(stop):
-    """SIGINT, SIGTERM: stop after this step (`stop` gets the signal); a second stops at once (not under torchrun)."""
+    """SIGINT, SIGTERM, SIGHUP (a closed terminal): stop after this step (`stop` gets the signal); a second
+    stops at once (not under torchrun)."""
 
     def ask(signum, frame):
         if stop and not dist.is_initialized():
             raise KeyboardInterrupt
         stop.append(signum)
         if distributed()[0] == 0:  # os.write: a print could be the one this signal interrupted
-            os.write(2, f"{signal.Signals(signum).name}: stopping after this step, with a checkpoint\n".encode())
+            with contextlib.suppress(OSError):  # a closed terminal takes no more lines
+                os.write(2, f"{signal.Signals(signum).name}: stopping after this step, with a checkpoint\n".encode())
 
     old = {}
     if threading.current_thread() is threading.main_thread():  # signals reach the main thread only
-        old = {sig: signal.signal(sig, ask) for sig in (signal.SIGINT, signal.SIGTERM)}
+        old = {sig: signal.signal(sig, ask) for sig in STOP_SIGNALS}
     try:
         yield
     finally:
@@ -1011,20 +1117,41 @@ def out_of_memory(e):
     return isinstance(e, (torch.OutOfMemoryError, MemoryError)) or any(m in str(e) for m in messages)
 
 
+def lost_peer(e):
+    """A collective failed because another process ended (whose own line says why)."""
+    return dist.is_initialized() and (isinstance(e, dist.DistError) or "by peer" in str(e))
+
+
 @contextlib.contextmanager
-def phase(run, what, lower, only_out_of_memory=False):
-    """Training's phase `what`: an exception in it stops the run with a RunError, after saving what
-    was not saved yet; with only_out_of_memory (a training step), other exceptions are bugs, raised
-    as they are (with their traceback). `lower`: the setting that bounds its memory."""
+def phase(run, what, lower=None, step=False):
+    """Training's phase `what`: an exception in it stops the run with a RunError, after saving what was
+    not saved yet where every process can take part: always on one process; under torchrun where all
+    learnt of the exception together (Failed), not where the others wait in a collective. In a step
+    (step=True), non-finite density is a NonFiniteError (nothing saved), and an exception other than
+    running out of memory is a bug: raised as it is, with its traceback. `lower`: what bounds its memory."""
     try:
         yield
     except (RunError, Stopped):
         raise
+    except BrokenPipeError:  # the output was closed (a pipe into head): stop in silence, saved
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        run.save_unsaved()
+        raise Stopped(signal.SIGPIPE, "") from None
+    except Failed as e:  # every process is here
+        where = f" on process {e.rank}" if distributed()[1] > 1 else ""
+        if step and e.kind == "not finite":
+            why = f"the network's density is not finite ({OVERFLOW}); {FINITE}"
+            raise NonFiniteError(f"iteration {run.it + 1}: {what} failed{where}: {why}", agreed=True) from None
+        run.save_unsaved()
+        if step and e.kind == "error" and e.error is not None:
+            raise e.error from None  # this process's bug, with its traceback
+        why = f"out of memory: lower {lower}" if e.kind == "out of memory" else e.cause
+        raise RunError(f"iteration {run.it}: {what} failed{where} ({why}){run.hint()}", agreed=True) from None
     except Exception as e:
-        if only_out_of_memory and not out_of_memory(e):
+        if lost_peer(e) or (step and not out_of_memory(e)):
             raise
-        if run.saved < run.it:
-            run.save()
+        if distributed()[1] == 1:
+            run.save_unsaved()
         why = f"out of memory: lower {lower}" if out_of_memory(e) else f"{type(e).__name__}: {first_line(e)}"
         raise RunError(f"iteration {run.it}: {what} failed ({why}){run.hint()}") from e
 
@@ -1053,52 +1180,62 @@ def train(cfg, resume=None):
     run = Run(cfg, resume)
     background = psnr(torch.full_like(run.train_views.images, 1.0 if cfg.white_bkgd else 0.0), run.train_views.images)
     views, camera = run.train_views, run.train_views.camera
-    log(
-        f"mini-NeRF | {run.device.type} {precision_name(run.dtype)} | {cfg.sampler} sampler | {len(views.poses)} "
-        f"train views {camera.width}x{camera.height} | {len(run.holdout_views.poses)} {cfg.holdout} views | "
-        f"run dir {run.dir}"
-    )
     start, start_time, losses, stop = run.it, run.train_time, [], []
     quiet = not sys.stderr.isatty() or distributed()[0] > 0  # in a log file, the log lines carry the progress
     bar = tqdm(range(run.it, cfg.n_iters), initial=run.it, total=cfg.n_iters, dynamic_ncols=True, disable=quiet)
     with stop_signals(stop), bar:
+        with phase(run, "writing the log"):
+            log(
+                f"mini-NeRF | {run.device.type} {precision_name(run.dtype)} | {cfg.sampler} sampler | "
+                f"{len(views.poses)} train views {camera.width}x{camera.height} | {len(run.holdout_views.poses)} "
+                f"{cfg.holdout} views | run dir {run.dir}"
+            )
         for i in bar:
-            with phase(run, "a training step", f"--batch_rays (now {cfg.batch_rays})", only_out_of_memory=True):
+            with phase(run, "a training step", f"--batch_rays (now {cfg.batch_rays})", step=True):
                 loss, loss_f, lr = timed_step(run, i)
+                signum, out_of_time = agree([stop[0] if stop else 0, 0 < cfg.time_budget <= run.train_time], run.device)
             losses.append(loss_f.item())
-            signum, out_of_time = agree([stop[0] if stop else 0, 0 < cfg.time_budget <= run.train_time], run.device)
             last = run.it == cfg.n_iters or out_of_time
-            if run.it % cfg.i_print == 0 or last:
-                rays_s = (run.it - start) * cfg.batch_rays / max(run.train_time - start_time, 1e-9)
-                bar.set_postfix(loss=f"{loss.item():.4f}", rays_s=f"{rays_s:.0f}")
-                log_progress(run, losses, loss.item(), lr, rays_s, background)
-                losses = []
+            with phase(run, "writing the log"):
+                if run.it == start + 10 and run.device.type == "cpu":
+                    log_expected_time(run, 10, run.train_time - start_time)
+                if run.it % cfg.i_print == 0 or last:
+                    rays_s = (run.it - start) * cfg.batch_rays / max(run.train_time - start_time, 1e-9)
+                    bar.set_postfix(loss=f"{loss.item():.4f}", rays_s=f"{rays_s:.0f}")
+                    log_progress(run, losses, loss.item(), lr, rays_s, background)
+                    losses = []
             if run.it % cfg.i_save == 0 or last or signum:  # the checkpoint first: nothing after it can lose it
                 run.save()
             if signum:
                 raise Stopped(signum, f"{signal.Signals(signum).name} at iteration {run.it}{run.hint()}")
             if run.it % cfg.i_test == 0 or last:
                 with phase(run, f"the {cfg.holdout} evaluation", f"--chunk (now {cfg.chunk})"):
-                    log_holdout(run)
+                    result = evaluate(run.ema.shadow, run.holdout_views, cfg, run.dtype, run.grid)
+                with phase(run, "writing the log"):
+                    log_holdout(run, result)
             if run.it % cfg.i_video == 0 or last:
                 with phase(run, "the video", f"--chunk (now {cfg.chunk})"):
                     frames = orbit(run.ema.shadow, run.holdout_views.camera, cfg, run.dtype, VIDEO_FRAMES, run.grid)
                     save_video(os.path.join(run.dir, f"video_{run.it:06d}.mp4"), frames, VIDEO_FPS)
             if out_of_time:
-                log(f"time budget of {cfg.time_budget:.0f}s of training reached at iteration {run.it}")
+                with phase(run, "writing the log"):
+                    log(f"time budget of {cfg.time_budget:.0f}s of training reached at iteration {run.it}")
                 break
     return run.dir
 
 
 def run_eval(path, overrides=None):
+    """The test views scored, into a new folder beside the checkpoint (eval_<iter>, or eval_<iter>_2, ...:
+    an evaluation never overwrites another), with results.json saying the settings it ran with."""
     r = restore(path, overrides)
     views = load_blender(r.cfg.scene_dir, "test", r.cfg.res, r.cfg.white_bkgd, skip=r.cfg.testskip)
-    image_dir = os.path.join(os.path.dirname(path) or ".", f"eval_{r.iter:06d}")
-    os.makedirs(image_dir, exist_ok=True)
+    image_dir = on_first(lambda: new_folder(os.path.dirname(path) or ".", f"eval_{r.iter:06d}"))
     result = evaluate(r.model, views, r.cfg, r.dtype, r.grid, image_dir)
+    settings = {k: getattr(r.cfg, k) for k in ("sampler", "res", "testskip", "chunk", "N_coarse", "N_fine", "T_min")}
     result.update(checkpoint=path, iter=r.iter, device=r.device.type, precision=precision_name(r.dtype))
+    result.update(settings=settings, overrides=overrides or {})
     if distributed()[0] == 0:
-        write_atomic(os.path.join(image_dir, "results.json"), lambda f: f.write(json.dumps(result, indent=1).encode()))
+        write_text(os.path.join(image_dir, "results.json"), json.dumps(result, indent=1))
     log(f"test {result_text(result)} | {len(views.poses)} views -> {image_dir}")
     return result
 
@@ -1162,8 +1299,10 @@ def parse_args(argv):
 
 
 def main(argv=None):
-    """Run a command; the exit code says how it ended. Under torchrun, join the group first."""
-    if "RANK" in os.environ and not dist.is_initialized():
+    """Run a command; the exit code says how it ended. Under torchrun, join the group first (and leave
+    it at the end, unless the caller had joined it)."""
+    joins = "RANK" in os.environ and not dist.is_initialized()
+    if joins:
         dist.init_process_group("cpu:gloo,cuda:nccl" if dist.is_nccl_available() else "gloo")
     rank = distributed()[0]
     try:
@@ -1180,13 +1319,20 @@ def main(argv=None):
             train(Config(**{**PRESETS.get(opts.get("preset"), {}), **overrides}))
         return 0
     except (UserError, RunError, Stopped) as e:
-        if rank == 0 or type(e) is RunError:  # an agreed outcome is said once; a RunError may be this process's alone
+        if rank == 0 or isinstance(e, RunError) and not e.agreed:  # an outcome all agreed on is said once
             process = f"process {rank}: " if rank else ""
             what = {UserError: "error", Stopped: "stopped"}.get(type(e), f"error: {process}training stopped")
-            print(f"{what}: {e}", file=sys.stderr)
+            if str(e):  # a closed output (SIGPIPE) stops in silence
+                print(f"{what}: {e}", file=sys.stderr)
         return e.code
+    except Exception as e:
+        if lost_peer(e):  # another process ended and said why: this one follows it
+            print(f"error: process {rank}: training stopped: another process ended ({first_line(e)})", file=sys.stderr)
+            return RunError.code
+        traceback.print_exc()  # a bug: its traceback, and a code of its own
+        return BUG
     finally:
-        if dist.is_initialized():
+        if joins:
             dist.destroy_process_group()
 
 

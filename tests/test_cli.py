@@ -141,8 +141,29 @@ def test_a_preset_sets_its_fields_under_the_ones_given(monkeypatch):
     want = ns.Config(**{**ns.PRESETS["demo"], "n_iters": 7})
     assert seen == [want] and want.scene_dir == "builtin" and want.n_iters == 7
     assert ns.main(["train", "--preset", "cpu"]) == 0 and seen[-1] == ns.Config(**ns.PRESETS["cpu"])
-    assert ns.main([]) == 0 and seen[-1] == ns.Config()  # no preset: the paper's settings
+    assert ns.main([]) == 0 and seen[-1] == ns.Config()  # no preset: Config's defaults
     assert ns.main(["--preset", "nope"]) == 2
+
+
+def test_the_paper_preset_is_the_papers_training(monkeypatch):
+    """--preset paper against the paper's own numbers (section 5.3 and Appendix A), written here from
+    the paper: a preset that kept a default of ours (the occupancy sampler, a warm-up, the EMA, bf16,
+    400 px) fails."""
+    seen = []
+    monkeypatch.setattr(ns, "train", lambda cfg, resume=None: seen.append(cfg))
+    assert ns.main(["--preset", "paper"]) == 0
+    paper = {"sampler": "uniform", "N_coarse": 64, "N_fine": 128, "batch_rays": 4096, "L_pos": 10, "L_dir": 4,
+             "D": 8, "W": 256, "W_coarse": 0, "skip": 4, "lr": 5e-4, "warmup_iters": 0, "precision": "fp32",
+             "res": 800, "near": 2.0, "far": 6.0, "white_bkgd": True}  # fmt: skip
+    cfg = seen[0]
+    assert {k: getattr(cfg, k) for k in paper} == paper
+    assert ns.get_lr(0, cfg) == 5e-4 and ns.get_lr(cfg.n_iters, cfg) == pytest.approx(5e-5)  # decays to 5e-5
+    model = torch.nn.Linear(2, 2)
+    ema = ns.EMA(model, cfg.ema_decay)
+    with torch.no_grad():
+        model.weight.add_(1.0)
+    ema.update(model)
+    assert torch.equal(ema.shadow.weight, model.weight)  # the evaluated weights are the raw ones
 
 
 def test_a_preset_with_resume_is_refused(tmp_path, capsys):

@@ -48,8 +48,9 @@ def steps(scene, tmp_path_factory):
     return out
 
 
-def single_process_step(scene, out, sampler, monkeypatch):
-    """The same step on one process, given the whole batch."""
+def single_process_step(scene, out, sampler, monkeypatch, empty=False):
+    """The same step on one process, given the whole batch (its second half missing the scene box,
+    as the second process's half in the empty mode)."""
     monkeypatch.setattr(ns, "stratified", ns.stratified)  # undone after the test
     monkeypatch.setattr(ns, "sample_pdf", ns.sample_pdf)
     deterministic_samples()
@@ -58,29 +59,36 @@ def single_process_step(scene, out, sampler, monkeypatch):
     if run.grid is not None:
         run.grid.occupied = fixed_grid(cfg)
     torch.manual_seed(123)
-    batch = ns.sample_batch(run.train_views, cfg.batch_rays, run.device)
-    sample = ns.sample_batch
-    ns.sample_batch = lambda *a, **k: batch
-    try:
-        ns.train_step(run, 0)
-    finally:
-        ns.sample_batch = sample
+    rays_o, rays_d, target = ns.sample_batch(run.train_views, cfg.batch_rays, run.device)
+    if empty:
+        half = cfg.batch_rays // 2
+        rays_o, rays_d = rays_o.clone(), rays_d.clone()
+        rays_o[half:], rays_d[half:] = 5.0, 1.0
+    monkeypatch.setattr(ns, "sample_batch", lambda *a, **k: (rays_o, rays_d, target))
+    ns.train_step(run, 0)
     return run
+
+
+def assert_steps_like_one_process(ranks, run):
+    for name, p in run.model.named_parameters():
+        for r in ranks:  # the averaged gradient is the whole batch's
+            torch.testing.assert_close(r["grads"][name], p.grad, rtol=1e-5, atol=1e-9)
+            torch.testing.assert_close(r["params"][name], p.detach(), rtol=1e-6, atol=1e-9)
+        assert torch.equal(ranks[0]["grads"][name], ranks[1]["grads"][name])
+    assert any(p.grad.abs().max() > 1e-4 for p in run.model.parameters())
 
 
 @pytest.mark.parametrize("sampler", ["uniform", "occupancy"])
 def test_two_processes_with_half_a_batch_each_step_like_one_with_all_of_it(
     steps, scene, tmp_path, monkeypatch, sampler
 ):
+    """Each process asks sample_batch for its share, batch_rays / 2 (a step asking each for the whole
+    batch_rays would train on twice the batch), and the two halves step like the whole on one."""
     run = single_process_step(scene, tmp_path, sampler, monkeypatch)
     ranks = [torch.load(steps / f"{sampler}_rank{r}.pt", weights_only=True) for r in range(2)]
+    assert [r["asked"] for r in ranks] == [[run.cfg.batch_rays // 2]] * 2
     assert ranks[0]["loss"] != ranks[1]["loss"]  # each process saw other rays ...
-    for name, p in run.model.named_parameters():
-        for r in ranks:  # ... yet the averaged gradient is the whole batch's
-            torch.testing.assert_close(r["grads"][name], p.grad, rtol=1e-5, atol=1e-9)
-            torch.testing.assert_close(r["params"][name], p.detach(), rtol=1e-6, atol=1e-9)
-        assert torch.equal(ranks[0]["grads"][name], ranks[1]["grads"][name])
-    assert any(p.grad.abs().max() > 1e-4 for p in run.model.parameters())
+    assert_steps_like_one_process(ranks, run)  # ... yet they step as one
 
 
 def test_the_grids_of_the_processes_are_identical_after_several_updates(scene, tmp_path):
@@ -90,11 +98,13 @@ def test_the_grids_of_the_processes_are_identical_after_several_updates(scene, t
     assert (a["density"] > 0).any() and not a["occupied"].all()
 
 
-def test_a_process_with_no_occupied_sample_still_takes_part(scene, tmp_path):
+def test_a_process_with_no_occupied_sample_steps_as_one_process_given_both_halves(scene, tmp_path, monkeypatch):
+    """The second process's rays all miss the box: it still runs the network (on padding), so DDP's
+    all-reduce sees every weight, and the step equals one process's on the whole batch (a process
+    that skipped its network would hang or, with unused weights allowed, average in nothing)."""
     worker("empty", tmp_path, scene)
-    a, b = (torch.load(tmp_path / f"occupancy_rank{r}.pt", weights_only=True) for r in range(2))
-    for name in a["grads"]:
-        assert torch.equal(a["grads"][name], b["grads"][name]) and torch.isfinite(a["grads"][name]).all()
+    ranks = [torch.load(tmp_path / f"occupancy_rank{r}.pt", weights_only=True) for r in range(2)]
+    assert_steps_like_one_process(ranks, single_process_step(scene, tmp_path / "one", "occupancy", monkeypatch, True))
 
 
 def iterations_logged(run):
@@ -173,16 +183,44 @@ def test_torchrun_trains_saves_once_and_checkpoints_move_between_process_counts(
     assert torch.load(tmp_path / "checkpoints" / "one" / "latest.pt", weights_only=True)["iter"] == 8
 
 
-def test_a_non_finite_loss_on_one_process_stops_both(scene, tmp_path):
-    t0 = time.time()
-    p = torchrun(os.path.join(ROOT, "tests", "ddp_worker.py"), "nonfinite", str(tmp_path), str(scene), cwd=tmp_path)
-    assert p.returncode != 0 and time.time() - t0 < 60
+def test_a_failure_of_one_process_stops_both_with_one_line_and_a_checkpoint_they_write_together(scene, tmp_path):
+    """Out of memory in a step, an evaluation that fails, non-finite density and a non-finite loss,
+    each raised in the second process alone: both processes stop at the same point within seconds,
+    exit 1, the first says in one line which process failed and why, and the iterations reached are
+    saved by both together (not for non-finite numbers: nothing of them is saved)."""
+    p = torchrun(os.path.join(ROOT, "tests", "ddp_worker.py"), "failures", str(tmp_path), str(scene), cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-8000:]
+    ranks = [json.load(open(tmp_path / f"failures_rank{r}.json")) for r in range(2)]
     errors = [line for line in p.stderr.splitlines() if line.startswith("error:")]
-    assert errors == [
-        "error: training stopped: iteration 3: the loss of another process is not finite; the network's "
-        "output overflowed (try --precision fp32 or a lower --lr); the last checkpoint on disk is finite"
-    ]
-    assert torch.load(tmp_path / "run" / "latest.pt", weights_only=True)["iter"] == 2
+    assert "Traceback" not in p.stderr, p.stderr[-8000:]
+    want = {  # run: (what the line says, the iteration latest.pt holds)
+        "step-oom": (
+            "iteration 2: a training step failed on process 1 (out of memory: lower --batch_rays (now 256))",
+            2,
+        ),
+        "eval-broken": ("iteration 4: the val evaluation failed on process 1 (RuntimeError: broken on purpose)", 4),
+        "nan-density": ("iteration 3: a training step failed on process 1: the network's density is not finite", 2),
+        "nan-loss": ("iteration 3: the loss of another process is not finite", 2),
+    }
+    for name, (says, saved) in want.items():
+        assert [r[name]["rc"] for r in ranks] == [1, 1] and max(r[name]["seconds"] for r in ranks) < 60, name
+        assert len([e for e in errors if f"/{name}/" in e or says in e]) == 1, (name, errors)
+        assert any(e.startswith(f"error: training stopped: {says}") for e in errors), (name, errors)
+        assert torch.load(tmp_path / name / "latest.pt", weights_only=True)["iter"] == saved, name
+    assert len(errors) == len(want), errors
+
+
+def test_a_process_failing_where_no_agreement_reaches_it_ends_both_and_the_checkpoint_loads(scene, tmp_path):
+    """Out of memory in the second process's backward pass, while the first waits in the gradients'
+    all-reduce: the second says so in one line and ends, the first follows within seconds (not at
+    the 30-minute collective timeout), and the last checkpoint on disk is whole."""
+    t0 = time.time()
+    p = torchrun(os.path.join(ROOT, "tests", "ddp_worker.py"), "lost", str(tmp_path), str(scene), cwd=tmp_path)
+    assert p.returncode != 0 and time.time() - t0 < 60, p.stderr[-8000:]
+    errors = [line for line in p.stderr.splitlines() if line.startswith("error:")]
+    failing = [e for e in errors if e.startswith("error: process 1: training stopped: iteration 2: a training step")]
+    assert len(failing) == 1 and "out of memory: lower --batch_rays" in failing[0], errors
+    assert torch.load(tmp_path / "lost" / "latest.pt", weights_only=True)["iter"] == 2
 
 
 def test_sigterm_to_the_launcher_stops_every_process_with_a_checkpoint(tmp_path):
@@ -207,4 +245,4 @@ def test_sigterm_to_the_launcher_stops_every_process_with_a_checkpoint(tmp_path)
     reached = torch.load(run / "latest.pt", weights_only=True)["iter"]
     assert reached >= 3 and f"stopped: SIGTERM at iteration {reached}" in err, err[-3000:]
     assert iterations_logged(run) == list(range(1, reached + 1))
-    assert not [f for f in os.listdir(run) if f.endswith(".tmp")]
+    assert not [f for f in os.listdir(run) if ".tmp" in f]

@@ -20,7 +20,20 @@ def test_psnr_and_ssim_values():
     assert ns.ssim(a, b) == pytest.approx((2 * 0.25 * 0.75 + c1) / (0.25**2 + 0.75**2 + c1), rel=1e-5)
     y = (x + 0.1 * torch.randn(20, 20, 3, generator=torch.Generator().manual_seed(1))).clamp(0, 1)
     assert ns.ssim(x, y) == pytest.approx(ns.ssim(y, x), rel=1e-5)
-    assert 0.3 < ns.ssim(x, y) < 0.99
+
+
+def test_ssim_of_an_image_and_its_contrast_doubled_is_the_closed_form():
+    """On an 11x11 image (one window), y = 2 (x - mu) + mu has mu_y = mu, sigma_y = 2 sigma and cov =
+    2 sigma^2: SSIM = (4 sigma^2 + C2) / (5 sigma^2 + C2), mu and sigma weighted by the Gaussian window
+    of sigma 1.5. A wrong K2 (0.3 for 0.03), or a box window, fails."""
+    x = 0.5 + 0.05 * torch.randn(11, 11, 3, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    g = np.exp(-((np.arange(11) - 5) ** 2) / (2 * 1.5**2))
+    w = torch.from_numpy(np.outer(g, g) / np.outer(g, g).sum())[..., None]
+    mu = (w * x).sum((0, 1))
+    var = (w * (x - mu) ** 2).sum((0, 1))
+    y = 2 * (x - mu) + mu
+    c2 = 0.03**2
+    assert ns.ssim(x.float(), y.float()) == pytest.approx(((4 * var + c2) / (5 * var + c2)).mean().item(), rel=1e-4)
 
 
 def ssim_float64(x, y, sigma=1.5, size=11):
@@ -54,4 +67,3 @@ def test_ssim_matches_an_independent_float64_implementation():
     # the check has power: another window width moves SSIM far beyond the tolerance
     assert abs(ssim_float64(x32, y32, sigma=1.0) - want) > 1e-3
     assert abs(ssim_float64(x32, y32, sigma=2.0) - want) > 1e-3
-    assert 0.3 < want < 0.95

@@ -447,6 +447,9 @@ def test_rendering_stops_rays_behind_an_opaque_surface_and_training_does_not():
 
 
 def test_grid_schedule_and_checkpoints(builtin_root, tmp_path):
+    """Measured first at occ_warmup, then every occ_every, into every checkpoint: the mask saved with
+    its densities (a mask left from the update before, e.g. classified before the new measurements
+    were folded in, fails)."""
     cfg = occ_config(builtin_root, tmp_path)
     ns.train(cfg)
     grids = {it: torch.load(tmp_path / "run" / f"ckpt_{it:06d}.pt", weights_only=True)["grid"] for it in range(1, 9)}
@@ -455,7 +458,10 @@ def test_grid_schedule_and_checkpoints(builtin_root, tmp_path):
     g4 = grids[4]
     assert (g4["bound"], g4["cells"]) == (1.5, 16)
     assert (g4["density"] > 0).any() and not g4["occupied"].all() and g4["occupied"].any()
-    alpha = -torch.expm1(-g4["density"] * 3.0 / 16)
-    assert torch.equal(g4["occupied"], alpha > min(cfg.occ_thresh, alpha.mean().item()))
+    for it in range(4, 9):  # each checkpoint's mask is the one its densities give, not an earlier update's
+        grid = ns.OccupancyGrid(1.5, 16, "cpu")
+        grid.density.copy_(grids[it]["density"])
+        grid.update(torch.zeros(0, dtype=torch.long), torch.zeros(0), cfg.occ_decay, cfg.occ_thresh)
+        assert torch.equal(grid.occupied, grids[it]["occupied"]), it
     for a, b, changed in ((4, 5, False), (5, 6, True), (6, 7, False), (7, 8, True)):  # every occ_every
         assert torch.equal(grids[a]["density"], grids[b]["density"]) != changed, (a, b)

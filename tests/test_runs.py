@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+import types
 
 import imageio.v2 as imageio
 import numpy as np
@@ -74,7 +75,7 @@ def test_a_resumed_run_ends_exactly_where_a_straight_one_does(builtin_root, tmp_
     assert five["iter"] == 5 and five["config"]["n_iters"] == 5
     assert set(five) >= {"model", "ema", "optimizer", "scaler", "rng", "config", "train_time"}
     assert (run / "ckpt_000005.pt").read_bytes() == (run / "latest.pt").read_bytes()
-    assert not any(p.endswith(".tmp") for p in os.listdir(run))
+    assert not any(".tmp" in p for p in os.listdir(run))
     ns.train(config(tmp_path / "b", n_iters=10, i_save=10), resume=str(run / "latest.pt"))
     a = torch.load(tmp_path / "a" / "run" / "latest.pt", weights_only=True)
     b = torch.load(run / "latest.pt", weights_only=True)
@@ -107,10 +108,30 @@ def test_eval_matches_its_pngs_and_render_writes_frames(tmp_path):
         recomputed.append(ns.psnr(torch.from_numpy(side[:, :8]), gt[k]))
         np.testing.assert_allclose(side[:, 8:16], gt[k].numpy(), atol=0.5 / 255 + 1e-6)
     assert np.mean(recomputed) == pytest.approx(saved["psnr"], abs=0.1)
-    video = ns.run_render(ckpt, {}, n_frames=5, fps=10)
-    frames = imageio.mimread(video)
-    assert len(frames) == 5 and frames[0].shape == (8, 8, 3)
-    assert np.std(np.stack(frames).astype(np.float32)) > 0
+    assert saved["settings"] == {"sampler": "uniform", "res": 8, "testskip": 2, "chunk": 256, "N_coarse": 8,
+                                 "N_fine": 8, "T_min": 1e-4} and saved["overrides"] == {}  # fmt: skip
+    # a second evaluation, with other settings, goes to a folder of its own and says what it ran with
+    before = snapshot(out_dir)
+    ns.run_eval(ckpt, {"chunk": 16})
+    again = json.load(open(tmp_path / "out" / "run" / "eval_000020_2" / "results.json"))
+    assert again["settings"]["chunk"] == 16 and again["overrides"] == {"chunk": 16} and snapshot(out_dir) == before
+
+
+def test_render_writes_each_orbit_frame_as_its_camera_sees_it(tmp_path):
+    """Every frame of the video is the render of its own orbit camera (within H.264's loss), not a
+    copy of another frame: a video of one frame repeated, whose pixels still vary, fails."""
+    write_scene(tmp_path / "scene", n=4)
+    ns.train(tiny_config(tmp_path / "scene", tmp_path / "out", n_iters=20, W=32, L_pos=6))
+    ckpt = str(tmp_path / "out" / "run" / "latest.pt")
+    frames = np.stack(imageio.mimread(ns.run_render(ckpt, {}, n_frames=4, fps=10))).astype(np.float32) / 255
+    r = ns.restore(ckpt)
+    camera = ns.load_blender(str(tmp_path / "scene"), "test", 8).camera
+    want = np.stack([ns.render_image(r.model, camera, ns.pose_spherical(theta, -30.0, 4.0), r.cfg, r.dtype)[0].numpy()
+                     for theta in (-180.0, -90.0, 0.0, 90.0)])  # fmt: skip
+    assert frames.shape == want.shape == (4, 8, 8, 3)
+    for k in range(4):
+        errors = [np.abs(frames[k] - w).mean() for w in want]
+        assert int(np.argmin(errors)) == k and errors[k] < 0.02, errors
 
 
 def test_eval_and_render_from_an_occupancy_checkpoint(builtin_root, tmp_path):
@@ -207,7 +228,7 @@ def test_depth_error_is_reported_only_where_there_is_ground_truth(tmp_path):
     assert r["depth_mae"] > 0
 
 
-@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143), (signal.SIGHUP, 129)])
 def test_a_signal_saves_the_iteration_reached_and_the_run_resumes_to_the_end(scene, tmp_path, sig, code):
     cfg = tiny_config(scene, tmp_path / "out", n_iters=100_000, i_print=1, i_save=10**6)
     proc = start(cli_flags(cfg), tmp_path)
@@ -224,7 +245,7 @@ def test_a_signal_saves_the_iteration_reached_and_the_run_resumes_to_the_end(sce
         f"holds iteration {reached}: resume with python nerf_single.py train "
         f"--resume {run}/latest.pt"
     )
-    assert not [f for f in os.listdir(run) if f.endswith(".tmp")]
+    assert not [f for f in os.listdir(run) if ".tmp" in f]
     p = subprocess.run(
         [
             sys.executable,
@@ -270,7 +291,7 @@ def test_kill_9_at_random_moments_never_loses_the_run(scene, tmp_path):
     assert len(set(reached)) == 5 and reached == sorted(reached), reached  # each kill landed further on
     assert torch.load(latest, weights_only=True)["iter"] == 400
     assert logged_iterations(run) == list(range(1, 401))
-    assert not [f for f in os.listdir(run) if f.endswith(".tmp")]
+    assert not [f for f in os.listdir(run) if ".tmp" in f]
 
 
 def test_a_new_run_into_a_folder_that_holds_one_is_refused_and_changes_nothing(scene, tmp_path, capsys):
@@ -300,12 +321,12 @@ def test_a_full_disk_is_one_line_and_the_previous_checkpoint_loads(scene, tmp_pa
     cfg = tiny_config(scene, tmp_path / "out", n_iters=10, i_save=2, i_print=2)
     save, calls = torch.save, []
 
-    def full_disk(obj, f):
+    def full_disk(obj, path):
         calls.append(1)
         if len(calls) == 2:  # the second checkpoint: half written, then the disk is full
-            f.write(b"\0" * 100)
+            open(path, "wb").write(b"\0" * 100)
             raise OSError(errno.ENOSPC, "No space left on device")
-        save(obj, f)
+        save(obj, path)
 
     monkeypatch.setattr(torch, "save", full_disk)
     assert ns.main(["train", *cli_flags(cfg)]) == 1
@@ -317,20 +338,101 @@ def test_a_full_disk_is_one_line_and_the_previous_checkpoint_loads(scene, tmp_pa
     assert sorted(os.listdir(run)) == ["ckpt_000002.pt", "latest.pt", "metrics.jsonl"]  # no temporary left
 
 
-@pytest.mark.parametrize("fails", ["log_holdout", "save_video"])
-def test_a_failing_evaluation_or_video_at_the_end_keeps_the_final_checkpoint(
-    scene, tmp_path, monkeypatch, capsys, fails
-):
-    def broken(*args, **kwargs):
-        raise RuntimeError("broken on purpose")
+def full_disk(*args, **kwargs):
+    raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(ns, fails, broken)
-    cfg = tiny_config(scene, tmp_path / "out", n_iters=6, i_save=4)
+
+def broken(*args, **kwargs):
+    raise RuntimeError("broken on purpose")
+
+
+@pytest.mark.parametrize(
+    "fails, how, what",
+    [
+        ("evaluate", broken, "the val evaluation failed (RuntimeError: broken on purpose)"),
+        ("save_video", broken, "the video failed (RuntimeError: broken on purpose)"),
+        ("append_metrics", full_disk, "writing the log failed (OSError: [Errno 28] No space left on device)"),
+    ],
+)
+def test_a_failing_evaluation_video_or_log_is_one_line_after_the_iterations_are_saved(
+    scene, tmp_path, monkeypatch, capsys, fails, how, what
+):
+    """The run's end (iteration 6, its last checkpoint before that at 4): the evaluation, the video or
+    the metrics record fails, and iteration 6 is saved first."""
+    monkeypatch.setattr(ns, fails, how)
+    cfg = tiny_config(scene, tmp_path / "out", n_iters=6, i_save=4, i_print=6)
     assert ns.main(["train", *cli_flags(cfg)]) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    what = {"log_holdout": "the val evaluation", "save_video": "the video"}[fails]
-    assert len(err) == 1 and f"iteration 6: {what} failed (RuntimeError: broken on purpose)" in err[0], err
+    assert len(err) == 1 and err[0].startswith(f"error: training stopped: iteration 6: {what}"), err
     assert torch.load(tmp_path / "out" / "run" / "latest.pt", weights_only=True)["iter"] == 6
+
+
+def test_output_closed_by_its_reader_stops_the_run_in_silence_with_its_iterations_saved(scene, tmp_path):
+    """`python nerf_single.py ... | head -2`: once the reader has gone, the run saves where it is and
+    stops with the code of SIGPIPE, writing nothing more, not even an error line."""
+    cfg = tiny_config(scene, tmp_path / "out", n_iters=100_000, i_print=1, i_save=10**6)
+    proc = start(cli_flags(cfg), tmp_path)
+    wait_for_iterations(proc, 2)
+    proc.stdout.close()
+    assert proc.wait(timeout=60) == 128 + signal.SIGPIPE
+    assert proc.stderr.read() == ""
+    assert torch.load(tmp_path / "out" / "run" / "latest.pt", weights_only=True)["iter"] >= 2
+
+
+@pytest.mark.parametrize("writer, ending", [("mimwrite", ".mp4"), ("imwrite", ".png")])
+def test_a_video_or_image_is_written_whole_or_not_at_all(tmp_path, monkeypatch, writer, ending):
+    """A writer that dies half-way leaves nothing at the path: it writes a temporary beside it, which
+    keeps the ending the writer reads its format from, renamed over the path only once whole."""
+    seen = []
+
+    def dies_half_way(path, *args, **kwargs):
+        seen.append(path)
+        open(path, "wb").write(b"half a file")
+        raise RuntimeError("killed half-way")
+
+    monkeypatch.setattr(ns.imageio, writer, dies_half_way)
+    path = str(tmp_path / f"out{ending}")
+    with pytest.raises(RuntimeError, match="half-way"):
+        if writer == "mimwrite":
+            ns.save_video(path, [np.zeros((4, 4, 3), np.uint8)] * 2, 5)
+        else:
+            ns.save_image(path, torch.zeros(4, 4, 3))
+    assert seen[0] != path and seen[0].endswith(ending) and os.path.dirname(seen[0]) == str(tmp_path)
+    assert os.listdir(tmp_path) == []
+
+
+def test_a_bug_is_its_traceback_and_exit_code_3_after_the_iterations_are_saved(scene, tmp_path, monkeypatch, capsys):
+    """An exception none of ours in a step's forward pass: the iterations reached are saved, then it
+    is raised with its traceback, and the exit code (3) tells it from a stopped run (1)."""
+    render, calls = ns.render_batch, []
+
+    def buggy(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise ZeroDivisionError("a bug")
+        return render(*args, **kwargs)
+
+    monkeypatch.setattr(ns, "render_batch", buggy)
+    cfg = tiny_config(scene, tmp_path / "out", n_iters=10, i_save=100)
+    assert ns.main(["train", *cli_flags(cfg)]) == ns.BUG == 3
+    err = capsys.readouterr().err
+    assert "Traceback (most recent call last)" in err and err.strip().endswith("ZeroDivisionError: a bug"), err
+    assert torch.load(tmp_path / "out" / "run" / "latest.pt", weights_only=True)["iter"] == 2
+
+
+def test_a_long_run_on_a_cpu_says_after_10_steps_how_long_it_will_take(scene, tmp_path, monkeypatch, capsys):
+    """After the first 10 steps on a CPU: the expected time of the run, where it is over an hour, and
+    --preset cpu; a run of a few minutes says nothing."""
+    say, calls = ns.log_expected_time, []
+    monkeypatch.setattr(ns, "log_expected_time", lambda run, steps, seconds: calls.append((run.it, steps, seconds)))
+    ns.train(tiny_config(scene, tmp_path / "out", n_iters=14))
+    assert [(it, steps) for it, steps, _ in calls] == [(10, 10)] and calls[0][2] > 0
+    capsys.readouterr()
+    for budget, says in ((0.0, "the rest of the run would take 11.1 hours; --preset cpu"), (600.0, None)):
+        run = types.SimpleNamespace(cfg=ns.Config(n_iters=200_000, time_budget=budget), it=10, train_time=2.0)
+        say(run, 10, 2.0)
+        out = capsys.readouterr().out
+        assert (says in out and "0.20 s a step on this CPU" in out) if says else out == "", out
 
 
 def test_out_of_memory_in_a_step_saves_and_says_what_to_lower(scene, tmp_path, monkeypatch, capsys):

@@ -165,10 +165,49 @@ def test_the_fine_loss_sends_no_gradient_to_the_coarse_network():
     assert coarse.scale.grad != 0
 
 
-def test_smallest_valid_sample_counts_render():
-    cfg = ns.Config(W=8, D=2, skip=0, L_pos=2, L_dir=1, N_coarse=3, N_fine=1)
-    ns.check_config(cfg)
+class Fog(torch.nn.Module):
+    """Density 0.5 for t in [2.5, 4.5] along rays down -z from z = 6, else 0; white colour."""
+
+    def forward(self, x, d):
+        t = 6.0 - x[..., 2]
+        sigma = torch.where((t > 2.5) & (t < 4.5), 0.5, 0.0)
+        return torch.cat([torch.full_like(x, 20.0), sigma[..., None]], -1)
+
+
+def test_the_smallest_sample_counts_render_the_quadrature_of_their_samples():
+    """N_coarse 3, N_fine 1, evenly spaced: the coarse samples at t = 2, 4, 6 see density at 4 over
+    [4, 6] (acc 1 - e^-1); the one fine sample, from the inner coarse weight's bin [3, 5], lands at 3,
+    and the fine network on all four, t = 2, 3, 4, 6, sees density over [3, 4] and [4, 6]:
+    acc = 1 - e^-1.5, depth the weighted mean of 3 and 4. A fine pass on the fine sample alone (acc 1)
+    or an inclusive transmittance fails."""
+    ns.check_config(ns.Config(N_coarse=3, N_fine=1))
+    rays_o, rays_d = torch.tensor([[0.0, 0.0, 6.0]]), torch.tensor([[0.0, 0.0, -1.0]])
+    out = ns.render_rays(Fog(), Fog(), ns.Segments(rays_o, rays_d, 2.0, 6.0), 3, 1, perturb=False, white_bkgd=False)
+    w3, w4 = 1 - math.exp(-0.5), math.exp(-0.5) * (1 - math.exp(-1.0))
+    assert out["acc"].item() == pytest.approx(1 - math.exp(-1.5), rel=1e-5)
+    assert out["depth"].item() == pytest.approx((3 * w3 + 4 * w4) / (w3 + w4), rel=1e-5)
+    torch.testing.assert_close(out["rgb_c"], torch.full((1, 3), 1 - math.exp(-1.0)), rtol=1e-5, atol=1e-6)
+
+
+def test_training_draws_a_stratified_sample_in_each_bin_and_rendering_takes_the_bin_edges():
+    """Eq. 2: in training each coarse sample is uniform in its own bin of [near, far], a new draw every
+    step; rendering takes the evenly spaced points. Training on the evenly spaced points alone (the
+    same fixed depths at every step) fails."""
+    seen = []
+
+    class Recorder(torch.nn.Module):
+        def forward(self, x, d):
+            seen.append(6.0 - x[..., 2].detach())
+            return torch.zeros(*x.shape[:-1], 4)
+
+    rays_o, rays_d = torch.tensor([[0.0, 0.0, 6.0]] * 64), torch.tensor([[0.0, 0.0, -1.0]] * 64)
+    cfg = ns.Config(N_coarse=8, N_fine=4, sampler="uniform")
     torch.manual_seed(0)
-    m = ns.make_model(cfg)
-    out = ns.render_rays(m["coarse"], m["fine"], ns.Segments(torch.zeros(4, 3), torch.randn(4, 3), 2.0, 6.0), 3, 1)
-    assert torch.isfinite(out["rgb"]).all() and ((out["acc"] >= 0) & (out["acc"] <= 1 + 1e-6)).all()
+    for training in (True, True, False):
+        ns.render_batch({"coarse": Recorder(), "fine": Recorder()}, rays_o, rays_d, cfg, training=training)
+    first, second, rendered = seen[0], seen[2], seen[4]  # the coarse passes
+    edges = torch.linspace(2.0, 6.0, 8)
+    torch.testing.assert_close(rendered, edges.expand(64, 8))
+    mids = torch.cat([edges[:1], 0.5 * (edges[1:] + edges[:-1]), edges[-1:]])
+    assert ((first >= mids[:-1]) & (first <= mids[1:])).all()  # one sample in each bin
+    assert (first - second).abs().min() > 0 and (first - edges).abs().mean() > 0.05  # drawn anew, not the edges

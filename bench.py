@@ -170,6 +170,7 @@ def probe_cost(res, W, sampler, grid_from, scene_dir, device, steps=8):
         }
     )
     run = ns.Run(cfg)
+    cfg = run.cfg  # with what the scene decided
     if run.grid is not None:
         run.grid.load_state_dict(torch.load(grid_from, map_location="cpu", weights_only=True)["grid"])
     for i in range(2):

@@ -26,7 +26,7 @@ import sys
 import threading
 import time
 import traceback
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 
 import imageio.v2 as imageio
 import numpy as np
@@ -37,21 +37,23 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel as DDP
 from tqdm import tqdm
 
-from data import DataError, blender
+from data import DataError, blender, layout, llff
 from data.builtin import prepare as builtin_scene
 
 
 # ----------------------------------------------------------------------------- Config
 @dataclass
 class Config:
-    # data: a scene in the NeRF Blender format (data/README.md)
-    scene_dir: str = "data/nerf_synthetic/lego"  # the scene's folder, or builtin: data/builtin/prepare.py's scene
-    res: int = 400  # image width in pixels for training and evaluation (area-downsampled)
-    white_bkgd: bool = True  # composite on white: Blender scenes are rendered on transparency
+    # data: a scene's folder, Blender or LLFF (data/README.md); a 0 or auto below is the scene's, decided at the start
+    scene_dir: str = "data/nerf_synthetic/lego"  # the scene's folder, or builtin | builtin-forward: a built-in scene
+    res: int = 0  # image width in pixels, area-downsampled from the images read (0: 400 for Blender, else theirs)
+    factor: int = 0  # LLFF: read images_<factor>/ (0: the smallest there are); res then downsamples further
+    white_bkgd: bool = True  # composite on white: Blender scenes are rendered on transparency (photographs never are)
     holdout: str = "val"  # the views scored during training: val (choose settings on them) | test
-    testskip: int = 8  # score every testskip-th held-out view
-    near: float = 2.0  # t_n: where samples start along a ray
-    far: float = 6.0  # t_f: where they end
+    testskip: int = 0  # score every testskip-th held-out view (0: every 8th of Blender's, all of LLFF's 1 in 8)
+    scene_space: str = "auto"  # ndc: forward-facing, the paper's NDC | box: a box around the cameras' object
+    near: float = 0.0  # t_n: where samples start along a ray (0: the scene's: 2 for Blender, from the bounds)
+    far: float = 0.0  # t_f: where they end (0: the scene's: 6 for Blender, from the bounds)
     # model (paper, Appendix A)
     L_pos: int = 10  # frequencies of gamma(x): 3 + 6*10 = 63 inputs
     L_dir: int = 4  # frequencies of gamma(d): 3 + 6*4 = 27 inputs
@@ -63,7 +65,7 @@ class Config:
     N_fine: int = 128  # extra samples per ray from sample_pdf; the fine network sees both sets
     # samplers
     sampler: str = "occupancy"  # occupancy: query the MLP only where a grid says the scene is | uniform: the paper's
-    bound: float = 1.5  # occupancy: the scene lies in [-bound, bound]^3
+    bound: float = 0.0  # occupancy: the scene lies in [-bound, bound]^3 (0: 1.5 for Blender, 1 in NDC or a box)
     occ_res: int = 128  # occupancy: grid cells per side
     occ_thresh: float = 0.05  # occupancy: a cell is empty when alpha across it stays below this (or the mean)
     occ_warmup: int = 256  # occupancy: iterations before the grid's first measurement
@@ -103,7 +105,7 @@ PRESETS = {
     # them), fp32, lego at 800x800. As in the original code, the encoding omits pi; unlike it, no centre crops
     # (its lego config pre-crops 500 iterations: add --precrop_iters 500 should the scene collapse to white)
     "paper": dict(sampler="uniform", N_coarse=64, N_fine=128, batch_rays=4096, lr=5e-4, lr_decay=200, warmup_iters=0,
-                  n_iters=200_000, ema_decay=0.0, precision="fp32", res=800, precrop_iters=0),
+                  n_iters=200_000, ema_decay=0.0, precision="fp32", res=800, precrop_iters=0, near=2.0, far=6.0),
     # lego at 100x100 for 10 minutes on a 2-core CPU: the benchmark's best, chosen on val (docs/results.md)
     "cpu": dict(res=100, W=128, W_coarse=64, N_coarse=12, N_fine=24, batch_rays=512, lr=4e-3, lr_decay=12,
                 warmup_iters=30, precrop_iters=100, time_budget=600.0, n_iters=10**7, i_print=250, i_test=10**7,
@@ -116,16 +118,16 @@ PRESETS = {
 
 # closed ranges; the upper ends stop a value that would exhaust memory before anything is allocated
 LIMITS = {
-    "res": (1, 16384), "testskip": (1, None), "L_pos": (0, 30), "L_dir": (0, 30), "D": (2, 64), "W": (2, 4096),
-    "W_coarse": (0, 4096), "N_coarse": (3, 1024), "N_fine": (1, 2048), "occ_res": (1, 512), "occ_thresh": (0, 1),
-    "occ_warmup": (0, None), "occ_every": (1, None), "occ_decay": (0, 1), "batch_rays": (1, 1 << 16),
-    "warmup_iters": (0, None), "lr_decay": (1, None), "n_iters": (1, None), "time_budget": (0, math.inf),
-    "precrop_iters": (0, None), "collapse_check": (0, None), "chunk": (1, 1 << 16), "i_print": (1, None),
-    "i_test": (1, None), "i_video": (1, None), "i_save": (1, None),
+    "res": (0, 16384), "factor": (0, 64), "testskip": (0, None), "L_pos": (0, 30), "L_dir": (0, 30), "D": (2, 64),
+    "W": (2, 4096), "W_coarse": (0, 4096), "N_coarse": (3, 1024), "N_fine": (1, 2048), "occ_res": (1, 512),
+    "occ_thresh": (0, 1), "occ_warmup": (0, None), "occ_every": (1, None), "occ_decay": (0, 1),
+    "batch_rays": (1, 1 << 16), "warmup_iters": (0, None), "lr_decay": (1, None), "n_iters": (1, None),
+    "time_budget": (0, math.inf), "precrop_iters": (0, None), "collapse_check": (0, None), "chunk": (1, 1 << 16),
+    "i_print": (1, None), "i_test": (1, None), "i_video": (1, None), "i_save": (1, None),
 }
 CHOICES = {
     "holdout": ("val", "test"), "sampler": ("occupancy", "uniform"), "device": ("auto", "cuda", "mps", "cpu"),
-    "precision": ("auto", "fp32", "bf16", "fp16"),
+    "precision": ("auto", "fp32", "bf16", "fp16"), "scene_space": ("auto", "ndc", "box"),
 }
 # fmt: on
 
@@ -147,11 +149,14 @@ def check_config(cfg):
         if v not in CHOICES.get(f.name, (v,)):
             raise UserError(f"{f.name} must be {' or '.join(CHOICES[f.name])}, got {v!r}")
     for ok, msg in [
-        (0 < cfg.near < cfg.far < math.inf, f"need 0 < near < far, got near={cfg.near} far={cfg.far}"),
+        (
+            0 <= cfg.near and (cfg.far == 0 or cfg.near < cfg.far < math.inf),
+            f"need 0 <= near < far, got near={cfg.near} far={cfg.far}",
+        ),
         (cfg.W_coarse != 1, "W_coarse must be 0 (the width W) or at least 2"),
         (0 <= cfg.skip < cfg.D - 1, f"skip must be a layer index below D-1={cfg.D - 1} (a layer follows it)"),
         (0 < cfg.lr < math.inf, f"lr must be positive, got {cfg.lr}"),
-        (0 < cfg.bound < math.inf, f"bound must be positive, got {cfg.bound}"),
+        (0 <= cfg.bound < math.inf, f"bound must be positive (0: the scene's), got {cfg.bound}"),
         (0 <= cfg.ema_decay < 1, f"ema_decay must be in [0, 1), got {cfg.ema_decay}"),
         (0 < cfg.precrop_frac <= 1, f"precrop_frac must be in (0, 1], got {cfg.precrop_frac}"),
         (0 <= cfg.T_min < 1, f"T_min must be in [0, 1), got {cfg.T_min}"),
@@ -220,6 +225,29 @@ def pose_spherical(theta, phi, radius):
     rot_theta = torch.tensor([[ct, 0, -st, 0], [0, 1, 0, 0], [st, 0, ct, 0], [0, 0, 0, 1]], dtype=torch.float32)
     blender_axes = torch.tensor([[-1, 0, 0, 0], [0, 0, 1, 0], [0, 1, 0, 0], [0, 0, 0, 1]], dtype=torch.float32)
     return blender_axes @ rot_theta @ rot_phi @ trans
+
+
+def ndc_rays(rays_o, rays_d, focal, width, height, near=1.0):
+    """Rays of a forward-facing scene in normalized device coordinates (paper, Appendix C). The camera's
+    projection, looking down -z with focal (fx, fy) over a width x height image, maps a point (x, y, z)
+    in front of it (z < 0) into the cube [-1, 1]^3, the plane z = -near to z' = -1, infinity to z' = 1:
+
+        (x', y', z') = (-a_x x / z, -a_y y / z, 1 + 2 near / z),   a_x = 2 fx / width, a_y = 2 fy / height
+
+    A ray o + t d, first moved along itself to the near plane (o_z = -near), maps to the ray o' + t' d':
+
+        o' = (-a_x o_x / o_z, -a_y o_y / o_z, 1 + 2 near / o_z)
+        d' = (-a_x (d_x / d_z - o_x / o_z), -a_y (d_y / d_z - o_y / o_z), -2 near / o_z)
+
+    so straight lines stay straight, and t' = 1 - o_z / z runs from 0 at the near plane to 1 at infinity,
+    linear in disparity: samples spread evenly in t' spend most of themselves near the camera, and the
+    whole depth of an unbounded forward-facing scene fits in t' in [0, 1]."""
+    o = rays_o + (-(near + rays_o[..., 2]) / rays_d[..., 2])[..., None] * rays_d
+    a_x, a_y = 2 * focal[0] / width, 2 * focal[1] / height
+    (ox, oy, oz), (dx, dy, dz) = o.unbind(-1), rays_d.unbind(-1)
+    o_ndc = torch.stack([-a_x * ox / oz, -a_y * oy / oz, 1 + 2 * near / oz], -1)
+    d_ndc = torch.stack([-a_x * (dx / dz - ox / oz), -a_y * (dy / dz - oy / oz), -2 * near / oz], -1)
+    return o_ndc, d_ndc
 
 
 # ----------------------------------------------------------------------------- positional encoding
@@ -348,7 +376,10 @@ def interp(x, xp, fp):
 # The stretch of each ray that samples are drawn on, from s_near to s_far (floats or [R, 1]) on a sampling clock s:
 # t itself for the paper's sampler; the occupancy sampler's s runs only through occupied cells, mapped to t through
 # the knots (s_knots, t_knots) [R, K], and its last interval ends at s_end [R, 1] (None: at infinity, the paper's).
-Segments = collections.namedtuple("Segments", "rays_o rays_d s_near s_far s_knots t_knots s_end", defaults=(None,) * 3)
+# viewdirs [R, 3]: the unit directions the rays are seen along (None: rays_d's; NDC rays keep their world ones).
+Segments = collections.namedtuple(
+    "Segments", "rays_o rays_d s_near s_far s_knots t_knots s_end viewdirs", defaults=(None,) * 4
+)
 
 
 def stratified(near, far, R, N, perturb, device):
@@ -370,7 +401,7 @@ def render_rays(coarse, fine, seg, N_coarse, N_fine, perturb=True, white_bkgd=Tr
     """Hierarchical volume sampling (section 5.2) on the rays of `seg`: the coarse network on
     N_coarse stratified samples, N_fine more from its weights by sample_pdf, the fine network on
     both sets. `query(net, pts, viewdirs, delta)`: query_all, or the occupancy grid's."""
-    viewdirs = seg.rays_d / seg.rays_d.norm(dim=-1, keepdim=True)
+    viewdirs = seg.rays_d / seg.rays_d.norm(dim=-1, keepdim=True) if seg.viewdirs is None else seg.viewdirs
 
     def shade(net, s):
         t = s if seg.t_knots is None else interp(s, seg.s_knots, seg.t_knots)
@@ -437,7 +468,7 @@ class OccupancyGrid:
         s = torch.cumsum(occ * (t[:, 1:] - t[:, :-1]), -1)
         return t, torch.cat([torch.zeros_like(s[:, :1]), s], -1)
 
-    def segments(self, rays_o, rays_d, near, far):
+    def segments(self, rays_o, rays_d, viewdirs, near, far):
         """The rays that cross an occupied cell (indices [R']) and their Segments on march's clock
         s: samples land in occupied space only, and intervals on s leave out the empty stretches."""
         t_in, t_out = ray_box(rays_o, rays_d, self.bound)
@@ -450,7 +481,7 @@ class OccupancyGrid:
         # last sample may take the colour it lacks while the geometry forms (+0.8 dB at iteration
         # 1250 against ending at the box, docs/results.md); then beyond the last occupied cell sigma is 0
         s_end = None if self.occupied.all() else s_knots[:, -1:]
-        return idx, Segments(rays_o[idx], rays_d[idx], 0.0, s_knots[:, -1:], s_knots, t_knots, s_end)
+        return idx, Segments(rays_o[idx], rays_d[idx], 0.0, s_knots[:, -1:], s_knots, t_knots, s_end, viewdirs[idx])
 
     def query(self, net, pts, viewdirs, delta, T_min=0.0, step=None):
         """The network at the occupied samples, packed, `step` a ray at a time (None: all), front
@@ -500,13 +531,16 @@ class OccupancyGrid:
 RENDER_STEP = 8  # rendering queries a ray's samples this many at a time, front to back, to stop it once opaque
 
 
-def render_batch(model, rays_o, rays_d, cfg, grid=None, training=False):
-    """The configured sampler on rays [R, 3]: training's random samples, or rendering's with early stops."""
+def render_batch(model, rays_o, rays_d, cfg, grid=None, training=False, viewdirs=None):
+    """The configured sampler on rays [R, 3] (seen along viewdirs: None, their own directions):
+    training's random samples, or rendering's with early stops."""
     kw = dict(N_coarse=cfg.N_coarse, N_fine=cfg.N_fine, perturb=training, white_bkgd=cfg.white_bkgd)
+    viewdirs = rays_d / rays_d.norm(dim=-1, keepdim=True) if viewdirs is None else viewdirs
     if grid is None:
-        return render_rays(model["coarse"], model["fine"], Segments(rays_o, rays_d, cfg.near, cfg.far), **kw)
+        seg = Segments(rays_o, rays_d, cfg.near, cfg.far, viewdirs=viewdirs)
+        return render_rays(model["coarse"], model["fine"], seg, **kw)
     query = grid.query if training else functools.partial(grid.query, T_min=cfg.T_min, step=RENDER_STEP)
-    idx, seg = grid.segments(rays_o, rays_d, cfg.near, cfg.far)
+    idx, seg = grid.segments(rays_o, rays_d, viewdirs, cfg.near, cfg.far)
     out = render_rays(model["coarse"], model["fine"], seg, query=query, **kw)
     bg = 1.0 if cfg.white_bkgd else 0.0  # the colour of the rays not rendered; their depth and acc are 0
     unrendered = lambda v: v.new_full((len(rays_o), *v.shape[1:]), bg if v.ndim == 2 else 0.0)
@@ -517,10 +551,12 @@ def render_batch(model, rays_o, rays_d, cfg, grid=None, training=False):
 def render_image(model, camera, c2w, cfg, dtype, grid=None):
     """The view from c2w, in chunks of cfg.chunk rays: rgb [H, W, 3], depth and acc [H, W] on the CPU."""
     rays_o, rays_d = (r.reshape(-1, 3) for r in get_rays(camera.height, camera.width, camera.focal, c2w, camera.center))
+    rays_o, rays_d, viewdirs = scene_rays(rays_o, rays_d, camera, cfg)
     parts = []
     with autocast(rays_o.device, dtype):
         for k in range(0, len(rays_o), cfg.chunk):
-            out = render_batch(model, rays_o[k : k + cfg.chunk], rays_d[k : k + cfg.chunk], cfg, grid)
+            part = slice(k, k + cfg.chunk)
+            out = render_batch(model, rays_o[part], rays_d[part], cfg, grid, viewdirs=viewdirs[part])
             parts.append(torch.cat([out["rgb"], out["depth"][:, None], out["acc"][:, None]], -1).float().cpu())
     image = torch.cat(parts).reshape(camera.height, camera.width, 5)
     return image[..., :3].clamp(0, 1), image[..., 3], image[..., 4]
@@ -535,15 +571,89 @@ Camera = collections.namedtuple("Camera", "height width focal center")
 Views = collections.namedtuple("Views", "images alphas poses camera depths", defaults=(None,))
 
 
-def load_blender(scene_dir, split, res, white_bkgd=True, skip=1):
-    """Every skip-th view of a split at width `res`, composited (data/blender.py); "builtin": the built-in scene."""
-    if scene_dir == "builtin":
-        scene_dir = builtin_scene.prepare(res, "data")  # under ./data, where the program runs
+BUILTIN = {"builtin": "blender", "builtin-forward": "forward"}  # --scene_dir NAME: the built-in scene of a kind
+FORWARD_ANGLE = 30.0  # degrees: a capture faces forward when every view direction is within this of their mean
+
+
+@contextlib.contextmanager
+def scene_errors():  # a scene that cannot be read is the user's to mend: one line, exit 2
     try:
-        images, alphas, poses, camera, depths = blender.load(scene_dir, split, res, 1.0 if white_bkgd else 0.0, skip)
+        yield
     except DataError as e:
         raise UserError(str(e)) from None
+
+
+def scene_folder(cfg):
+    """cfg.scene_dir, or the built-in scene it names, written under ./data (where the program runs) on first use."""
+    if cfg.scene_dir not in BUILTIN:
+        return cfg.scene_dir
+    return builtin_scene.prepare(cfg.res or 100, "data", BUILTIN[cfg.scene_dir])
+
+
+def resolve_scene(cfg):
+    """cfg with the scene's own settings where cfg leaves them to it (0, auto), and a line that says so.
+    Blender scenes: the box [-1.5, 1.5]^3, t in [2, 6], every 8th held-out view. LLFF captures keep
+    their own background; forward-facing ones (every view direction within FORWARD_ANGLE of their
+    mean) take NDC, t' in [0, 1] and the grid over the NDC cube; the others a box of side 2 around
+    what the cameras look at (llff.spherify puts them at radius 1), from 0.9 of the nearest bound to
+    the far side of the box."""
+    folder = scene_folder(cfg)
+    with scene_errors():
+        if layout(folder) == "blender":
+            if cfg.scene_space == "ndc":
+                raise UserError(
+                    "scene_space ndc is for forward-facing captures: a Blender scene's cameras look around it"
+                )
+            cfg = replace(cfg, scene_space="box", near=cfg.near or 2.0, far=cfg.far or 6.0, bound=cfg.bound or 1.5)
+            return replace(cfg, testskip=cfg.testskip or 8), f"Blender scene in the box +-{cfg.bound:g}"
+        cfg = replace(cfg, factor=cfg.factor or llff.factor_for(folder, cfg.res))
+        angle = llff.view_angles(llff.cameras(folder, cfg.factor)["poses"]).max()
+        space = cfg.scene_space if cfg.scene_space != "auto" else "ndc" if angle <= FORWARD_ANGLE else "box"
+        if space == "ndc" and angle >= 90:
+            raise UserError(
+                f"scene_space ndc: a view of {folder} looks {angle:.0f} degrees from the mean: NDC holds none past 90"
+            )
+        cfg = replace(cfg, scene_space=space, white_bkgd=False, testskip=cfg.testskip or 1, bound=cfg.bound or 1.0)
+        why = f"views within {angle:.0f} degrees of their mean"
+        if space == "ndc":
+            return replace(cfg, far=cfg.far or 1.0), f"LLFF capture, forward-facing ({why}): NDC"
+        bounds, cams = (c := llff.cameras(folder, cfg.factor, spherical=True))["bounds"], c["poses"][:, :3, 3]
+        far = min(bounds.max(), np.linalg.norm(cams, axis=-1).max() + cfg.bound * 3**0.5)
+        cfg = replace(cfg, near=cfg.near or float(0.9 * bounds.min()), far=cfg.far or float(far))
+        return cfg, f"LLFF capture ({why}) in the box +-{cfg.bound:g} around what its cameras look at"
+
+
+def load_views(cfg, split, skip=1):
+    """Every skip-th view of a split at width cfg.res, as its layout's reader gives it (data/): Blender
+    scenes composited on the background, LLFF captures in the space of cfg.scene_space."""
+    folder = scene_folder(cfg)
+    with scene_errors():
+        if layout(folder) == "blender":
+            views = blender.load(folder, split, cfg.res, 1.0 if cfg.white_bkgd else 0.0, skip)
+        else:
+            views = llff.load(folder, split, cfg.res, skip, cfg.factor, spherical=cfg.scene_space == "box")
+    images, alphas, poses, camera, depths = views
     return Views(images, alphas, poses, Camera(*camera), depths)
+
+
+def camera_path(cfg, n_frames):
+    """The video's camera-to-world poses [n_frames, 4, 4]: Blender scenes an orbit at elevation 30 degrees,
+    radius 4 (the test cameras'), LLFF captures the original code's spiral around their average camera."""
+    folder = scene_folder(cfg)
+    if layout(folder) == "blender":
+        return torch.stack([pose_spherical(a, -30.0, 4.0) for a in np.linspace(-180.0, 180.0, n_frames + 1)[:-1]])
+    with scene_errors():
+        cams = llff.cameras(folder, cfg.factor, spherical=cfg.scene_space == "box")
+    return torch.from_numpy(llff.spiral(cams["poses"], cams["bounds"], n_frames))
+
+
+def scene_rays(rays_o, rays_d, camera, cfg):
+    """Rays in the scene's space, and the unit directions they are seen along (the world rays': NDC keeps
+    them): NDC rays for a forward-facing scene, the world rays otherwise."""
+    viewdirs = rays_d / rays_d.norm(dim=-1, keepdim=True)
+    if cfg.scene_space == "ndc":
+        rays_o, rays_d = ndc_rays(rays_o, rays_d, camera.focal, camera.width, camera.height)
+    return rays_o, rays_d, viewdirs
 
 
 def sample_batch(views, n, device, crop_frac=None):
@@ -874,13 +984,15 @@ class Run:
         rank, world = distributed()
         if cfg.batch_rays % world:  # the batch of all processes together
             raise UserError(f"batch_rays must divide by the {world} processes, got {cfg.batch_rays}")
-        self.cfg, self.device = cfg, pick_device(cfg.device)
+        self.device = pick_device(cfg.device)
         self.dtype = pick_precision(cfg.precision, self.device)
-        views = load_blender(cfg.scene_dir, "train", cfg.res, cfg.white_bkgd)
+        cfg, self.scene = resolve_scene(cfg)
+        views = load_views(cfg, "train")
+        self.cfg = cfg = replace(cfg, res=views.camera.width)  # what the scene decided goes into the checkpoints
         # the training images held once, in half precision; rays made per batch, not cached per pixel
         images, poses = views.images.to(self.device, torch.float16), views.poses.to(self.device)
         self.train_views = views._replace(images=images, poses=poses)
-        self.holdout_views = load_blender(cfg.scene_dir, cfg.holdout, cfg.res, cfg.white_bkgd, skip=cfg.testskip)
+        self.holdout_views = load_views(cfg, cfg.holdout, skip=cfg.testskip)
         torch.manual_seed(cfg.seed)
         self.model = make_model(cfg).to(self.device)
         device_ids = [self.device.index] if self.device.type == "cuda" else None
@@ -980,10 +1092,11 @@ def train_step(run, i):
         g["lr"] = lr
     crop = cfg.precrop_frac if i < cfg.precrop_iters and cfg.precrop_frac < 1 else None
     rays_o, rays_d, target = sample_batch(run.train_views, cfg.batch_rays // distributed()[1], run.device, crop)
+    rays_o, rays_d, viewdirs = scene_rays(rays_o, rays_d, run.train_views.camera, cfg)
     error = loss = None
     try:  # an exception here is this process's alone until the agreement below, before any collective
         with autocast(run.device, run.dtype):
-            out = render_batch(run.nets, rays_o, rays_d, cfg, run.grid, training=True)
+            out = render_batch(run.nets, rays_o, rays_d, cfg, run.grid, training=True, viewdirs=viewdirs)
         loss_f = F.mse_loss(out["rgb"].float(), target)
         loss = F.mse_loss(out["rgb_c"].float(), target) + loss_f
     except Exception as e:
@@ -1023,7 +1136,7 @@ def evaluate(model, views, cfg, dtype, grid=None, image_dir=None):
         if views.depths is not None and opaque.any():
             view["depth_mae"] = (depth[opaque] - views.depths[k][opaque]).abs().mean().item()
         if image_dir:
-            disp = (1.0 - (depth - cfg.near) / (cfg.far - cfg.near)).clamp(0, 1) * acc  # near: bright
+            disp = disparity(depth, acc, cfg)
             side = torch.cat([rgb, gt, disp[..., None].expand(-1, -1, 3)], 1)
             save_image(os.path.join(image_dir, f"r_{k * cfg.testskip:03d}.png"), side)
         return view
@@ -1043,10 +1156,18 @@ def result_text(result):
     )
 
 
-def orbit(model, camera, cfg, dtype, n_frames, grid=None):
-    """A 360-degree orbit at elevation -30 degrees, radius 4, as uint8 frames."""
-    device = next(model.parameters()).device
-    poses = [pose_spherical(float(theta), -30.0, 4.0).to(device) for theta in np.linspace(-180, 180, n_frames + 1)[:-1]]
+def disparity(depth, acc, cfg):
+    """Depth as a picture over the scene's own range, near bright: 1 - t' in NDC (linear in disparity
+    there), else 1 / depth from 1 / far (0) to 1 / near (1); 0 where the ray hit nothing."""
+    if cfg.scene_space == "ndc":
+        return (1.0 - depth).clamp(0, 1) * acc
+    near = max(cfg.near, 1e-3 * cfg.far)
+    return ((1 / depth.clamp(min=near) - 1 / cfg.far) / (1 / near - 1 / cfg.far)).clamp(0, 1) * acc
+
+
+def film(model, camera, cfg, dtype, n_frames, grid=None):
+    """The video along camera_path, as uint8 frames."""
+    poses = list(camera_path(cfg, n_frames).to(next(model.parameters()).device))
     return across_ranks(poses, lambda c2w: to_uint8(render_image(model, camera, c2w, cfg, dtype, grid)[0]))
 
 
@@ -1178,6 +1299,7 @@ def timed_step(run, i):
 def train(cfg, resume=None):
     """Train, log, save, test and film; whatever stops it, what was not saved is saved first."""
     run = Run(cfg, resume)
+    cfg = run.cfg  # with what the scene decided
     background = psnr(torch.full_like(run.train_views.images, 1.0 if cfg.white_bkgd else 0.0), run.train_views.images)
     views, camera = run.train_views, run.train_views.camera
     start, start_time, losses, stop = run.it, run.train_time, [], []
@@ -1190,6 +1312,7 @@ def train(cfg, resume=None):
                 f"{len(views.poses)} train views {camera.width}x{camera.height} | {len(run.holdout_views.poses)} "
                 f"{cfg.holdout} views | run dir {run.dir}"
             )
+            log(f"scene: {run.scene}; near {cfg.near:g}, far {cfg.far:g}")
         for i in bar:
             with phase(run, "a training step", f"--batch_rays (now {cfg.batch_rays})", step=True):
                 loss, loss_f, lr = timed_step(run, i)
@@ -1215,7 +1338,7 @@ def train(cfg, resume=None):
                     log_holdout(run, result)
             if run.it % cfg.i_video == 0 or last:
                 with phase(run, "the video", f"--chunk (now {cfg.chunk})"):
-                    frames = orbit(run.ema.shadow, run.holdout_views.camera, cfg, run.dtype, VIDEO_FRAMES, run.grid)
+                    frames = film(run.ema.shadow, run.holdout_views.camera, cfg, run.dtype, VIDEO_FRAMES, run.grid)
                     save_video(os.path.join(run.dir, f"video_{run.it:06d}.mp4"), frames, VIDEO_FPS)
             if out_of_time:
                 with phase(run, "writing the log"):
@@ -1228,7 +1351,7 @@ def run_eval(path, overrides=None):
     """The test views scored, into a new folder beside the checkpoint (eval_<iter>, or eval_<iter>_2, ...:
     an evaluation never overwrites another), with results.json saying the settings it ran with."""
     r = restore(path, overrides)
-    views = load_blender(r.cfg.scene_dir, "test", r.cfg.res, r.cfg.white_bkgd, skip=r.cfg.testskip)
+    views = load_views(r.cfg, "test", skip=r.cfg.testskip)
     image_dir = on_first(lambda: new_folder(os.path.dirname(path) or ".", f"eval_{r.iter:06d}"))
     result = evaluate(r.model, views, r.cfg, r.dtype, r.grid, image_dir)
     settings = {k: getattr(r.cfg, k) for k in ("sampler", "res", "testskip", "chunk", "N_coarse", "N_fine", "T_min")}
@@ -1245,9 +1368,9 @@ def run_render(path, overrides=None, n_frames=120, fps=30):
         raise UserError(f"--n_frames and --fps must be positive, got {n_frames} and {fps}")
     r = restore(path, overrides)
     # the test cameras' intrinsics and image size at the run's resolution (one view read)
-    camera = load_blender(r.cfg.scene_dir, "test", r.cfg.res, r.cfg.white_bkgd, skip=sys.maxsize).camera
-    video = os.path.join(os.path.dirname(path) or ".", f"orbit_{r.iter:06d}.mp4")
-    save_video(video, orbit(r.model, camera, r.cfg, r.dtype, n_frames, r.grid), fps)
+    camera = load_views(r.cfg, "test", skip=sys.maxsize).camera
+    video = os.path.join(os.path.dirname(path) or ".", f"render_{r.iter:06d}.mp4")
+    save_video(video, film(r.model, camera, r.cfg, r.dtype, n_frames, r.grid), fps)
     log(f"wrote {video} ({n_frames} frames at {fps} fps)")
     return video
 

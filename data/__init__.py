@@ -1,12 +1,51 @@
 """Scene readers, one module a format, and the scripts that prepare scenes (data/README.md).
 
-    from data import blender          # blender.load(scene_dir, split, res, background)
+    from data import blender, llff    # blender.load(scene_dir, split, res, background), llff.load(...)
 
+Each reader's load gives a split's views alike: images, alphas, camera-to-world poses (OpenGL
+axes), the camera's (height, width, (fx, fy), (cx, cy)) and depths or None, as torch tensors.
 Every reader reports bad input as a DataError naming the file: one line, exit code 2.
 """
 
+import os
+
 import imageio.v2 as imageio
 import numpy as np
+import torch.nn.functional as F
+
+# a layout, and the files that mark it (any one)
+LAYOUTS = {"blender": [f"transforms_{split}.json" for split in ("train", "val", "test")], "llff": ["poses_bounds.npy"]}
+
+
+def layout(scene_dir):
+    """The layout of a scene's folder, from the files that mark it (LAYOUTS)."""
+    if not os.path.isdir(scene_dir):
+        raise DataError(
+            f"scene directory {scene_dir!r} not found: download the NeRF synthetic scenes "
+            f"(python data/nerf_synthetic/prepare.py lego) or put lego there by hand "
+            f"(data/README.md explains the layouts), or try --scene_dir builtin"
+        )
+    found = [name for name, files in LAYOUTS.items() if any(os.path.isfile(os.path.join(scene_dir, f)) for f in files)]
+    if not found:
+        looked = " or ".join(f"{files[0]} ({name})" for name, files in LAYOUTS.items())
+        empty = "is empty" if not os.listdir(scene_dir) else "holds no scene"
+        raise DataError(f"scene directory {scene_dir!r} {empty}: looked for {looked}")
+    return found[0]
+
+
+def resize(x, camera, width):
+    """Images x [N, H, W, C] (torch) area-downsampled to `width` (its height in proportion), and the
+    camera (height, width, (fx, fy), (cx, cy)) scaled with them: the angles hold at any size. Images
+    already `width` wide are left untouched."""
+    height, w = x.shape[1:3]
+    if width > w:
+        raise DataError(f"res={width} is larger than the images' width {w}: no upsampling")
+    if width != w:
+        x = F.interpolate(x.permute(0, 3, 1, 2), size=(round(height * width / w), width), mode="area")
+        x = x.permute(0, 2, 3, 1).contiguous()
+    sx, sy = width / w, x.shape[1] / height
+    (fx, fy), (cx, cy) = camera[2:]
+    return x, (x.shape[1], width, (fx * sx, fy * sy), (cx * sx, cy * sy))
 
 
 class DataError(Exception):

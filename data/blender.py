@@ -15,24 +15,15 @@ import sys
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 if __package__ in (None, ""):  # run as a script: the project root holds the data package
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from data import DataError, read_rgba  # noqa: E402
+from data import DataError, layout, read_rgba, resize  # noqa: E402
 
 
 def read_transforms(scene_dir, split):
     """transforms_<split>.json as a dict with a non-empty list of frames, and its path."""
-    if not os.path.isdir(scene_dir):
-        raise DataError(
-            f"scene directory {scene_dir!r} not found: download the NeRF synthetic scenes "
-            f"(python data/nerf_synthetic/prepare.py lego) or put lego there by hand "
-            f"(data/README.md explains the layout), or try --scene_dir builtin"
-        )
     path = os.path.join(scene_dir, f"transforms_{split}.json")
-    if not os.listdir(scene_dir):
-        raise DataError(f"scene directory {scene_dir!r} is empty: {path} not found")
     if not os.path.isfile(path):
         raise DataError(f"{path} not found: a Blender scene needs transforms_{{train,val,test}}.json")
     try:
@@ -165,26 +156,16 @@ def load(scene_dir, split, res, background, skip=1):
     [N, 4, 4], (height, width, (fx, fy), (cx, cy)) and depths [N, H, W] or None."""
     scene = read_split(scene_dir, split, skip)
     rgba = torch.from_numpy(scene["rgba"])
-    height, width = rgba.shape[1:3]
-    if res > width:
-        raise DataError(f"res={res} is larger than the images' width {width} in {scene_dir}: no upsampling")
     a = rgba[..., 3:]
     x = torch.cat([rgba[..., :3] * a + background * (1.0 - a), a], -1)
     if scene["depths"] is not None:
         x = torch.cat([x, torch.from_numpy(scene["depths"])[..., None] * a], -1)
-    if res != width:
-        x = F.interpolate(x.permute(0, 3, 1, 2), size=(round(height * res / width), res), mode="area").permute(
-            0, 2, 3, 1
-        )
+    try:
+        x, camera = resize(x, (*rgba.shape[1:3], scene["focal"], scene["center"]), res)
+    except DataError as e:
+        raise DataError(f"{e} in {scene_dir}") from None
     alpha = x[..., 3].contiguous()
     depths = (x[..., 4] / alpha.clamp(min=1e-6) * (alpha > 0)).contiguous() if x.shape[-1] > 4 else None
-    sx, sy = res / width, x.shape[1] / height
-    camera = (
-        x.shape[1],
-        res,
-        (scene["focal"][0] * sx, scene["focal"][1] * sy),
-        (scene["center"][0] * sx, scene["center"][1] * sy),
-    )
     return x[..., :3].contiguous(), alpha, torch.from_numpy(scene["poses"]), camera, depths
 
 
@@ -193,6 +174,7 @@ def main(argv=None):
     p.add_argument("scene_dir")
     args = p.parse_args(argv)
     try:
+        layout(args.scene_dir)
         for split in ("train", "val", "test"):
             s = read_split(args.scene_dir, split)
             n, h, w = s["rgba"].shape[:3]

@@ -100,6 +100,7 @@ def work(mode, out, scene):
     for sampler in ("uniform", "occupancy") if mode == "step" else ("occupancy",):
         cfg = step_config(scene, out, sampler)
         run = ns.Run(cfg)
+        cfg = run.cfg  # with what the scene decided
         if mode == "grid":
             for it in range(cfg.occ_warmup, cfg.occ_warmup + 5 * cfg.occ_every, cfg.occ_every):
                 ns.update_grid(run.grid, run.model["fine"].density, it, cfg)

@@ -23,10 +23,10 @@ def test_parse_args_types_every_config_field_kind():
 BAD_SETTINGS = [  # the arguments after `train`, and what the error line says
     (["--bogus", "1"], "--bogus"), (["--res", "abc"], "--res"), (["--white_bkgd", "maybe"], "--white_bkgd"),
     (["--lr"], "--lr"), (["--near", "6", "--far", "2"], "near"), (["--near", "4", "--far", "4"], "near"),
-    (["--near", "0"], "near"), (["--N_coarse", "0"], "N_coarse"), (["--N_coarse", "2"], "N_coarse"),
+    (["--near", "-1"], "near"), (["--N_coarse", "0"], "N_coarse"), (["--N_coarse", "2"], "N_coarse"),
     (["--N_fine", "0"], "N_fine"), (["--N_fine", "-1"], "N_fine"), (["--D", "4", "--skip", "3"], "skip"),
     (["--W_coarse", "1"], "W_coarse"), (["--sampler", "grid"], "sampler must be occupancy or uniform, got 'grid'"),
-    (["--bound", "0"], "bound"), (["--occ_res", "0"], "occ_res"), (["--occ_every", "0"], "occ_every"),
+    (["--bound", "-1"], "bound"), (["--occ_res", "0"], "occ_res"), (["--occ_every", "0"], "occ_every"),
     (["--occ_decay", "1.5"], "occ_decay"), (["--occ_thresh", "-0.1"], "occ_thresh"), (["--T_min", "1"], "T_min"),
     # values that would exhaust memory, refused before anything is allocated
     (["--occ_res", "100000"], "occ_res must be in"), (["--W", "1000000"], "W must be in"),

@@ -14,47 +14,47 @@ import pytest
 import torch
 
 import nerf_single as ns
-from conftest import cli_flags, snapshot, tiny_config, user_error, write_scene
+from conftest import cli_flags, load_blender, snapshot, tiny_config, user_error, write_scene
 
 
 def test_loader_composites_on_white_and_keeps_size(tmp_path):
     imgs = write_scene(tmp_path, n=2, H=8, W=8, camera_angle_x=0.9)
-    v = ns.load_blender(str(tmp_path), "train", 8, white_bkgd=True)
+    v = load_blender(str(tmp_path), "train", 8, white_bkgd=True)
     rgba = np.stack(imgs["train"]).astype(np.float32) / 255
     want = rgba[..., :3] * rgba[..., 3:] + (1 - rgba[..., 3:])
     np.testing.assert_allclose(v.images.numpy(), want, atol=1e-6)
     np.testing.assert_allclose(v.alphas.numpy(), rgba[..., 3], atol=1e-6)
     assert v.camera.focal == pytest.approx((0.5 * 8 / math.tan(0.45),) * 2)
     assert v.camera.center == (4.0, 4.0)
-    black = ns.load_blender(str(tmp_path), "train", 8, white_bkgd=False)
+    black = load_blender(str(tmp_path), "train", 8, white_bkgd=False)
     np.testing.assert_allclose(black.images.numpy(), rgba[..., :3] * rgba[..., 3:], atol=1e-6)
 
 
 def test_loader_area_downsamples_and_scales_focal(tmp_path):
     imgs = write_scene(tmp_path, n=2, H=8, W=8, camera_angle_x=0.9)
-    v = ns.load_blender(str(tmp_path), "train", 4)
+    v = load_blender(str(tmp_path), "train", 4)
     rgba = np.stack(imgs["train"]).astype(np.float32) / 255
     comp = rgba[..., :3] * rgba[..., 3:] + (1 - rgba[..., 3:])
     want = comp.reshape(2, 4, 2, 4, 2, 3).mean((2, 4))  # 2x2 box average
     np.testing.assert_allclose(v.images.numpy(), want, atol=1e-5)
-    full = ns.load_blender(str(tmp_path), "train", 8)
+    full = load_blender(str(tmp_path), "train", 8)
     assert v.camera.focal[0] == pytest.approx(full.camera.focal[0] / 2)
     assert (v.camera.height, v.camera.width) == (4, 4)
     with pytest.raises(ns.UserError, match="larger"):
-        ns.load_blender(str(tmp_path), "train", 16)
+        load_blender(str(tmp_path), "train", 16)
 
 
 def test_loader_testskip(tmp_path):
     write_scene(tmp_path, n=6)
-    v = ns.load_blender(str(tmp_path), "test", 8, skip=4)
-    full = ns.load_blender(str(tmp_path), "test", 8)
+    v = load_blender(str(tmp_path), "test", 8, skip=4)
+    full = load_blender(str(tmp_path), "test", 8)
     assert len(v.poses) == 2
     assert torch.equal(v.poses[1], full.poses[4])
 
 
 def test_loader_missing_scene_says_how_to_get_it(tmp_path):
     with pytest.raises(ns.UserError, match="data/README.md"):
-        ns.load_blender(str(tmp_path / "nope"), "train", 8)
+        load_blender(str(tmp_path / "nope"), "train", 8)
 
 
 def write_png(path, a):
@@ -82,7 +82,7 @@ def test_grey_rgb_and_16_bit_images_are_read_correctly(tmp_path):
     write_png(tmp_path / "train" / "r_1.png", grey16)  # 16-bit grey
     write_png(tmp_path / "train" / "r_2.png", imgs["train"][2][..., :3])  # RGB, no alpha
     write_png(tmp_path / "train" / "r_3.png", imgs["train"][3][..., [0, 3]])  # grey + alpha
-    v = ns.load_blender(str(tmp_path), "train", 8, white_bkgd=True)
+    v = load_blender(str(tmp_path), "train", 8, white_bkgd=True)
     x = rgba16 / 65535.0
     np.testing.assert_allclose(
         v.images[0].numpy(), x[..., :3] * x[..., 3:] + 1 - x[..., 3:], atol=2.01 / 255
@@ -105,15 +105,15 @@ def test_instant_ngp_intrinsics_are_used(tmp_path):
     del meta["camera_angle_x"]
     meta.update(fl_x=7.0, fl_y=9.0, cx=3.25, cy=2.5, w=8, h=6)
     json.dump(meta, open(p, "w"))
-    v = ns.load_blender(str(tmp_path), "train", 8)
+    v = load_blender(str(tmp_path), "train", 8)
     assert v.camera == ns.Camera(6, 8, (7.0, 9.0), (3.25, 2.5))
-    half = ns.load_blender(str(tmp_path), "train", 4)
+    half = load_blender(str(tmp_path), "train", 4)
     assert half.camera.focal == (3.5, 4.5) and half.camera.center == (3.25 / 2, 1.25)
     meta.pop("fl_y")  # one focal length: square pixels
     json.dump(meta, open(p, "w"))
-    assert ns.load_blender(str(tmp_path), "train", 8).camera.focal == (7.0, 7.0)
+    assert load_blender(str(tmp_path), "train", 8).camera.focal == (7.0, 7.0)
     write_scene(tmp_path / "blender", n=1, H=6, W=8, camera_angle_x=0.9, splits=("train",))
-    v = ns.load_blender(str(tmp_path / "blender"), "train", 8)
+    v = load_blender(str(tmp_path / "blender"), "train", 8)
     assert v.camera.focal == pytest.approx((4 / math.tan(0.45),) * 2) and v.camera.center == (4.0, 3.0)
 
 

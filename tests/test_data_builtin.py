@@ -9,6 +9,7 @@ import pytest
 import torch
 
 import nerf_single as ns
+from conftest import load_blender
 from data.builtin import prepare as builtin
 
 
@@ -42,7 +43,7 @@ def test_builtin_scene_is_deterministic_and_exact(tmp_path):
     meta, other = (json.load(open(os.path.join(s, "transforms_train.json"))) for s in (a, c))
     assert meta["camera_angle_x"] == 0.6911 and len(meta["frames"]) == 3
     assert meta["frames"][0]["transform_matrix"] != other["frames"][0]["transform_matrix"]
-    v = ns.load_blender(a, "train", 24)
+    v = load_blender(a, "train", 24)
     assert set(np.unique(v.alphas.numpy())) == {0.0, 1.0}  # one ray per pixel centre
     assert torch.all((v.depths == 0) == (v.alphas == 0))
     hit = v.depths[v.alphas > 0]
@@ -55,7 +56,7 @@ def test_builtin_scene_is_deterministic_and_exact(tmp_path):
 def test_rays_of_a_non_square_off_centre_scene_hit_the_shapes_at_the_gt_depth(tmp_path):
     W, H, cx, cy = 40, 26, 23.0, 10.5
     root = builtin.write_scene(str(tmp_path / "s"), W, height=H, center=(cx, cy), splits={"train": 2})
-    v = ns.load_blender(root, "train", W)
+    v = load_blender(root, "train", W)
     assert (v.camera.height, v.camera.width) == (H, W) and v.camera.center == (cx, cy)
     meta = json.load(open(os.path.join(root, "transforms_train.json")))
     assert v.camera.focal == (meta["fl_x"], meta["fl_y"])
@@ -74,7 +75,7 @@ def test_rays_of_a_non_square_off_centre_scene_hit_the_shapes_at_the_gt_depth(tm
         at = rays_o[grazing].double() + rays_d[grazing].double() * v.depths[k][grazing].double()[:, None]
         assert (scene_sdf(at).abs() < 1e-4).all()
     # downsampled 2x: each pixel's ray is the mean of its four, its depth their alpha-weighted mean
-    half = ns.load_blender(root, "train", W // 2)
+    half = load_blender(root, "train", W // 2)
     assert half.camera.center == (cx / 2, cy / 2)
     _, d_half = ns.get_rays(H // 2, W // 2, half.camera.focal, half.poses[0], half.camera.center)
     _, d_full = ns.get_rays(H, W, v.camera.focal, v.poses[0], v.camera.center)
@@ -99,12 +100,12 @@ def test_builtin_is_written_once_and_atomically(tmp_path, monkeypatch):
 
     monkeypatch.setattr(prepare, "write_scene", crash)
     with pytest.raises(KeyboardInterrupt):
-        ns.load_blender("builtin", "train", 16)
+        load_blender("builtin", "train", 16)
     assert os.listdir(tmp_path / "data" / "builtin") == []  # no scene that looks complete
     monkeypatch.setattr(prepare, "write_scene", real)
-    v = ns.load_blender("builtin", "train", 16)
+    v = load_blender("builtin", "train", 16)
     assert len(v.poses) == prepare.SPLITS["train"] and v.depths is not None
     stamp = os.path.getmtime(tmp_path / "data" / "builtin" / "16" / "train" / "r_0.png")
-    ns.load_blender("builtin", "test", 16)
+    load_blender("builtin", "test", 16)
     assert os.path.getmtime(tmp_path / "data" / "builtin" / "16" / "train" / "r_0.png") == stamp
     assert os.listdir(tmp_path / "data" / "builtin") == ["16"]

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 import nerf_single as ns
-from conftest import tiny_config, write_scene
+from conftest import load_blender, tiny_config, write_scene
 from data.nerf_synthetic import prepare
 
 TRIES = prepare.TRIES
@@ -123,7 +123,7 @@ def test_download_resumes_verifies_extracts_the_scene_alone_and_it_trains(
     ckpt = torch.load(os.path.join(run, "latest.pt"), weights_only=True)
     assert ckpt["iter"] == 6
     torch.testing.assert_close(
-        ns.load_blender("data/nerf_synthetic/lego", "train", 8).images, ns.load_blender(str(lego), "train", 8).images
+        load_blender("data/nerf_synthetic/lego", "train", 8).images, load_blender(str(lego), "train", 8).images
     )
     # again: the scene is there, nothing is fetched
     rc, _ = download(capsys, server.url)

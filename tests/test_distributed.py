@@ -56,6 +56,7 @@ def single_process_step(scene, out, sampler, monkeypatch, empty=False):
     deterministic_samples()
     cfg = step_config(scene, out, sampler)
     run = ns.Run(cfg)
+    cfg = run.cfg  # with what the scene decided
     if run.grid is not None:
         run.grid.occupied = fixed_grid(cfg)
     torch.manual_seed(123)

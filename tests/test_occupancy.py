@@ -10,14 +10,14 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import nerf_single as ns
-from conftest import occ_config
+from conftest import occ_config, scene_config
 
 INF = math.inf
 
 
 def render(coarse, fine, rays_o, rays_d, N_coarse, N_fine, grid, training=False, **settings):
     """render_batch with these networks and settings: the occupancy sampler where grid is given."""
-    cfg = ns.Config(N_coarse=N_coarse, N_fine=N_fine, sampler="occupancy" if grid else "uniform", **settings)
+    cfg = scene_config(N_coarse=N_coarse, N_fine=N_fine, sampler="occupancy" if grid else "uniform", **settings)
     return ns.render_batch({"coarse": coarse, "fine": fine}, rays_o, rays_d, cfg, grid, training)
 
 
@@ -224,7 +224,7 @@ def test_grid_state_dict_round_trip_and_mismatch(tmp_path):
 
 
 def test_update_grid_measures_every_cell_first_then_random_and_occupied_ones():
-    cfg = ns.Config(occ_res=16, occ_warmup=4)
+    cfg = scene_config(occ_res=16, occ_warmup=4)
     n = cfg.occ_res**3
     measured = []
 
@@ -249,7 +249,7 @@ def test_update_grid_measures_every_cell_first_then_random_and_occupied_ones():
 def test_without_a_warm_up_the_first_update_still_measures_every_cell():
     """occ_warmup 0: the first update (at occ_every) is the full sweep, not a sample of 1/64
     that would leave every other cell empty."""
-    cfg = ns.Config(occ_res=8, occ_warmup=0, occ_every=4)
+    cfg = scene_config(occ_res=8, occ_warmup=0, occ_every=4)
     grid, measured = ns.OccupancyGrid(cfg.bound, cfg.occ_res, "cpu"), []
 
     def ball(x):
@@ -396,7 +396,7 @@ def test_occupancy_render_agrees_with_the_uniform_render_and_the_closed_form():
         return ball_sigma(x, 0.6, 100.0)
 
     rays_o, rays_d = camera_rays(24, 24, focal=30.0)
-    cfg = ns.Config(N_coarse=64, N_fine=128, sampler="occupancy", occ_res=64)
+    cfg = scene_config(N_coarse=64, N_fine=128, sampler="occupancy", occ_res=64)
     grid = ball_grid(ball, res=cfg.occ_res, updates=4)
     assert 0.01 < grid.occupied.float().mean() < 0.1
     renders, counts = {}, {}

@@ -90,3 +90,39 @@ def test_pose_spherical_reproduces_the_lego_test_cameras():
         assert r == pytest.approx(4.0311, abs=1e-3)
         azimuth, elevation = math.degrees(math.atan2(t[1], t[0])), math.degrees(math.asin(t[2] / r))
         torch.testing.assert_close(ns.pose_spherical(90 - azimuth, -elevation, r).double(), P, atol=1e-5, rtol=0)
+
+
+def ndc_of_points(p, focal, width, height, near=1.0):
+    """The projection of Appendix C written out: world points [N, 3] (z < 0) to NDC."""
+    ax, ay = 2 * focal[0] / width, 2 * focal[1] / height
+    return torch.stack([-ax * p[:, 0] / p[:, 2], -ay * p[:, 1] / p[:, 2], 1 + 2 * near / p[:, 2]], -1)
+
+
+def world_of_ndc(q, focal, width, height, near=1.0):
+    ax, ay = 2 * focal[0] / width, 2 * focal[1] / height
+    z = 2 * near / (q[:, 2] - 1)
+    return torch.stack([-q[:, 0] * z / ax, -q[:, 1] * z / ay, z], -1)
+
+
+def test_ndc_rays_are_the_projection_of_their_world_rays():
+    """Closed forms of NDC (Appendix C): the NDC ray through a world ray's points is their projection,
+    a straight line; t' runs 0 at the near plane (z' = -1) to 1 at infinity (z' = 1), in depth
+    order, t' = 1 - near / depth; and points of the NDC ray, mapped back, lie on the world ray."""
+    focal, width, height = (30.0, 36.0), 40, 30
+    g = torch.Generator().manual_seed(0)
+    rays_o = torch.cat([torch.rand(5, 2, generator=g, dtype=torch.float64) - 0.5, torch.zeros(5, 1)], -1)
+    rays_d = torch.cat([0.6 * torch.rand(5, 2, generator=g, dtype=torch.float64) - 0.3, -torch.ones(5, 1)], -1)
+    o, d = ns.ndc_rays(rays_o, rays_d, focal, width, height)
+    for k in range(5):
+        depths = torch.tensor([1.0, 1.5, 3.0, 10.0, 1e3], dtype=torch.float64)  # along -z: the ray's own t
+        world = rays_o[k] + depths[:, None] * rays_d[k]
+        q = ndc_of_points(world, focal, width, height)
+        t = 1 - 1.0 / depths  # the near plane at depth 1
+        torch.testing.assert_close(o[k] + t[:, None] * d[k], q)  # the projected points lie on the NDC ray
+        assert q[0, 2].item() == pytest.approx(-1.0) and (o[k] + d[k])[2].item() == pytest.approx(1.0)
+        assert (torch.diff(t) > 0).all() and (torch.diff(q[:, 2]) > 0).all()  # depth order kept
+        back = world_of_ndc(
+            o[k] + torch.linspace(0, 0.99, 7, dtype=torch.float64)[:, None] * d[k], focal, width, height
+        )
+        off_ray = torch.linalg.cross(back - rays_o[k], rays_d[k].expand_as(back)).norm(dim=-1) / rays_d[k].norm()
+        assert off_ray.max() < 1e-9

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import nerf_single as ns
-from conftest import PRECISIONS
+from conftest import PRECISIONS, scene_config
 
 
 def render(raw, z, d, white_bkgd=False):
@@ -238,7 +238,7 @@ def test_mixed_precision_render_agrees_with_fp32(precision):
     """One set of weights (random, scaled up so the scene has structure) rendered under each
     autocast against its fp32 render: PSNR > 40 dB for bf16, > 50 dB for fp16."""
     device, dtype = precision
-    cfg = ns.Config(W=32, D=4, skip=1, L_pos=10, L_dir=4, N_coarse=16, N_fine=16)
+    cfg = scene_config(W=32, D=4, skip=1, L_pos=10, L_dir=4, N_coarse=16, N_fine=16)
     torch.manual_seed(0)
     model = ns.make_model(cfg).to(device)
     with torch.no_grad():

@@ -24,6 +24,7 @@ import nerf_single as ns
 from conftest import (
     ROOT,
     cli_flags,
+    load_blender,
     occ_config,
     snapshot,
     tiny_config,
@@ -100,7 +101,7 @@ def test_eval_matches_its_pngs_and_render_writes_frames(tmp_path):
     out_dir = tmp_path / "out" / "run" / "eval_000020"
     saved = json.load(open(out_dir / "results.json"))
     assert saved["psnr"] == pytest.approx(r["psnr"])
-    gt = ns.load_blender(str(tmp_path / "scene"), "test", 8, skip=2).images
+    gt = load_blender(str(tmp_path / "scene"), "test", 8, skip=2).images
     recomputed = []
     for k, view in enumerate(saved["views"]):
         side = imageio.imread(out_dir / f"r_{view['view']:03d}.png").astype(np.float32) / 255
@@ -125,7 +126,7 @@ def test_render_writes_each_orbit_frame_as_its_camera_sees_it(tmp_path):
     ckpt = str(tmp_path / "out" / "run" / "latest.pt")
     frames = np.stack(imageio.mimread(ns.run_render(ckpt, {}, n_frames=4, fps=10))).astype(np.float32) / 255
     r = ns.restore(ckpt)
-    camera = ns.load_blender(str(tmp_path / "scene"), "test", 8).camera
+    camera = load_blender(str(tmp_path / "scene"), "test", 8).camera
     want = np.stack([ns.render_image(r.model, camera, ns.pose_spherical(theta, -30.0, 4.0), r.cfg, r.dtype)[0].numpy()
                      for theta in (-180.0, -90.0, 0.0, 90.0)])  # fmt: skip
     assert frames.shape == want.shape == (4, 8, 8, 3)
@@ -141,12 +142,12 @@ def test_eval_and_render_from_an_occupancy_checkpoint(builtin_root, tmp_path):
     restored, ckpt = ns.restore(path), torch.load(path, weights_only=True)
     cfg, grid = restored.cfg, restored.grid
     assert torch.equal(grid.occupied, ckpt["grid"]["occupied"]) and not grid.occupied.all()
-    views = ns.load_blender(builtin_root, "test", 8, skip=cfg.testskip)
+    views = load_blender(builtin_root, "test", 8, skip=cfg.testskip)
     again = ns.evaluate(restored.model, views, cfg, None, grid=grid)
     assert r["psnr"] == pytest.approx(again["psnr"], abs=1e-6) and math.isfinite(r["psnr"])
     assert "depth_mae" in r
     frames = ns.run_render(path, {}, n_frames=2, fps=5)
-    assert frames.endswith("orbit_000008.mp4") and len(imageio.mimread(frames)) == 2
+    assert frames.endswith("render_000008.mp4") and len(imageio.mimread(frames)) == 2
     with pytest.raises(ns.UserError, match="occupancy grid"):
         ns.run_eval(path, {"occ_res": 4})
     del ckpt["grid"]
@@ -184,7 +185,7 @@ def test_the_readme_commands_on_the_built_in_scene(tmp_path, monkeypatch, capsys
 
     run = ns.restore(str(ckpt))
     cfg, model = run.cfg, run.model
-    views = ns.load_blender(str(tmp_path / "data" / "builtin" / "32"), "test", 32, skip=cfg.testskip)
+    views = load_blender(str(tmp_path / "data" / "builtin" / "32"), "test", 32, skip=cfg.testskip)
     torch.manual_seed(0)
     untrained = ns.evaluate(ns.make_model(cfg), views, cfg, None)
     background = ns.psnr(torch.ones_like(views.images), views.images)
@@ -199,7 +200,7 @@ def test_the_readme_commands_on_the_built_in_scene(tmp_path, monkeypatch, capsys
     assert r["depth_mae"] == pytest.approx(np.mean(errs), rel=1e-4)
 
     assert ns.main(["render", "--checkpoint", str(ckpt), "--n_frames", "3"]) == 0
-    frames = imageio.mimread(tmp_path / "checkpoints" / "builtin" / "orbit_000400.mp4")
+    frames = imageio.mimread(tmp_path / "checkpoints" / "builtin" / "render_000400.mp4")
     assert len(frames) == 3 and frames[0].shape == (32, 32, 3)
     assert np.std(np.stack(frames).astype(np.float32)) > 10
 
@@ -220,9 +221,9 @@ def test_depth_error_is_reported_only_where_there_is_ground_truth(tmp_path):
     cfg = tiny_config(root, tmp_path / "out", testskip=1)
     torch.manual_seed(0)
     model = ns.make_model(cfg)
-    plain = ns.load_blender(str(tmp_path / "plain"), "test", 8)
+    plain = load_blender(str(tmp_path / "plain"), "test", 8)
     assert plain.depths is None and "depth_mae" not in ns.evaluate(model, plain, cfg, None)
-    views = ns.load_blender(root, "test", 8)
+    views = load_blender(root, "test", 8)
     r = ns.evaluate(model, views, cfg, None)
     assert r["depth_mae"] == pytest.approx(np.mean([v["depth_mae"] for v in r["views"]]))
     assert r["depth_mae"] > 0

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import nerf_single as ns
-from conftest import PRECISIONS
+from conftest import PRECISIONS, scene_config
 
 
 def piecewise_cdf(bins, weights):
@@ -201,7 +201,7 @@ def test_training_draws_a_stratified_sample_in_each_bin_and_rendering_takes_the_
             return torch.zeros(*x.shape[:-1], 4)
 
     rays_o, rays_d = torch.tensor([[0.0, 0.0, 6.0]] * 64), torch.tensor([[0.0, 0.0, -1.0]] * 64)
-    cfg = ns.Config(N_coarse=8, N_fine=4, sampler="uniform")
+    cfg = scene_config(N_coarse=8, N_fine=4, sampler="uniform")
     torch.manual_seed(0)
     for training in (True, True, False):
         ns.render_batch({"coarse": Recorder(), "fine": Recorder()}, rays_o, rays_d, cfg, training=training)

@@ -6,39 +6,22 @@ import pytest
 import torch
 
 import nerf_single as ns
-from conftest import LEGO, needs_lego
+from conftest import LEGO, load_blender, needs_lego, scene_config
 
 
 def lego_config(out_dir, precision):
-    return ns.Config(
-        scene_dir=LEGO,
-        out_dir=str(out_dir),
-        res=25,
-        W=64,
-        D=4,
-        skip=2,
-        N_coarse=16,
-        N_fine=16,
-        batch_rays=512,
-        n_iters=400,
-        warmup_iters=50,
-        precrop_iters=0,
-        testskip=20,
-        i_print=100,
-        i_test=10_000,
-        i_video=10_000,
-        i_save=10_000,
-        device="cpu",
-        precision=precision,
-        sampler="uniform",
-    )
+    settings = "res=25 W=64 D=4 skip=2 N_coarse=16 N_fine=16 batch_rays=512 n_iters=400 warmup_iters=50 precrop_iters=0"
+    settings = {k: int(v) for k, v in (kv.split("=") for kv in settings.split())}
+    run = dict(testskip=20, i_print=100, i_test=10_000, i_video=10_000, i_save=10_000)
+    return scene_config(scene_dir=LEGO, out_dir=str(out_dir), device="cpu", precision=precision, sampler="uniform",
+                        **settings, **run)  # fmt: skip
 
 
 @pytest.fixture(scope="module")
 def lego_runs(tmp_path_factory):
     """The same run (seed, rays, network) trained in bf16 and in fp32, both evaluated in bf16
     and the fp32 one also in fp32."""
-    test_views = ns.load_blender(LEGO, "test", 25, skip=20)
+    test_views = load_blender(LEGO, "test", 25, skip=20)
     runs = {"test_views": test_views}
     for precision in ("bf16", "fp32"):
         cfg = lego_config(tmp_path_factory.mktemp(precision), precision)

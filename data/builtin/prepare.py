@@ -11,6 +11,13 @@ the hit's t along that ray's direction d, whose component along the viewing axis
 where alpha is 0): the z-depth that volume rendering estimates. The cameras are written
 here from their definition (a pinhole looking at the origin, OpenGL axes), not taken from
 nerf_single.py, so the scene checks the renderer's cameras rather than repeating them.
+
+    python data/builtin/prepare.py --kind forward --res 64   # data/builtin/forward-64, LLFF layout
+
+The forward-facing scene (write_forward_scene) puts the same shapes before a textured floor
+and wall, so that every pixel is opaque, as in a photograph, and sees them from cameras on a
+small plane, as a hand-held capture does: in the LLFF layout (data/llff.py reads it) or, with
+the same cameras and images, in this Blender layout, so that the two readers can be compared.
 """
 
 import argparse
@@ -38,6 +45,14 @@ LIGHT = (0.4, -0.3, 0.85)
 SPLITS = {"train": 100, "val": 40, "test": 40}
 CAMERA_ANGLE_X = 0.6911  # lego's
 RADIUS = 4.0
+# the forward-facing scene: the same shapes before a floor and a wall that fill every view
+# (opaque, like a photograph), seen by cameras on a plane, all looking at the origin
+BACKDROP = [  # min corner, max corner, look
+    ((-8.0, -8.0, -1.3), (8.0, 3.0, -0.96), "backdrop"),  # the floor, just under the tiles
+    ((-8.0, 3.0, -1.3), (8.0, 3.4, 8.0), "backdrop"),  # the wall behind the shapes
+]
+FORWARD_EYE = (1.2, -3.6, 1.6)  # the cameras' plane passes through here, about RADIUS from the origin
+FORWARD_SPREAD = 0.6  # camera offsets within +-this in the plane's right and up axes
 
 
 def look_at(eye):
@@ -115,6 +130,11 @@ def shade(look, p, n, d):
         base = two(torch.sin(2 * math.pi * p[:, 2] / 0.2) > 0, (0.85, 0.15, 0.15), (0.95, 0.85, 0.3))
     elif look == "pole":
         base = torch.tensor((0.12, 0.12, 0.15), dtype=p.dtype).expand_as(p)
+    elif look == "backdrop":  # smooth blotches, coarse enough to be seen at 64 px: (x, y + z) maps floor and wall
+        w = 0.5 + 0.5 * torch.sin(2 * math.pi * p[:, 0] / 0.9) * torch.sin(2 * math.pi * (p[:, 1] + p[:, 2]) / 0.7)
+        base = torch.tensor((0.6, 0.52, 0.42), dtype=p.dtype) * w[:, None] + torch.tensor(
+            (0.2, 0.28, 0.38), dtype=p.dtype
+        ) * (1 - w[:, None])
     else:  # glossy
         base = torch.tensor((0.15, 0.3, 0.85), dtype=p.dtype).expand_as(p)
     rgb = base * diffuse
@@ -125,10 +145,11 @@ def shade(look, p, n, d):
     return rgb.clamp(0, 1)
 
 
-def cast(rays_o, rays_d):
-    """Nearest hit among the shapes: (t [R], rgb [R, 3], hit [R]), in float64."""
-    shapes = [(hit_sphere(rays_o, rays_d, c, r), look) for c, r, look in SPHERES] + [
-        (hit_box(rays_o, rays_d, lo, hi), look) for lo, hi, look in BOXES
+def cast(rays_o, rays_d, spheres=None, boxes=None):
+    """Nearest hit among the shapes (SPHERES and BOXES unless given): (t [R], rgb [R, 3],
+    hit [R]), in float64."""
+    shapes = [(hit_sphere(rays_o, rays_d, c, r), look) for c, r, look in (SPHERES if spheres is None else spheres)] + [
+        (hit_box(rays_o, rays_d, lo, hi), look) for lo, hi, look in (BOXES if boxes is None else boxes)
     ]
     t, nearest = torch.stack([t for (t, _), _ in shapes]).min(0)
     hit = torch.isfinite(t)
@@ -181,16 +202,112 @@ def write_scene(root, width=100, height=None, center=None, seed=0, splits=None):
     return root
 
 
-def prepare(res, data_dir="data"):
-    """The scene at width res in data_dir/builtin/<res>, written if it is not there yet: into
-    a temporary folder that is then renamed, so a crash never leaves a scene that looks
-    complete. Returns its folder."""
-    root = os.path.join(data_dir, "builtin", str(res))
+def forward_cameras(n_views=24, seed=0):
+    """Camera-to-world [n_views, 4, 4] (float64, OpenGL axes) of the forward-facing scene: one
+    per cell of a near-square grid on the plane through FORWARD_EYE that faces the origin,
+    row by row from the top left, jittered within its cell (drawn from `seed`) and within
+    FORWARD_SPREAD of FORWARD_EYE, each looking at the origin."""
+    base = look_at(FORWARD_EYE)
+    cols = math.ceil(math.sqrt(n_views))
+    rows = math.ceil(n_views / cols)
+    rng = np.random.default_rng(seed)
+    c2ws = []
+    for k in range(n_views):
+        row, col = divmod(k, cols)
+        # cell centres in [-1, 1], each moved by up to 0.6 of its half-width: never out of the grid
+        x = -1 + (2 * col + 1) / cols + rng.uniform(-0.6, 0.6) / cols
+        y = 1 - (2 * row + 1) / rows + rng.uniform(-0.6, 0.6) / rows
+        eye = base[:3, 3] + FORWARD_SPREAD * (x * base[:3, 0] + y * base[:3, 1])
+        c2ws.append(look_at(eye.tolist()))
+    return torch.stack(c2ws)
+
+
+def write_forward_scene(root, width=64, height=None, n_views=24, seed=0, layout="llff"):
+    """Write the forward-facing scene to root: forward_cameras(n_views, seed), lego's angle
+    along the width, the principal point at the centre; every pixel hits the shapes or the
+    backdrop. layout "llff": poses_bounds.npy (LLFF axes: down, right, back; h, w, f; near
+    and far = the least and greatest z-depth the view sees), images/view_<k>.png and
+    images_2/ at half size (area average of the 8-bit images, as a resize tool makes it).
+    layout "blender": the same images, transforms_<split>.json with fl_x, fl_y, cx, cy, w, h
+    and a depth_file_path per frame (depth/view_<k>.npy, z-depth), split as data/llff.py's
+    splits() splits the LLFF layout (test: k % 8 == 0, val: k % 8 == 4, train: the rest)."""
+    if layout not in ("llff", "blender"):
+        raise ValueError(f"layout must be 'llff' or 'blender', got {layout!r}")
+    height = height or width
+    f = 0.5 * width / math.tan(0.5 * CAMERA_ANGLE_X)
+    c2ws = forward_cameras(n_views, seed)
+    names = [f"view_{k:0{max(3, len(str(n_views - 1)))}d}" for k in range(n_views)]  # zero-padded: sorted = row order
+    imgs, depths = [], []
+    for c2w in c2ws:
+        t, rgb, hit = cast(*pinhole_rays(c2w, width, height, f, (width / 2, height / 2)), boxes=BOXES + BACKDROP)
+        if not hit.all():
+            raise RuntimeError("a ray of the forward-facing scene misses the backdrop: FORWARD_EYE or BACKDROP moved?")
+        imgs.append((rgb.reshape(height, width, 3).numpy() * 255 + 0.5).astype(np.uint8))
+        depths.append(t.reshape(height, width).numpy())
+    os.makedirs(os.path.join(root, "images"), exist_ok=True)
+    for name, img in zip(names, imgs):
+        imageio.imwrite(os.path.join(root, "images", name + ".png"), img)
+    if layout == "llff":
+        os.makedirs(os.path.join(root, "images_2"), exist_ok=True)
+        x = torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).double()
+        half = torch.nn.functional.interpolate(x, size=(round(height / 2), round(width / 2)), mode="area")
+        for name, img in zip(names, half.permute(0, 2, 3, 1).numpy()):
+            imageio.imwrite(os.path.join(root, "images_2", name + ".png"), (img + 0.5).astype(np.uint8))
+        rows = []
+        for c2w, depth in zip(c2ws.numpy(), depths):
+            R = c2w[:3, :3]
+            llff = np.stack([-R[:, 1], R[:, 0], R[:, 2]], 1)  # OpenGL (right, up, back) to (down, right, back)
+            pose = np.concatenate([llff, c2w[:3, 3:], np.array([[height], [width], [f]], dtype=np.float64)], 1)
+            rows.append(np.concatenate([pose.ravel(), [depth.min(), depth.max()]]))
+        np.save(os.path.join(root, "poses_bounds.npy"), np.stack(rows))
+    else:
+        os.makedirs(os.path.join(root, "depth"), exist_ok=True)
+        frames = {"train": [], "val": [], "test": []}
+        for k, (name, c2w, depth) in enumerate(zip(names, c2ws, depths)):
+            np.save(os.path.join(root, "depth", name + ".npy"), depth.astype(np.float32))
+            split = "test" if k % 8 == 0 else "val" if k % 8 == 4 else "train"
+            frames[split].append(
+                {
+                    "file_path": f"./images/{name}",
+                    "depth_file_path": f"./depth/{name}.npy",
+                    "transform_matrix": c2w.tolist(),
+                }
+            )
+        for split, fr in frames.items():
+            with open(os.path.join(root, f"transforms_{split}.json"), "w") as fh:
+                json.dump(
+                    {
+                        "camera_angle_x": CAMERA_ANGLE_X,
+                        "fl_x": f,
+                        "fl_y": f,
+                        "cx": width / 2,
+                        "cy": height / 2,
+                        "w": width,
+                        "h": height,
+                        "frames": fr,
+                    },
+                    fh,
+                    indent=1,
+                )
+    return root
+
+
+def prepare(res, data_dir="data", kind="blender"):
+    """The scene at width res, written if it is not there yet: kind "blender" (write_scene) in
+    data_dir/builtin/<res>, "forward" (write_forward_scene, LLFF layout) in
+    data_dir/builtin/forward-<res>. Written into a temporary folder that is then renamed, so a
+    crash never leaves a scene that looks complete. Returns its folder."""
+    if kind not in ("blender", "forward"):
+        raise ValueError(f"kind must be 'blender' or 'forward', got {kind!r}")
+    root = os.path.join(data_dir, "builtin", str(res) if kind == "blender" else f"forward-{res}")
     if not os.path.isdir(root):
         tmp = f"{root}.tmp{os.getpid()}"
-        print(f"writing the built-in scene to {root}")
+        print(f"writing the built-in {'forward-facing ' if kind == 'forward' else ''}scene to {root}")
         try:
-            write_scene(tmp, res)
+            if kind == "blender":
+                write_scene(tmp, res)
+            else:
+                write_forward_scene(tmp, res)
             os.rename(tmp, root)
         except OSError:
             if not os.path.isdir(root):  # another process may have renamed its copy first
@@ -203,11 +320,17 @@ def prepare(res, data_dir="data"):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--res", type=int, default=100, help="image width and height in pixels")
-    p.add_argument("--data_dir", default="data", help="the scene goes to DATA_DIR/builtin/RES")
+    p.add_argument("--data_dir", default="data", help="the scene goes to DATA_DIR/builtin/RES (forward-RES)")
+    p.add_argument(
+        "--kind",
+        choices=("blender", "forward"),
+        default="blender",
+        help="blender: the 360-degree scene; forward: forward-facing, in the LLFF layout",
+    )
     args = p.parse_args(argv)
     if not 1 <= args.res <= 4096:
         p.error(f"--res must be in 1..4096, got {args.res}")
-    prepare(args.res, args.data_dir)
+    prepare(args.res, args.data_dir, args.kind)
 
 
 if __name__ == "__main__":

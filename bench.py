@@ -44,7 +44,7 @@ CONFIGS = {  # name: Config overrides; every run also gets the scene, resolution
     "paper-occupancy": dict(sampler="occupancy", precision="bf16"),  # python nerf_single.py
 }
 DEFAULT = ["uniform-fp32", "uniform-bf16", "occupancy-bf16", "cpu"]
-RUN = dict(i_print=50, i_save=10**9, i_video=10**9, testskip=8, n_iters=10**7)
+RUN = dict(i_print=50, i_save=10**9, i_video=10**9, testskip=0, n_iters=10**7)  # testskip 0: the scene's
 
 
 def run_config(name, overrides, args):
@@ -65,10 +65,19 @@ def run_config(name, overrides, args):
     if os.path.exists(os.path.join(run, "latest.pt")):
         raise SystemExit(f"{run} holds a run already: give another --out")
     os.makedirs(run, exist_ok=True)
-    cmd = [sys.executable, os.path.join(HERE, "nerf_single.py"), "train", *flags(settings)]
-    print(f"== {name}: {' '.join(cmd[2:])}", flush=True)
-    with open(os.path.join(run, "train.log"), "w") as log:
-        subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=True)
+    ckpt, marks = os.path.join(run, "latest.pt"), []
+    for k, until in enumerate([m for m in args.marks if m < args.budget] + [args.budget]):
+        # a time mark: the run stops there, its test views are scored, and it resumes where it stopped (with its
+        # random states: the run after the mark is the one an unbroken run would have been)
+        resume = ["--resume", ckpt] if k else []
+        cmd = [sys.executable, os.path.join(HERE, "nerf_single.py"), "train", *resume, *flags(settings)]
+        cmd[cmd.index("--time_budget") + 1] = str(until)
+        print(f"== {name}: {' '.join(cmd[2:])}", flush=True)
+        with open(os.path.join(run, "train.log"), "a") as log:
+            subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=True)
+        if until < args.budget:
+            test = ns.run_eval(ckpt)
+            marks.append({"seconds": until, "iter": test["iter"], "test_psnr": test["psnr"], "test_ssim": test["ssim"]})
     records = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
     train = [r for r in records if "loss" in r]
     curve = [r for r in records if f"{args.holdout}_psnr" in r]
@@ -81,8 +90,8 @@ def run_config(name, overrides, args):
         "holdout": args.holdout,
         "curve": [[r["time"], r[f"{args.holdout}_psnr"]] for r in curve],
         "curve_iters": [[r["iter"], r[f"{args.holdout}_psnr"]] for r in curve],
+        "marks": marks,
     }
-    ckpt = os.path.join(run, "latest.pt")
     mem = subprocess.run([sys.executable, __file__, "--probe", ckpt], capture_output=True, text=True, check=True)
     result["peak_step_mem_mib_4096"] = float(mem.stdout.strip().splitlines()[-1])
     if not args.no_test:
@@ -183,7 +192,12 @@ def probe_cost(res, W, sampler, grid_from, scene_dir, device, steps=8):
     mem = (peak(run.device) - base_mem) / 2**20
     t0 = time.perf_counter()
     ns.render_image(
-        run.model, run.holdout_views.camera, run.holdout_views.poses[0].to(run.device), cfg, run.dtype, run.grid
+        run.model,
+        ns.view_camera(run.holdout_views.camera, 0),
+        run.holdout_views.poses[0].to(run.device),
+        cfg,
+        run.dtype,
+        run.grid,
     )
     return {
         "res": res,
@@ -337,6 +351,11 @@ def write_report(results, args):
             f"- {name}: {args.holdout} PSNR by training seconds: "
             + ", ".join(f"({t:.0f} s, {p:.2f})" for t, p in r["curve"])
         )
+        for m in r.get("marks", []):
+            lines.append(
+                f"- {name}: at {m['seconds']:.0f} s of training (iteration {m['iter']}), "
+                f"test PSNR {m['test_psnr']:.2f} dB"
+            )
     with open(os.path.join(args.out, "bench.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     print("\n".join(lines))
@@ -384,6 +403,9 @@ def main():
     p.add_argument("--configs", default=",".join(DEFAULT), help="comma-separated, from " + ",".join(CONFIGS))
     p.add_argument("--holdout", default="val", choices=("val", "test"), help="the views scored during training")
     p.add_argument("--no_test", action="store_true", help="leave out the final test scores (while choosing)")
+    p.add_argument(
+        "--marks", type=float, nargs="*", default=[], help="training seconds at which to score the test views"
+    )
     p.add_argument(
         "--set",
         nargs="+",

@@ -37,8 +37,10 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel as DDP
 from tqdm import tqdm
 
-from data import DataError, blender, layout, llff
+from data import DataError, scenes
 from data.builtin import prepare as builtin_scene
+from data.lens import undistort
+from data.scenes import view_camera
 
 
 # ----------------------------------------------------------------------------- Config
@@ -151,7 +153,7 @@ def check_config(cfg):
     for ok, msg in [
         (
             0 <= cfg.near and (cfg.far == 0 or cfg.near < cfg.far < math.inf),
-            f"need 0 <= near < far, got near={cfg.near} far={cfg.far}",
+            f"need 0 <= near < far, got {cfg.near}, {cfg.far}",
         ),
         (cfg.W_coarse != 1, "W_coarse must be 0 (the width W) or at least 2"),
         (0 <= cfg.skip < cfg.D - 1, f"skip must be a layer index below D-1={cfg.D - 1} (a layer follows it)"),
@@ -202,37 +204,33 @@ def sync(device):  # GPU time is read from the clock only once the queued work i
 
 
 # ----------------------------------------------------------------------------- rays
-def pixel_rays(i, j, focal, center, c2w):
-    """Rays r(t) = o + t d through pixel centres (column i, row j); OpenGL camera axes: d is 1 deep along -z."""
-    dirs = torch.stack([(i + 0.5 - center[0]) / focal[0], -(j + 0.5 - center[1]) / focal[1], -torch.ones_like(i)], -1)
+def pixel_rays(i, j, focal, center, c2w, dist=None):
+    """Rays r(t) = o + t d through pixel centres (column i, row j), each of its camera: focal (fx, fy),
+    center (cx, cy) in pixels ([..., 2] or one pair), c2w [..., 4, 4], and where a lens bends them the
+    distortion dist [..., 5] (undistort). OpenGL camera axes: d is 1 deep along -z."""
+    focal, center = (torch.as_tensor(v, dtype=torch.float32, device=c2w.device) for v in (focal, center))
+    x, y = (i + 0.5 - center[..., 0]) / focal[..., 0], (j + 0.5 - center[..., 1]) / focal[..., 1]
+    if dist is not None:
+        x, y = undistort(x, y, dist)
+    dirs = torch.stack([x, -y, -torch.ones_like(x)], -1)
     rays_d = (c2w[..., :3, :3] @ dirs[..., None])[..., 0]
     return c2w[..., :3, 3].expand_as(rays_d), rays_d
 
 
-def get_rays(height, width, focal, c2w, center=None):
+def get_rays(height, width, focal, c2w, center=None, dist=None):
     """All rays of one camera, [height, width, 3] each; `focal` is f or (fx, fy)."""
     focal = (focal, focal) if isinstance(focal, (int, float)) else focal
     rows, cols = (torch.arange(n, dtype=torch.float32, device=c2w.device) for n in (height, width))
     j, i = torch.meshgrid(rows, cols, indexing="ij")
-    return pixel_rays(i, j, focal, center or (width / 2, height / 2), c2w)
+    return pixel_rays(i, j, focal, (width / 2, height / 2) if center is None else center, c2w, dist)
 
 
-def pose_spherical(theta, phi, radius):
-    """Camera-to-world on a sphere of `radius` facing the origin; azimuth, elevation in degrees; z up."""
-    (ct, st), (cp, sp) = ((math.cos(math.radians(a)), math.sin(math.radians(a))) for a in (theta, phi))
-    trans = torch.tensor([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, radius], [0, 0, 0, 1]], dtype=torch.float32)
-    rot_phi = torch.tensor([[1, 0, 0, 0], [0, cp, -sp, 0], [0, sp, cp, 0], [0, 0, 0, 1]], dtype=torch.float32)
-    rot_theta = torch.tensor([[ct, 0, -st, 0], [0, 1, 0, 0], [st, 0, ct, 0], [0, 0, 0, 1]], dtype=torch.float32)
-    blender_axes = torch.tensor([[-1, 0, 0, 0], [0, 0, 1, 0], [0, 1, 0, 0], [0, 0, 0, 1]], dtype=torch.float32)
-    return blender_axes @ rot_theta @ rot_phi @ trans
-
-
-def ndc_rays(rays_o, rays_d, focal, width, height, near=1.0):
+def ndc_rays(rays_o, rays_d, scale, near=1.0):
     """Rays of a forward-facing scene in normalized device coordinates (paper, Appendix C). The camera's
     projection, looking down -z with focal (fx, fy) over a width x height image, maps a point (x, y, z)
     in front of it (z < 0) into the cube [-1, 1]^3, the plane z = -near to z' = -1, infinity to z' = 1:
 
-        (x', y', z') = (-a_x x / z, -a_y y / z, 1 + 2 near / z),   a_x = 2 fx / width, a_y = 2 fy / height
+        (x', y', z') = (-a_x x / z, -a_y y / z, 1 + 2 near / z),   scale (a_x, a_y) = (2 fx / width, 2 fy / height)
 
     A ray o + t d, first moved along itself to the near plane (o_z = -near), maps to the ray o' + t' d':
 
@@ -243,8 +241,7 @@ def ndc_rays(rays_o, rays_d, focal, width, height, near=1.0):
     linear in disparity: samples spread evenly in t' spend most of themselves near the camera, and the
     whole depth of an unbounded forward-facing scene fits in t' in [0, 1]."""
     o = rays_o + (-(near + rays_o[..., 2]) / rays_d[..., 2])[..., None] * rays_d
-    a_x, a_y = 2 * focal[0] / width, 2 * focal[1] / height
-    (ox, oy, oz), (dx, dy, dz) = o.unbind(-1), rays_d.unbind(-1)
+    (a_x, a_y), (ox, oy, oz), (dx, dy, dz) = scale, o.unbind(-1), rays_d.unbind(-1)
     o_ndc = torch.stack([-a_x * ox / oz, -a_y * oy / oz, 1 + 2 * near / oz], -1)
     d_ndc = torch.stack([-a_x * (dx / dz - ox / oz), -a_y * (dy / dz - oy / oz), -2 * near / oz], -1)
     return o_ndc, d_ndc
@@ -460,9 +457,13 @@ class OccupancyGrid:
         return self.occupied[self.cell(pts)] & (pts.abs() <= self.bound).all(-1)
 
     def march(self, rays_o, rays_d, near, far):
-        """Each ray's [near, far] ([R, 1]) in `cells` steps, each occupied or not by its midpoint's
-        cell: the edges t [R, M+1] and s [R, M+1], the occupied length up to each (a clock)."""
-        t = near + (far - near) * torch.linspace(0.0, 1.0, self.cells + 1, device=rays_o.device)
+        """Each ray's [near, far] ([R, 1]) cut where it crosses a face of the cells, so that every piece
+        lies in one cell, occupied or not (by its midpoint's cell: exact, no occupied length skipped): the
+        knots t [R, K] and s [R, K], the occupied length up to each (a clock); K = 3 (cells + 1) + 2."""
+        faces = torch.linspace(-self.bound, self.bound, self.cells + 1, device=rays_o.device)
+        d = torch.where(rays_d == 0, torch.ones_like(rays_d), rays_d)  # along a face's plane: it crosses none
+        t = ((faces - rays_o[..., None]) / d[..., None]).masked_fill(rays_d[..., None] == 0, 0.0)
+        t = torch.cat([near, far, t.flatten(1).clamp(near, far)], -1).sort(-1).values
         mid = 0.5 * (t[:, 1:] + t[:, :-1])
         occ = self.occupied[self.cell(rays_o[:, None] + rays_d[:, None] * mid[..., None])]
         s = torch.cumsum(occ * (t[:, 1:] - t[:, :-1]), -1)
@@ -508,9 +509,12 @@ class OccupancyGrid:
         return torch.cat(sigma) if sigma else pts.new_zeros(0)
 
     def update(self, ids, sigma, decay, thresh):
-        """Each cell of `ids` keeps the larger of its decayed density and its new measurement
+        """Every cell decays (as Instant-NGP: a cell the scene no longer holds fades in 45 updates at
+        0.95, measured or not); each cell of `ids` keeps the larger of that and its new measurement
         `sigma`; then every cell is classified again."""
-        self.density[ids] = torch.maximum(self.density[ids] * decay, sigma)
+        self.density *= decay
+        # a cell measured twice keeps the larger value, whatever order the writes come in
+        self.density.scatter_reduce_(0, ids, sigma, "amax")
         alpha = -torch.expm1(-self.density * (2 * self.bound / self.cells))
         # below the mean too: early, when all density is low, the densest cells stay rather than an
         # empty scene; and a grid that measured nothing (all alpha 0) stays full, so training recovers
@@ -550,7 +554,8 @@ def render_batch(model, rays_o, rays_d, cfg, grid=None, training=False, viewdirs
 @torch.no_grad()
 def render_image(model, camera, c2w, cfg, dtype, grid=None):
     """The view from c2w, in chunks of cfg.chunk rays: rgb [H, W, 3], depth and acc [H, W] on the CPU."""
-    rays_o, rays_d = (r.reshape(-1, 3) for r in get_rays(camera.height, camera.width, camera.focal, c2w, camera.center))
+    rays = get_rays(camera.height, camera.width, camera.focal, c2w, camera.center, camera.dist)
+    rays_o, rays_d = (r.reshape(-1, 3) for r in rays)
     rays_o, rays_d, viewdirs = scene_rays(rays_o, rays_d, camera, cfg)
     parts = []
     with autocast(rays_o.device, dtype):
@@ -563,16 +568,7 @@ def render_image(model, camera, c2w, cfg, dtype, grid=None):
 
 
 # ----------------------------------------------------------------------------- data
-# pinhole intrinsics, shared by the views of a split: image size, (fx, fy) and (cx, cy) in pixels
-Camera = collections.namedtuple("Camera", "height width focal center")
-
-# one split of a scene: images [N, H, W, 3] composited on the background, alphas [N, H, W], camera-to-world
-# poses [N, 4, 4] (OpenGL axes: the camera looks down -z), the Camera, and z-depths [N, H, W] (0 where alpha is) or None
-Views = collections.namedtuple("Views", "images alphas poses camera depths", defaults=(None,))
-
-
 BUILTIN = {"builtin": "blender", "builtin-forward": "forward"}  # --scene_dir NAME: the built-in scene of a kind
-FORWARD_ANGLE = 30.0  # degrees: a capture faces forward when every view direction is within this of their mean
 
 
 @contextlib.contextmanager
@@ -591,60 +587,26 @@ def scene_folder(cfg):
 
 
 def resolve_scene(cfg):
-    """cfg with the scene's own settings where cfg leaves them to it (0, auto), and a line that says so.
-    Blender scenes: the box [-1.5, 1.5]^3, t in [2, 6], every 8th held-out view. LLFF captures keep
-    their own background; forward-facing ones (every view direction within FORWARD_ANGLE of their
-    mean) take NDC, t' in [0, 1] and the grid over the NDC cube; the others a box of side 2 around
-    what the cameras look at (llff.spherify puts them at radius 1), from 0.9 of the nearest bound to
-    the far side of the box."""
-    folder = scene_folder(cfg)
+    """cfg with the scene's own settings where cfg leaves them to it (0, auto; data/scenes.py says what a
+    scene decides: NDC or a box, near and far, ...), and the line that says so."""
     with scene_errors():
-        if layout(folder) == "blender":
-            if cfg.scene_space == "ndc":
-                raise UserError(
-                    "scene_space ndc is for forward-facing captures: a Blender scene's cameras look around it"
-                )
-            cfg = replace(cfg, scene_space="box", near=cfg.near or 2.0, far=cfg.far or 6.0, bound=cfg.bound or 1.5)
-            return replace(cfg, testskip=cfg.testskip or 8), f"Blender scene in the box +-{cfg.bound:g}"
-        cfg = replace(cfg, factor=cfg.factor or llff.factor_for(folder, cfg.res))
-        angle = llff.view_angles(llff.cameras(folder, cfg.factor)["poses"]).max()
-        space = cfg.scene_space if cfg.scene_space != "auto" else "ndc" if angle <= FORWARD_ANGLE else "box"
-        if space == "ndc" and angle >= 90:
-            raise UserError(
-                f"scene_space ndc: a view of {folder} looks {angle:.0f} degrees from the mean: NDC holds none past 90"
-            )
-        cfg = replace(cfg, scene_space=space, white_bkgd=False, testskip=cfg.testskip or 1, bound=cfg.bound or 1.0)
-        why = f"views within {angle:.0f} degrees of their mean"
-        if space == "ndc":
-            return replace(cfg, far=cfg.far or 1.0), f"LLFF capture, forward-facing ({why}): NDC"
-        bounds, cams = (c := llff.cameras(folder, cfg.factor, spherical=True))["bounds"], c["poses"][:, :3, 3]
-        far = min(bounds.max(), np.linalg.norm(cams, axis=-1).max() + cfg.bound * 3**0.5)
-        cfg = replace(cfg, near=cfg.near or float(0.9 * bounds.min()), far=cfg.far or float(far))
-        return cfg, f"LLFF capture ({why}) in the box +-{cfg.bound:g} around what its cameras look at"
+        found = scenes.settings(scene_folder(cfg), cfg.factor, cfg.scene_space, cfg.res)
+    mine = {k: getattr(cfg, k) or v for k, v in found.items() if k in ("factor", "near", "far", "bound", "testskip")}
+    white_bkgd = cfg.white_bkgd if found["white_bkgd"] is None else found["white_bkgd"]
+    return replace(cfg, **mine, scene_space=found["scene_space"], white_bkgd=white_bkgd), found["says"]
 
 
 def load_views(cfg, split, skip=1):
-    """Every skip-th view of a split at width cfg.res, as its layout's reader gives it (data/): Blender
-    scenes composited on the background, LLFF captures in the space of cfg.scene_space."""
-    folder = scene_folder(cfg)
+    """Every skip-th view of a split at width cfg.res: Views, with each view's Camera (data/scenes.py)."""
+    background = 1.0 if cfg.white_bkgd else 0.0
     with scene_errors():
-        if layout(folder) == "blender":
-            views = blender.load(folder, split, cfg.res, 1.0 if cfg.white_bkgd else 0.0, skip)
-        else:
-            views = llff.load(folder, split, cfg.res, skip, cfg.factor, spherical=cfg.scene_space == "box")
-    images, alphas, poses, camera, depths = views
-    return Views(images, alphas, poses, Camera(*camera), depths)
+        return scenes.load(scene_folder(cfg), split, cfg.res, skip, background, cfg.factor, cfg.scene_space)
 
 
 def camera_path(cfg, n_frames):
-    """The video's camera-to-world poses [n_frames, 4, 4]: Blender scenes an orbit at elevation 30 degrees,
-    radius 4 (the test cameras'), LLFF captures the original code's spiral around their average camera."""
-    folder = scene_folder(cfg)
-    if layout(folder) == "blender":
-        return torch.stack([pose_spherical(a, -30.0, 4.0) for a in np.linspace(-180.0, 180.0, n_frames + 1)[:-1]])
+    """The video's camera-to-world poses [n_frames, 4, 4]: the path the scene's cameras suggest (data/scenes.py)."""
     with scene_errors():
-        cams = llff.cameras(folder, cfg.factor, spherical=cfg.scene_space == "box")
-    return torch.from_numpy(llff.spiral(cams["poses"], cams["bounds"], n_frames))
+        return scenes.camera_path(scene_folder(cfg), n_frames, cfg.factor, cfg.scene_space, cfg.near, cfg.far)
 
 
 def scene_rays(rays_o, rays_d, camera, cfg):
@@ -652,7 +614,7 @@ def scene_rays(rays_o, rays_d, camera, cfg):
     them): NDC rays for a forward-facing scene, the world rays otherwise."""
     viewdirs = rays_d / rays_d.norm(dim=-1, keepdim=True)
     if cfg.scene_space == "ndc":
-        rays_o, rays_d = ndc_rays(rays_o, rays_d, camera.focal, camera.width, camera.height)
+        rays_o, rays_d = ndc_rays(rays_o, rays_d, camera.ndc)
     return rays_o, rays_d, viewdirs
 
 
@@ -666,7 +628,9 @@ def sample_batch(views, n, device, crop_frac=None):
         dh, dw = max(1, int(height / 2 * crop_frac)), max(1, int(width / 2 * crop_frac))
         j = height // 2 - dh + torch.randint(2 * dh, (n,), device=device)
         i = width // 2 - dw + torch.randint(2 * dw, (n,), device=device)
-    rays_o, rays_d = pixel_rays(i.float(), j.float(), views.camera.focal, views.camera.center, views.poses[img])
+    cam = views.camera
+    dist = None if cam.dist is None else cam.dist[img]
+    rays_o, rays_d = pixel_rays(i.float(), j.float(), cam.focal[img], cam.center[img], views.poses[img], dist)
     return rays_o, rays_d, views.images[img, j, i].float()
 
 
@@ -732,14 +696,19 @@ def on_first(fn):
     return result[0]
 
 
+SWEEPS, SWEEP_EVERY = 4, 16  # the warm-up's full sweeps of the grid, one each this many updates
+
+
 def update_grid(grid, density_fn, it, cfg):
-    """After iteration `it`, every occ_every from occ_warmup on: all cells, then 1/64 of them plus as
-    many occupied. Each process measures every world-th cell, and all hold the summed measurements."""
+    """After iteration `it`, every occ_every from occ_warmup on: all cells at the first update and
+    every SWEEP_EVERY-th up to SWEEPS of them (while the geometry forms, a cell judged empty has no
+    gradient to come back by), else 1/64 of them plus as many occupied (docs/results.md chose this on
+    lego's val views). Each process measures every world-th cell, and all hold the summed measurements."""
     first = cfg.occ_warmup or cfg.occ_every
     if it < first or (it - first) % cfg.occ_every:
         return
     n, device = grid.cells**3, grid.density.device
-    if it == first:
+    if (it - first) // cfg.occ_every in range(0, SWEEPS * SWEEP_EVERY, SWEEP_EVERY):
         ids = torch.arange(n, device=device)
     else:  # drawn from (seed, it): every process picks the same cells
         g = torch.Generator(device).manual_seed(cfg.seed * 1_000_003 + it)
@@ -1045,13 +1014,7 @@ class Run:
         rng = across_ranks(list(range(distributed()[1])), lambda _: self.rng_state())  # one per process
         path, latest = os.path.join(self.dir, f"ckpt_{self.it:06d}.pt"), os.path.join(self.dir, "latest.pt")
         if distributed()[0] == 0:
-            parts = {
-                "model": self.model,
-                "ema": self.ema,
-                "optimizer": self.opt,
-                "scaler": self.scaler,
-                "grid": self.grid,
-            }
+            parts = dict(model=self.model, ema=self.ema, optimizer=self.opt, scaler=self.scaler, grid=self.grid)
             state = {"iter": self.it, "train_time": self.train_time, "config": asdict(self.cfg), "rng": rng}
             state.update({k: part.state_dict() for k, part in parts.items() if part is not None})
             try:
@@ -1062,11 +1025,10 @@ class Run:
         self.saved = self.it
 
     def rng_state(self):  # this process's random states, CPU and device
-        device = self.device.type
-        return {
-            "cpu": torch.get_rng_state(),
-            **({device: getattr(torch, device).get_rng_state()} if device != "cpu" else {}),
-        }
+        device = (
+            {self.device.type: getattr(torch, self.device.type).get_rng_state()} if self.device.type != "cpu" else {}
+        )
+        return {"cpu": torch.get_rng_state(), **device}
 
     def save_unsaved(self):
         if self.saved < self.it:
@@ -1129,7 +1091,7 @@ def evaluate(model, views, cfg, dtype, grid=None, image_dir=None):
 
     def score(k):
         t0 = time.perf_counter()
-        rgb, depth, acc = render_image(model, views.camera, views.poses[k].to(device), cfg, dtype, grid)
+        rgb, depth, acc = render_image(model, view_camera(views.camera, k), views.poses[k].to(device), cfg, dtype, grid)
         gt, opaque = views.images[k], views.alphas[k] > 0.5
         view = {"view": k * cfg.testskip, "psnr": psnr(rgb, gt), "ssim": ssim(rgb, gt)}
         view["seconds"] = time.perf_counter() - t0
@@ -1149,11 +1111,9 @@ def evaluate(model, views, cfg, dtype, grid=None, image_dir=None):
     return {**result, "views": per_view}
 
 
-def result_text(result):
-    depth = f" | depth error {result['depth_mae']:.3f}" if "depth_mae" in result else ""
-    return (
-        f"PSNR {result['psnr']:.2f} dB | SSIM {result['ssim']:.4f}{depth} | {result['seconds_per_image']:.2f} s/image"
-    )
+def result_text(r):
+    depth = f" | depth error {r['depth_mae']:.3f}" if "depth_mae" in r else ""
+    return f"PSNR {r['psnr']:.2f} dB | SSIM {r['ssim']:.4f}{depth} | {r['seconds_per_image']:.2f} s/image"
 
 
 def disparity(depth, acc, cfg):
@@ -1166,7 +1126,7 @@ def disparity(depth, acc, cfg):
 
 
 def film(model, camera, cfg, dtype, n_frames, grid=None):
-    """The video along camera_path, as uint8 frames."""
+    """The video along camera_path, seen through `camera` (one view's), as uint8 frames."""
     poses = list(camera_path(cfg, n_frames).to(next(model.parameters()).device))
     return across_ranks(poses, lambda c2w: to_uint8(render_image(model, camera, c2w, cfg, dtype, grid)[0]))
 
@@ -1338,7 +1298,8 @@ def train(cfg, resume=None):
                     log_holdout(run, result)
             if run.it % cfg.i_video == 0 or last:
                 with phase(run, "the video", f"--chunk (now {cfg.chunk})"):
-                    frames = film(run.ema.shadow, run.holdout_views.camera, cfg, run.dtype, VIDEO_FRAMES, run.grid)
+                    camera = view_camera(run.holdout_views.camera, 0)
+                    frames = film(run.ema.shadow, camera, cfg, run.dtype, VIDEO_FRAMES, run.grid)
                     save_video(os.path.join(run.dir, f"video_{run.it:06d}.mp4"), frames, VIDEO_FPS)
             if out_of_time:
                 with phase(run, "writing the log"):
@@ -1368,7 +1329,7 @@ def run_render(path, overrides=None, n_frames=120, fps=30):
         raise UserError(f"--n_frames and --fps must be positive, got {n_frames} and {fps}")
     r = restore(path, overrides)
     # the test cameras' intrinsics and image size at the run's resolution (one view read)
-    camera = load_views(r.cfg, "test", skip=sys.maxsize).camera
+    camera = view_camera(load_views(r.cfg, "test", skip=sys.maxsize).camera, 0)
     video = os.path.join(os.path.dirname(path) or ".", f"render_{r.iter:06d}.mp4")
     save_video(video, film(r.model, camera, r.cfg, r.dtype, n_frames, r.grid), fps)
     log(f"wrote {video} ({n_frames} frames at {fps} fps)")
@@ -1396,11 +1357,8 @@ def parse_args(argv):
         prog="nerf_single.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     commands = parser.add_subparsers(dest="command", required=True)
-    about = {
-        "train": "train from scratch (also what no command means), or resume",
-        "eval": "score a checkpoint on the test views",
-        "render": "a 360-degree orbit video of a checkpoint",
-    }
+    about = dict(train="train from scratch (also what no command means), or resume", eval="score a checkpoint on the "
+                 "test views", render="a video of a checkpoint along the scene's camera path")  # fmt: skip
     subs = {name: commands.add_parser(name, help=text, description=text) for name, text in about.items()}
     subs["train"].add_argument("--resume", metavar="PATH", help="continue the run of this checkpoint")
     subs["train"].add_argument("--preset", choices=PRESETS, help="a named set of settings, under the ones given")
@@ -1411,8 +1369,10 @@ def parse_args(argv):
     for sub in subs.values():
         group = sub.add_argument_group("settings: the fields of Config (on top of a checkpoint's own)")
         for f in fields(Config):
-            kind, text = bool_value if f.type is bool else f.type, f"{comments[f.name]} [{f.default!r}]"
-            help = text.replace("%", "%%")
+            kind, help = (
+                bool_value if f.type is bool else f.type,
+                f"{comments[f.name]} [{f.default!r}]".replace("%", "%%"),
+            )
             group.add_argument(
                 f"--{f.name}", type=kind, default=argparse.SUPPRESS, metavar=f.type.__name__.upper(), help=help
             )

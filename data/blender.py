@@ -1,10 +1,46 @@
-"""Read and check a scene in the NeRF Blender format (data/README.md describes it).
+"""Read and check a scene in the NeRF Blender format (data/README.md describes it), or a capture
+in nerfstudio's or instant-ngp's single transforms.json.
 
     python data/blender.py data/nerf_synthetic/lego      # what a scene holds, or what is wrong with it
 
 nerf_single.py reads every scene through load: read_split, then composited on the background
 and downsampled, with the cameras scaled to match. Bad input is a DataError naming the file
 and the frame.
+
+A file_path without an extension is tried as .png, .jpg and .jpeg, in that order. The cameras
+(`lens`), from a transforms file's top level or from a frame (a frame's own values win):
+  fl_x, fl_y      focal lengths in pixels (one alone serves both); without either, camera_angle_x
+                  and camera_angle_y (the full angles across and down, in radians) give them
+                  (a frame with any of the four has its own focal length)
+  cx, cy, w, h    the principal point (default: the centre) and the images' size (checked)
+  k1 k2 k3 p1 p2  OpenCV's radial-tangential distortion (colmap.distort), missing terms 0; a lens
+                  that folds the image is refused (colmap.check_lens), as is a k4 (nerfstudio's
+                  r^8 term)
+  camera_model    the terms a lens may have: OPENCV (or none given) all of them, PINHOLE and
+                  SIMPLE_PINHOLE none, SIMPLE_RADIAL k1, RADIAL k1 and k2; the SIMPLE_ models and
+                  RADIAL have one focal length. Other models (OPENCV_FISHEYE, EQUIRECTANGULAR)
+                  are refused: undistort the images to a PINHOLE camera first.
+
+A folder holding transforms.json and no transforms_<split>.json is a capture (is_capture), as
+nerfstudio's ns-process-data and instant-ngp's colmap2nerf.py write one: a single file without
+splits. Its frames, sorted by file_path (as instant-ngp sorts them), are held out as data/llff.py
+holds out an LLFF capture's views (llff.splits: test every 8th from frame 0, val the 4th after
+each, train the rest). Both tools write camera-to-world matrices in the original NeRF code's
+convention, OpenGL's camera axes (x right, y up, looking down -z), as the Blender scenes have
+(instant-ngp turns them into its own axes, the y and z columns negated and the rows cycled, when
+it loads them, not in the file): they are read alike. A capture is not a synthetic scene centred
+in a known box, so it is normalised as llff.spherify normalises a capture that looks around an
+object: the point nearest every optical axis moved to the origin, the cameras at an RMS radius
+of 1 (spherify_capture). It has no NDC projection: NDC needs the depth range of what the views
+see (an LLFF or COLMAP capture's bounds), which transforms.json does not hold. A capture's
+depth_file_path is not read: nerfstudio's depth maps are 16-bit images in the sensor's units,
+not the .npy z-depth of the Blender layout.
+
+instant-ngp's scale, offset and aabb_scale (by default 0.33, [0.5, 0.5, 0.5] and 1) map the
+camera positions into its unit cube (p' = p * scale + offset) and set the box it marches rays
+through (aabb_scale times that cube, about its centre). They are read and checked (numbers) but
+not applied: this program normalises a capture itself and chooses its own box, and spherify
+undoes any scale and offset applied before it.
 """
 
 import argparse
@@ -18,14 +54,33 @@ import torch
 
 if __package__ in (None, ""):  # run as a script: the project root holds the data package
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from data import DataError, layout, read_rgba, resize  # noqa: E402
+from data import DataError, colmap, layout, llff, read_rgba, resize, script  # noqa: E402
+
+SPLITS = ("train", "val", "test")
+CAPTURE = "transforms.json"
+IMAGE_EXTS = (".png", ".jpg", ".jpeg")
+DIST_TERMS = ("k1", "k2", "p1", "p2", "k3")  # a dist row's order
+FOCAL_KEYS = ("fl_x", "fl_y", "camera_angle_x", "camera_angle_y")
+# camera_model: (the distortion terms it has, whether it has one focal length)
+CAMERA_MODELS = {
+    "OPENCV": (DIST_TERMS, False),
+    "PINHOLE": ((), False),
+    "SIMPLE_PINHOLE": ((), True),
+    "SIMPLE_RADIAL": (("k1",), True),
+    "RADIAL": (("k1", "k2"), True),
+}
 
 
-def read_transforms(scene_dir, split):
-    """transforms_<split>.json as a dict with a non-empty list of frames, and its path."""
-    path = os.path.join(scene_dir, f"transforms_{split}.json")
-    if not os.path.isfile(path):
-        raise DataError(f"{path} not found: a Blender scene needs transforms_{{train,val,test}}.json")
+def is_capture(scene_dir):
+    """Whether scene_dir holds a capture in one transforms.json (nerfstudio, instant-ngp) rather than
+    a Blender scene's transforms_<split>.json."""
+    return os.path.isfile(os.path.join(scene_dir, CAPTURE)) and not any(
+        os.path.isfile(os.path.join(scene_dir, f"transforms_{split}.json")) for split in SPLITS
+    )
+
+
+def read_json(path):
+    """A transforms file as a dict with a non-empty list of frames."""
     try:
         with open(path) as f:
             meta = json.load(f)
@@ -33,59 +88,112 @@ def read_transforms(scene_dir, split):
         raise DataError(f"{path} is not valid JSON ({str(e).splitlines()[0]})") from None
     if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list) or not meta["frames"]:
         raise DataError(f'{path} has no "frames" list: not a Blender-format transforms file')
-    return meta, path
+    return meta
 
 
-def frame_file(scene_dir, path, k, frame, key="file_path", ext=".png"):
+def read_transforms(scene_dir, split):
+    """transforms_<split>.json as a dict with a non-empty list of frames, and its path."""
+    path = os.path.join(scene_dir, f"transforms_{split}.json")
+    if not os.path.isfile(path):
+        raise DataError(f"{path} not found: a Blender scene needs transforms_{{train,val,test}}.json")
+    return read_json(path), path
+
+
+def frame_file(scene_dir, path, k, frame, key="file_path", exts=IMAGE_EXTS):
     """The file a frame names, which must lie inside the scene directory (textually: a
-    scene may hold symlinks, but no `..` may lead out of it)."""
+    scene may hold symlinks, but no `..` may lead out of it); a name without an extension is
+    the first of it + each of exts that exists."""
     if not isinstance(frame, dict) or not isinstance(frame.get(key), str):
         raise DataError(f"{path}: frame {k} has no {key}")
     root = os.path.abspath(scene_dir)
     fname = os.path.abspath(os.path.join(root, frame[key]))
     if os.path.commonpath([root, fname]) != root:
         raise DataError(f"{path}: frame {k}'s {key} {frame[key]!r} points outside the scene directory")
-    fname += "" if os.path.splitext(fname)[1] else ext
-    if not os.path.isfile(fname):
-        raise DataError(f"{fname} not found (frame {k} of {path})")
-    return fname
+    names = [fname] if os.path.splitext(fname)[1] else [fname + ext for ext in exts]
+    for name in names:
+        if os.path.isfile(name):
+            return name
+    others = f" (nor {', '.join(exts[1:])})" if len(names) > 1 else ""
+    raise DataError(f"{names[0]} not found{others} (frame {k} of {path})")
 
 
-def intrinsics(meta, path, width, height):
-    """(fx, fy), (cx, cy) in pixels of width x height images: instant-ngp's fl_x, fl_y, cx,
-    cy (with w, h) where present, else the Blender scenes' camera_angle_x, square pixels and
-    the principal point at the centre."""
-    try:
-        w, h = float(meta.get("w", width)), float(meta.get("h", height))
-        if "fl_x" in meta:
-            fx = float(meta["fl_x"])
-            fy = float(meta.get("fl_y", fx))
-        elif "camera_angle_x" in meta:
-            angle = float(meta["camera_angle_x"])
-            if not 0 < angle < math.pi:
-                hint = (
-                    f" (in degrees? {angle:g} degrees is {math.radians(angle):.4f} radians)"
-                    if math.pi <= angle < 180
-                    else ""
-                )
-                raise DataError(f"{path}: camera_angle_x must be an angle in (0, pi) radians, got {angle:g}{hint}")
-            fx = fy = 0.5 * width / math.tan(0.5 * angle)
-        else:
-            raise DataError(f"{path} has neither camera_angle_x nor fl_x: the focal length is unknown")
-        cx, cy = float(meta.get("cx", width / 2)), float(meta.get("cy", height / 2))
-    except (TypeError, ValueError) as e:
-        raise DataError(f"{path}: the camera intrinsics are not numbers ({e})") from None
-    if (w, h) != (width, height):
-        raise DataError(f"{path} says the images are {w:g}x{h:g} (w x h) but they are {width}x{height}")
+def number(value, where, key):
+    """A JSON number as a float (NaN and inf pass, for the caller to judge); anything else is an
+    error naming where it is."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise DataError(f"{where}: {key} is {json.dumps(value)}, not a number")
+    return float(value)
+
+
+def focal_from_angle(angle, size, where, key):
+    """The focal length in pixels of a full field-of-view angle (radians) across `size` pixels."""
+    if not 0 < angle < math.pi:
+        hint = (
+            f" (in degrees? {angle:g} degrees is {math.radians(angle):.4f} radians)" if math.pi <= angle < 180 else ""
+        )
+        raise DataError(f"{where}: {key} must be an angle in (0, pi) radians, got {angle:g}{hint}")
+    return 0.5 * size / math.tan(0.5 * angle)
+
+
+def lens(meta, frame, path, k, width, height):
+    """Frame k's camera for its width x height image, from the keys the module lists (a frame's
+    own values before the file's top level): (fx, fy, cx, cy) in pixels and (k1, k2, p1, p2, k3),
+    checked, and its camera_model (None where not given). That the distortion does not fold the
+    image is the caller's to check (colmap.check_lens), once a lens."""
+
+    def at(*keys):  # where the value of keys is written
+        return f"{path}: frame {k}" if any(key in frame for key in keys) else path
+
+    def get(key, default=None):
+        return number(frame.get(key, meta.get(key, default)), at(key), key)
+
+    src = frame if any(key in frame for key in FOCAL_KEYS) else meta
+    where = at(*FOCAL_KEYS)
+    f = {}
+    for axis, size in (("x", width), ("y", height)):
+        if f"fl_{axis}" in src:
+            f[axis] = number(src[f"fl_{axis}"], where, f"fl_{axis}")
+        elif f"camera_angle_{axis}" in src:
+            angle = number(src[f"camera_angle_{axis}"], where, f"camera_angle_{axis}")
+            f[axis] = focal_from_angle(angle, size, where, f"camera_angle_{axis}")
+    if not f:
+        raise DataError(f"{path} has neither camera_angle_x nor fl_x: the focal length is unknown")
+    fx, fy = f.get("x", f.get("y")), f.get("y", f.get("x"))
     if not (fx > 0 and fy > 0 and math.isfinite(fx) and math.isfinite(fy)):
-        raise DataError(f"{path}: the focal length must be positive, got fx={fx} fy={fy}")
+        raise DataError(f"{where}: the focal length must be positive, got fx={fx} fy={fy}")
+    w, h = get("w", width), get("h", height)
+    if (w, h) != (width, height):
+        raise DataError(f"{at('w', 'h')} says the images are {w:g}x{h:g} (w x h) but they are {width}x{height}")
+    cx, cy = get("cx", width / 2), get("cy", height / 2)
     if not (math.isfinite(cx) and math.isfinite(cy)):
-        raise DataError(f"{path}: the principal point must be finite, got cx={cx} cy={cy}")
-    return (fx, fy), (cx, cy)
+        raise DataError(f"{at('cx', 'cy')}: the principal point must be finite, got cx={cx} cy={cy}")
+    dist = tuple(get(term, 0.0) for term in DIST_TERMS)
+    if get("k4", 0.0):  # nerfstudio's r^8 term, which OpenCV's five-term model lacks
+        raise DataError(f"{at('k4')}: k4={get('k4'):g}: a radial term of order 8 is not supported (k1, k2, k3 are)")
+    for term, v in zip(DIST_TERMS, dist):
+        if not math.isfinite(v):
+            raise DataError(f"{at(term)}: the distortion {term} must be finite, got {v}")
+    model = frame.get("camera_model", meta.get("camera_model"))
+    if model is not None:
+        if not isinstance(model, str) or model not in CAMERA_MODELS:
+            raise DataError(
+                f"{at('camera_model')}: camera_model {json.dumps(model)} is not supported (supported: "
+                f"{', '.join(CAMERA_MODELS)}): undistort the images to a PINHOLE camera first"
+            )
+        terms, one_focal = CAMERA_MODELS[model]
+        for term, v in zip(DIST_TERMS, dist):
+            if v and term not in terms:
+                raise DataError(
+                    f"{at(term)}: {term}={v:g}, but a {model} camera has no {term} "
+                    f"(its distortion: {', '.join(terms) or 'none'})"
+                )
+        if one_focal and fx != fy:
+            raise DataError(f"{where}: a {model} camera has one focal length, but fx={fx:g} and fy={fy:g}")
+    return (fx, fy, cx, cy), dist, model
 
 
 def read_pose(path, k, frame, tol=1e-3):
-    """A frame's camera-to-world matrix, checked: finite, a rotation (orthonormal within
+    """A frame's camera-to-world matrix (float64), checked: finite, a rotation (orthonormal within
     tol, determinant +1: not scaled, sheared or mirrored) and a bottom row [0, 0, 0, 1]."""
     pose = np.asarray(frame.get("transform_matrix"), dtype=object)
     if pose.shape != (4, 4):
@@ -106,29 +214,114 @@ def read_pose(path, k, frame, tol=1e-3):
         raise DataError(f"{path}: frame {k}'s rotation has determinant -1: a mirrored camera")
     if not np.array_equal(pose[3], [0, 0, 0, 1]):
         raise DataError(f"{path}: frame {k}'s transform_matrix has bottom row {pose[3].tolist()}, not [0, 0, 0, 1]")
-    return pose.astype(np.float32)
+    return pose
+
+
+def ngp_box(meta, path):
+    """instant-ngp's scale, offset and aabb_scale where the file gives them, checked (the module
+    says why they are not applied): {key: float, offset: 3 floats (one number serves all three)}."""
+    box = {}
+    for key in ("scale", "aabb_scale"):
+        if key in meta:
+            box[key] = number(meta[key], path, key)
+            if not (box[key] > 0 and math.isfinite(box[key])):
+                raise DataError(f"{path}: {key} must be a positive number, got {box[key]:g}")
+    if "offset" in meta:
+        offset = meta["offset"] if isinstance(meta["offset"], list) else [meta["offset"]] * 3
+        if len(offset) != 3:
+            raise DataError(f"{path}: offset is {json.dumps(meta['offset'])}: one number or three")
+        box["offset"] = tuple(number(v, path, "offset") for v in offset)
+        if not all(map(math.isfinite, box["offset"])):
+            raise DataError(f"{path}: offset {list(box['offset'])} is not finite")
+    return box
+
+
+def spherify_capture(poses, path):
+    """A capture's camera-to-world poses [N, 4, 4] (float64) put in a box around what they look
+    at, as llff.spherify puts an LLFF capture (which also scales its depth bounds: a capture in
+    transforms.json has none, so ones stand in for them)."""
+    try:
+        with np.errstate(all="ignore"):
+            out = llff.spherify(poses, np.ones((len(poses), 2)))[0]
+    except np.linalg.LinAlgError:
+        out = None
+    if out is None or not np.isfinite(out).all():
+        raise DataError(
+            f"{path}: the {len(poses)} cameras' optical axes are parallel or the cameras coincide: "
+            f"there is no point they look around to centre the capture on"
+        )
+    return out
+
+
+def capture_poses(scene_dir):
+    """A capture's transforms.json: every frame's camera-to-world pose, in file_path order, normalised by
+    spherify_capture as read_split normalises them; no image is read."""
+    path = os.path.join(scene_dir, CAPTURE)
+    frames = read_json(path)["frames"]
+    for k, frame in enumerate(frames):
+        if not isinstance(frame, dict) or not isinstance(frame.get("file_path"), str):
+            raise DataError(f"{path}: frame {k} has no file_path")
+    order = sorted(range(len(frames)), key=lambda k: frames[k]["file_path"])
+    return spherify_capture(np.stack([read_pose(path, k, frames[k]) for k in order]), path), order
 
 
 def read_split(scene_dir, split, skip=1):
-    """Every skip-th frame of transforms_<split>.json: RGBA images [N, H, W, 4] (straight
-    alpha), camera-to-world poses [N, 4, 4] (OpenGL axes), the intrinsics and, where every
-    frame names a depth_file_path (.npy z-depth), depths [N, H, W] (else None)."""
-    meta, path = read_transforms(scene_dir, split)
-    rgba, poses, depths = [], [], []
-    frames = meta["frames"][::skip]
-    with_depth = all(isinstance(fr, dict) and "depth_file_path" in fr for fr in frames)
-    for k, frame in zip(range(0, len(frames) * skip, skip), frames):
-        fname = frame_file(scene_dir, path, k, frame)
+    """Every skip-th frame of a split: of transforms_<split>.json, or of a capture's transforms.json
+    (is_capture; the module says how its frames are split). Returns rgba [N, H, W, 4] (straight
+    alpha), poses float32 [N, 4, 4] (OpenGL camera-to-world; a capture's normalised by
+    spherify_capture over all its frames), intrinsics float64 [N, 4] (fx, fy, cx, cy in pixels),
+    dist float64 [N, 5] (k1, k2, p1, p2, k3), depths [N, H, W] where every frame of a Blender
+    scene's split names a depth_file_path (.npy z-depth), else None; capture (bool), and ngp:
+    instant-ngp's scale, offset and aabb_scale as the file gives them (ngp_box; not applied)."""
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    capture = is_capture(scene_dir)
+    if capture:
+        path = os.path.join(scene_dir, CAPTURE)
+        meta = read_json(path)
+        frames = meta["frames"]
+        all_poses, order = capture_poses(scene_dir)
+        for a, b in zip(order, order[1:]):
+            if frames[a]["file_path"] == frames[b]["file_path"]:
+                raise DataError(f"{path}: frames {min(a, b)} and {max(a, b)} both name {frames[a]['file_path']!r}")
+        try:
+            picked = llff.splits(len(order))[split][::skip]
+        except DataError as e:
+            raise DataError(f"{path}: {e}") from None
+        if len(picked) == 0:
+            raise DataError(
+                f"{path}: the {split} split of {len(order)} frames is empty (frame 4 is the first val frame)"
+            )
+        poses = all_poses[picked]
+        ids = [order[i] for i in picked]
+    else:
+        meta, path = read_transforms(scene_dir, split)
+        frames = meta["frames"]
+        ids, poses = range(0, len(frames), skip), []
+    box = ngp_box(meta, path)
+    rgba, intrinsics, dist, depths, checked = [], [], [], [], set()
+    with_depth = not capture and all(isinstance(frames[k], dict) and "depth_file_path" in frames[k] for k in ids)
+    for k in ids:
+        fname = frame_file(scene_dir, path, k, frames[k])
         img = read_rgba(fname)
         if rgba and img.shape != rgba[0].shape:
             raise DataError(
                 f"{fname} is {img.shape[1]}x{img.shape[0]} but the split's first image is "
                 f"{rgba[0].shape[1]}x{rgba[0].shape[0]}: all images of a split must be one size"
             )
-        poses.append(read_pose(path, k, frame))
         rgba.append(img)
+        if not capture:
+            poses.append(read_pose(path, k, frames[k]))
+        pinhole, d, model = lens(meta, frames[k], path, k, img.shape[1], img.shape[0])
+        if (pinhole, d, img.shape) not in checked:  # most frames share a lens: check it once
+            colmap.check_lens(
+                pinhole, img.shape[1], img.shape[0], d, f"{path}: frame {k}", "its camera", model or "OPENCV"
+            )
+            checked.add((pinhole, d, img.shape))
+        intrinsics.append(pinhole)
+        dist.append(d)
         if with_depth:
-            dname = frame_file(scene_dir, path, k, frame, "depth_file_path", ".npy")
+            dname = frame_file(scene_dir, path, k, frames[k], "depth_file_path", (".npy",))
             try:
                 depth = np.load(dname, allow_pickle=False)
             except Exception as e:
@@ -136,56 +329,82 @@ def read_split(scene_dir, split, skip=1):
             if depth.shape != img.shape[:2]:
                 raise DataError(f"{dname} is {depth.shape} but its image {fname} is {img.shape[:2]}")
             depths.append(depth.astype(np.float32))
-    focal, center = intrinsics(meta, path, rgba[0].shape[1], rgba[0].shape[0])
     return {
         "rgba": np.stack(rgba),
-        "poses": np.stack(poses),
-        "focal": focal,
-        "center": center,
+        "poses": np.stack(poses).astype(np.float32),
+        "intrinsics": np.array(intrinsics, np.float64),
+        "dist": np.array(dist, np.float64),
         "depths": np.stack(depths) if with_depth else None,
+        "capture": capture,
+        "ngp": box,
     }
 
 
+HALF_RES = 400  # res 0 reads the scenes at half the originals' 800, as the original code's half_res does
+
+
+def pose_spherical(theta, phi, radius):
+    """Camera-to-world on a sphere of `radius` facing the origin; azimuth, elevation in degrees; z up."""
+    (ct, st), (cp, sp) = ((math.cos(math.radians(a)), math.sin(math.radians(a))) for a in (theta, phi))
+    trans = torch.tensor([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, radius], [0, 0, 0, 1]], dtype=torch.float32)
+    rot_phi = torch.tensor([[1, 0, 0, 0], [0, cp, -sp, 0], [0, sp, cp, 0], [0, 0, 0, 1]], dtype=torch.float32)
+    rot_theta = torch.tensor([[ct, 0, -st, 0], [0, 1, 0, 0], [st, 0, ct, 0], [0, 0, 0, 1]], dtype=torch.float32)
+    blender_axes = torch.tensor([[-1, 0, 0, 0], [0, 0, 1, 0], [0, 1, 0, 0], [0, 0, 0, 1]], dtype=torch.float32)
+    return blender_axes @ rot_theta @ rot_phi @ trans
+
+
 def load(scene_dir, split, res, background, skip=1):
-    """Every skip-th view of a split at width `res`, as torch tensors: straight alpha
+    """Every skip-th view of a split (read_split) at width `res`, as torch tensors: straight alpha
     composited on the background (rgb*a + bg*(1-a)), then area-downsampled (compositing
     first is the premultiplied-correct order; a scene already at width `res` is left
     untouched, so a 400x400 copy is not halved again), and the intrinsics scaled with the
     image (the angle holds at any size). Depth is averaged where the surface covers the
     pixel, as rendering weighs it. Returns images [N, H, W, 3], alphas [N, H, W], poses
-    [N, 4, 4], (height, width, (fx, fy), (cx, cy)) and depths [N, H, W] or None."""
+    [N, 4, 4], cameras (height, width, intrinsics [N, 4], dist [N, 5] or None where no view is
+    distorted, no NDC) and depths [N, H, W] or None. res 0 reads a Blender scene at HALF_RES wide,
+    or the images' width where they are narrower, and a capture at its images' width."""
     scene = read_split(scene_dir, split, skip)
     rgba = torch.from_numpy(scene["rgba"])
     a = rgba[..., 3:]
     x = torch.cat([rgba[..., :3] * a + background * (1.0 - a), a], -1)
     if scene["depths"] is not None:
         x = torch.cat([x, torch.from_numpy(scene["depths"])[..., None] * a], -1)
+    width = res or (x.shape[2] if scene["capture"] else min(HALF_RES, x.shape[2]))
     try:
-        x, camera = resize(x, (*rgba.shape[1:3], scene["focal"], scene["center"]), res)
+        x, intrinsics = resize(x, torch.from_numpy(scene["intrinsics"]), width)
     except DataError as e:
         raise DataError(f"{e} in {scene_dir}") from None
     alpha = x[..., 3].contiguous()
     depths = (x[..., 4] / alpha.clamp(min=1e-6) * (alpha > 0)).contiguous() if x.shape[-1] > 4 else None
-    return x[..., :3].contiguous(), alpha, torch.from_numpy(scene["poses"]), camera, depths
+    dist = torch.from_numpy(scene["dist"]) if scene["dist"].any() else None
+    cameras = (x.shape[1], x.shape[2], intrinsics, dist, None)
+    return x[..., :3].contiguous(), alpha, torch.from_numpy(scene["poses"]), cameras, depths
 
 
+@script
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scene_dir")
     args = p.parse_args(argv)
-    try:
+    capture = is_capture(args.scene_dir)
+    if capture:
+        n_frames = len(read_json(os.path.join(args.scene_dir, CAPTURE))["frames"])
+        print(f"a capture: {n_frames} frames in {CAPTURE}, split as an LLFF capture, in a box (spherify)")
+    else:
         layout(args.scene_dir)
-        for split in ("train", "val", "test"):
-            s = read_split(args.scene_dir, split)
-            n, h, w = s["rgba"].shape[:3]
-            print(
-                f"{split}: {n} views of {w}x{h}, focal {s['focal'][0]:.2f} x {s['focal'][1]:.2f} px, "
-                f"principal point ({s['center'][0]:g}, {s['center'][1]:g})"
-                + (", with depth" if s["depths"] is not None else "")
-            )
-    except DataError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    for split in SPLITS:
+        if capture and split == "val" and n_frames <= 4:
+            print("val: no views (fewer than 5 frames)")
+            continue
+        s = read_split(args.scene_dir, split)
+        n, h, w = s["rgba"].shape[:3]
+        fx, fy, cx, cy = s["intrinsics"][0]
+        print(
+            f"{split}: {n} views of {w}x{h}, focal {fx:.2f} x {fy:.2f} px, principal point ({cx:g}, {cy:g})"
+            + ("" if (s["intrinsics"] == s["intrinsics"][0]).all() else " (the first view's; they differ)")
+            + (", distorted" if s["dist"].any() else "")
+            + (", with depth" if s["depths"] is not None else "")
+        )
     return 0
 
 

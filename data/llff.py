@@ -48,7 +48,7 @@ from PIL import Image
 
 if __package__ in (None, ""):  # run as a script: the project root holds the data package
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from data import DataError, read_rgba, resize  # noqa: E402
+from data import DataError, read_rgba, resize, script  # noqa: E402
 
 BD_FACTOR = 0.75
 LLFF_HOLD = 8
@@ -384,18 +384,24 @@ def read(scene_dir, split, skip=1, factor=0, spherical=False):
 
 
 def load(scene_dir, split, res=0, skip=1, factor=0, spherical=False):
-    """read's views as torch tensors, area-downsampled to width res (0: as read) with the camera, in
-    the form every reader's load gives: images [N, H, W, 3], alphas [N, H, W] (ones: photographs
-    have no transparency), poses [N, 4, 4], (height, width, (fx, fy), (cx, cy)), depths None."""
+    """read's views as torch tensors, area-downsampled to width res (0: as read) with the cameras, in
+    the form every reader's load gives (data/__init__.py): alphas are ones (photographs have no
+    transparency), no distortion, no depths; and the scene's NDC projection scale (2 f / w, 2 f / h)."""
     scene = read(scene_dir, split, skip, factor, spherical)
     images = torch.from_numpy(scene["rgb"])
-    fx, fy, cx, cy = scene["intrinsics"][0]
-    images, camera = resize(images, (*images.shape[1:3], (fx, fy), (cx, cy)), res or images.shape[2])
-    height, width, (fx, fy), (cx, cy) = camera
-    camera = height, width, (float(fx), float(fy)), (float(cx), float(cy))
-    return images, torch.ones(images.shape[:3]), torch.from_numpy(scene["poses"]), camera, None
+    images, intrinsics = resize(images, torch.from_numpy(scene["intrinsics"]), res or images.shape[2])
+    h, w, f = cameras(scene_dir, factor)["hwf"]
+    ndc = (2 * f / w, 2 * f / h)  # the scene's NDC projection: every view shares the originals' camera
+    return (
+        images,
+        torch.ones(images.shape[:3]),
+        torch.from_numpy(scene["poses"]),
+        (*images.shape[1:3], intrinsics, None, ndc),
+        None,
+    )
 
 
+@script
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scene_dir")
@@ -403,32 +409,28 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.factor < 0:
         p.error(f"--factor must be >= 0, got {args.factor}")
-    try:
-        cams = cameras(args.scene_dir, args.factor)
-        folder, have, want = source(args.scene_dir, args.factor)
-        h, w, f = cams["hwf"]
-        print(
-            f"{len(cams['names'])} views, originals {w:g}x{h:g} with focal {f:.2f} px; reading "
-            f"{os.path.basename(folder)}/" + (f" downscaled to factor {want}" if want != have else "")
-        )
-        for split in SPLITS:
-            if split == "val" and len(splits(len(cams["names"]))["val"]) == 0:
-                print("val: no views (fewer than 5)")
-                continue
-            s = read(args.scene_dir, split, factor=args.factor)
-            n, H, W = s["rgb"].shape[:3]
-            fx, fy, cx, cy = s["intrinsics"][0]
-            print(f"{split}: {n} views of {W}x{H}, focal {fx:.2f} x {fy:.2f} px, principal point ({cx:g}, {cy:g})")
-        b, sc = cams["bounds"], cams["scale"]
-        print(
-            f"bounds: near {b[:, 0].min() / sc:.4g}..{b[:, 0].max() / sc:.4g}, far {b[:, 1].min() / sc:.4g}.."
-            f"{b[:, 1].max() / sc:.4g} as written; {b.min():.4g}..{b.max():.4g} normalised (scale {sc:.4g})"
-        )
-        a = view_angles(cams["poses"])
-        print(f"view directions: within {a.max():.1f} degrees of their mean (median {np.median(a):.1f})")
-    except DataError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    cams = cameras(args.scene_dir, args.factor)
+    folder, have, want = source(args.scene_dir, args.factor)
+    h, w, f = cams["hwf"]
+    print(
+        f"{len(cams['names'])} views, originals {w:g}x{h:g} with focal {f:.2f} px; reading "
+        f"{os.path.basename(folder)}/" + (f" downscaled to factor {want}" if want != have else "")
+    )
+    for split in SPLITS:
+        if split == "val" and len(splits(len(cams["names"]))["val"]) == 0:
+            print("val: no views (fewer than 5)")
+            continue
+        s = read(args.scene_dir, split, factor=args.factor)
+        n, H, W = s["rgb"].shape[:3]
+        fx, fy, cx, cy = s["intrinsics"][0]
+        print(f"{split}: {n} views of {W}x{H}, focal {fx:.2f} x {fy:.2f} px, principal point ({cx:g}, {cy:g})")
+    b, sc = cams["bounds"], cams["scale"]
+    print(
+        f"bounds: near {b[:, 0].min() / sc:.4g}..{b[:, 0].max() / sc:.4g}, far {b[:, 1].min() / sc:.4g}.."
+        f"{b[:, 1].max() / sc:.4g} as written; {b.min():.4g}..{b.max():.4g} normalised (scale {sc:.4g})"
+    )
+    a = view_angles(cams["poses"])
+    print(f"view directions: within {a.max():.1f} degrees of their mean (median {np.median(a):.1f})")
     return 0
 
 

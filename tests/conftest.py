@@ -13,6 +13,7 @@ import pytest
 import torch
 
 import nerf_single as ns
+from data.blender import pose_spherical
 from data.builtin import prepare as builtin
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # pyproject.toml puts it on sys.path
@@ -66,7 +67,7 @@ def write_scene(root, n=4, H=8, W=8, camera_angle_x=0.8, seed=0, splits=("train"
         for k in range(n):
             img = rng.integers(0, 256, size=(H, W, 4), dtype=np.uint8)
             imageio.imwrite(os.path.join(root, split, f"r_{k}.png"), img)
-            c2w = ns.pose_spherical(360.0 * k / n, -30.0, 4.0).tolist()
+            c2w = pose_spherical(360.0 * k / n, -30.0, 4.0).tolist()
             frames.append({"file_path": f"./{split}/r_{k}", "transform_matrix": c2w})
             imgs.append(img)
         with open(os.path.join(root, f"transforms_{split}.json"), "w") as f:

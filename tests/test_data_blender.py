@@ -1,9 +1,11 @@
 """The Blender-format reader: compositing, area downsampling, intrinsics, every image kind it can
-read, and every bad scene one `error:` line naming the file, with nothing the user had changed."""
+read, and every bad scene one `error:` line naming the file, with nothing the user had changed;
+and captures in one transforms.json (nerfstudio, instant-ngp): split, normalised, their cameras."""
 
 import json
 import math
 import os
+import re
 import shutil
 import struct
 import zlib
@@ -15,6 +17,7 @@ import torch
 
 import nerf_single as ns
 from conftest import cli_flags, load_blender, snapshot, tiny_config, user_error, write_scene
+from data import DataError, blender, llff
 
 
 def test_loader_composites_on_white_and_keeps_size(tmp_path):
@@ -24,8 +27,8 @@ def test_loader_composites_on_white_and_keeps_size(tmp_path):
     want = rgba[..., :3] * rgba[..., 3:] + (1 - rgba[..., 3:])
     np.testing.assert_allclose(v.images.numpy(), want, atol=1e-6)
     np.testing.assert_allclose(v.alphas.numpy(), rgba[..., 3], atol=1e-6)
-    assert v.camera.focal == pytest.approx((0.5 * 8 / math.tan(0.45),) * 2)
-    assert v.camera.center == (4.0, 4.0)
+    torch.testing.assert_close(v.camera.focal, torch.full((2, 2), 0.5 * 8 / math.tan(0.45)))  # one pair a view
+    assert v.camera.center.tolist() == [[4.0, 4.0]] * 2 and v.camera.dist is None
     black = load_blender(str(tmp_path), "train", 8, white_bkgd=False)
     np.testing.assert_allclose(black.images.numpy(), rgba[..., :3] * rgba[..., 3:], atol=1e-6)
 
@@ -38,7 +41,7 @@ def test_loader_area_downsamples_and_scales_focal(tmp_path):
     want = comp.reshape(2, 4, 2, 4, 2, 3).mean((2, 4))  # 2x2 box average
     np.testing.assert_allclose(v.images.numpy(), want, atol=1e-5)
     full = load_blender(str(tmp_path), "train", 8)
-    assert v.camera.focal[0] == pytest.approx(full.camera.focal[0] / 2)
+    torch.testing.assert_close(v.camera.focal, full.camera.focal / 2)
     assert (v.camera.height, v.camera.width) == (4, 4)
     with pytest.raises(ns.UserError, match="larger"):
         load_blender(str(tmp_path), "train", 16)
@@ -106,15 +109,17 @@ def test_instant_ngp_intrinsics_are_used(tmp_path):
     meta.update(fl_x=7.0, fl_y=9.0, cx=3.25, cy=2.5, w=8, h=6)
     json.dump(meta, open(p, "w"))
     v = load_blender(str(tmp_path), "train", 8)
-    assert v.camera == ns.Camera(6, 8, (7.0, 9.0), (3.25, 2.5))
+    assert (v.camera.height, v.camera.width, v.camera.focal.tolist(), v.camera.center.tolist()) == (
+        6, 8, [[7.0, 9.0]] * 2, [[3.25, 2.5]] * 2)  # fmt: skip
     half = load_blender(str(tmp_path), "train", 4)
-    assert half.camera.focal == (3.5, 4.5) and half.camera.center == (3.25 / 2, 1.25)
+    assert half.camera.focal[0].tolist() == [3.5, 4.5] and half.camera.center[0].tolist() == [3.25 / 2, 1.25]
     meta.pop("fl_y")  # one focal length: square pixels
     json.dump(meta, open(p, "w"))
-    assert load_blender(str(tmp_path), "train", 8).camera.focal == (7.0, 7.0)
+    assert load_blender(str(tmp_path), "train", 8).camera.focal[0].tolist() == [7.0, 7.0]
     write_scene(tmp_path / "blender", n=1, H=6, W=8, camera_angle_x=0.9, splits=("train",))
     v = load_blender(str(tmp_path / "blender"), "train", 8)
-    assert v.camera.focal == pytest.approx((4 / math.tan(0.45),) * 2) and v.camera.center == (4.0, 3.0)
+    assert v.camera.focal[0].tolist() == pytest.approx([4 / math.tan(0.45)] * 2)
+    assert v.camera.center[0].tolist() == [4.0, 3.0]
 
 
 @pytest.fixture(scope="module")
@@ -242,3 +247,183 @@ def test_bad_scene_is_a_user_error_and_changes_nothing(trained, tmp_path, capsys
         argv = ["eval", "--checkpoint", str(user / "ckpts" / "run" / "latest.pt"), "--scene_dir", str(scene)]
     user_error(capsys, argv, words)
     assert snapshot(user) == before and snapshot(tmp_path) == scene_before
+
+
+# ----------------------------------------------------------------------------- captures: one transforms.json
+CENTRE = np.array([0.3, -0.2, 0.5])  # what every camera of a test capture looks at
+
+
+def capture_c2w(k):
+    """OpenGL camera-to-world of a capture's camera k: around CENTRE at 3..5, looking at it."""
+    rng = np.random.default_rng(k)
+    azimuth, z = 2 * math.pi * k / 10 + rng.uniform(-0.2, 0.2), rng.uniform(0.1, 0.8)
+    eye = CENTRE + rng.uniform(3, 5) * np.array(
+        [math.sqrt(1 - z * z) * math.cos(azimuth), math.sqrt(1 - z * z) * math.sin(azimuth), z]
+    )
+    back = (eye - CENTRE) / np.linalg.norm(eye - CENTRE)
+    right = np.cross([0.0, 0.0, 1.0], back)
+    right /= np.linalg.norm(right)
+    c2w = np.eye(4)
+    c2w[:3, :3], c2w[:3, 3] = np.stack([right, np.cross(back, right), back], 1), eye
+    return c2w
+
+
+def write_capture(root, n=10, H=6, W=8, channels=3, **top):
+    """A capture as nerfstudio writes one: transforms.json with the `top` keys (default: shared
+    fl_x, fl_y, cx, cy, w, h) and n frames in shuffled order, each naming images/f_<k>.png by its
+    path without the extension for odd k. Returns (images {k: uint8 array}, the file's frames)."""
+    rng = np.random.default_rng(n)
+    os.makedirs(os.path.join(root, "images"), exist_ok=True)
+    images, frames = {}, []
+    for k in rng.permutation(n).tolist():
+        images[k] = rng.integers(0, 256, (H, W, channels), dtype=np.uint8)
+        imageio.imwrite(os.path.join(root, "images", f"f_{k:02d}.png"), images[k])
+        name = f"images/f_{k:02d}" + ("" if k % 2 else ".png")
+        frames.append({"file_path": name, "transform_matrix": capture_c2w(k).tolist()})
+    meta = top or dict(fl_x=7.0, fl_y=7.5, cx=4.25, cy=2.75, w=W, h=H)
+    with open(os.path.join(root, "transforms.json"), "w") as f:
+        json.dump({**meta, "frames": frames}, f)
+    return images, frames
+
+
+def edit_capture(root, fn=None, **changes):
+    """transforms.json with the top-level `changes` (None: the key removed) and fn(meta) applied."""
+    path = os.path.join(root, "transforms.json")
+    meta = json.load(open(path))
+    for key, value in changes.items():
+        meta.pop(key) if value is None else meta.update({key: value})
+    if fn:
+        fn(meta)
+    json.dump(meta, open(path, "w"))
+
+
+def all_splits(root, **kw):
+    return {split: blender.load(str(root), split, 0, 1.0, **kw) for split in ("train", "val", "test")}
+
+
+def test_capture_is_split_by_sorted_file_path_and_normalised_around_what_it_looks_at(tmp_path):
+    images, frames = write_capture(tmp_path)
+    assert [int(f["file_path"][9:11]) for f in frames] != list(range(10))  # the file's order is not the names'
+    assert blender.is_capture(str(tmp_path)) and not blender.is_capture(str(tmp_path / "images"))
+    views = all_splits(tmp_path)
+    held = {"test": [0, 8], "val": [4], "train": [1, 2, 3, 5, 6, 7, 9]}
+    assert {s: llff.splits(10)[s].tolist() for s in held} == held
+    for split, ks in held.items():
+        rgb, alphas, poses, (h, w, intrinsics, dist, ndc), depths = views[split]
+        assert torch.equal(rgb, torch.from_numpy(np.stack([images[k] for k in ks]).astype(np.float32) / 255))
+        assert torch.all(alphas == 1) and (h, w) == (6, 8) and dist is None and ndc is None and depths is None
+        assert intrinsics.tolist() == [[7.0, 7.5, 4.25, 2.75]] * len(ks)
+    order = [k for s in ("train", "val", "test") for k in held[s]]
+    poses = torch.cat([views[s][2] for s in ("train", "val", "test")]).double().numpy()
+    raw = np.stack([capture_c2w(k) for k in order])
+    # cameras at an RMS radius of 1 from the origin, where every optical axis passes ...
+    pos, axis = poses[:, :3, 3], poses[:, :3, 2]
+    np.testing.assert_allclose(np.sqrt((pos**2).sum(-1).mean()), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(np.cross(pos, axis), 0.0, atol=1e-6)
+    # ... by a similarity: distances scaled by 1 / the RMS radius about CENTRE, relative rotations kept
+    scale = 1 / np.sqrt(((raw[:, :3, 3] - CENTRE) ** 2).sum(-1).mean())
+    dist = lambda p: np.linalg.norm(p[:, None, :3, 3] - p[None, :, :3, 3], axis=-1)
+    np.testing.assert_allclose(dist(poses), scale * dist(raw), atol=1e-6)
+    rel = lambda p: np.transpose(p[:1, :3, :3], (0, 2, 1)) @ p[:, :3, :3]
+    np.testing.assert_allclose(rel(poses), rel(raw), atol=1e-6)
+    assert torch.equal(blender.load(str(tmp_path), "train", 0, 1.0, skip=3)[2], views["train"][2][::3])
+    assert blender.main([str(tmp_path)]) == 0
+
+
+def test_capture_intrinsics_shared_per_frame_and_from_the_angle(tmp_path):
+    _, frames = write_capture(tmp_path)
+    byname = {f["file_path"][:11]: f for f in frames}
+    byname["images/f_01"].update(fl_x=9.0, fl_y=9.5, cx=3.0, cy=3.5)  # its own camera
+    byname["images/f_02"].update(camera_angle_x=1.2, cy=2.0)  # its own focal length, the shared cx
+    edit_capture(tmp_path, lambda m: m.update(frames=frames))
+    intrinsics = blender.load(str(tmp_path), "train", 0, 1.0)[3][2].tolist()  # frames 1, 2, 3, 5, ...
+    f = 4 / math.tan(0.6)
+    assert intrinsics[:3] == [[9.0, 9.5, 3.0, 3.5], [f, f, 4.25, 2.0], [7.0, 7.5, 4.25, 2.75]]
+    half = blender.load(str(tmp_path), "train", 4, 1.0)[3][2].tolist()
+    assert half[0] == [4.5, 4.75, 1.5, 1.75] and half[2] == [3.5, 3.75, 2.125, 1.375]
+    write_capture(tmp_path / "angles", camera_angle_x=1.0, camera_angle_y=0.8)
+    fx, fy, cx, cy = blender.load(str(tmp_path / "angles"), "test", 0, 1.0)[3][2][0].tolist()
+    assert (fx, fy, cx, cy) == pytest.approx((4 / math.tan(0.5), 3 / math.tan(0.4), 4.0, 3.0), rel=1e-12)
+
+
+def test_capture_file_paths_without_an_extension(tmp_path):
+    images, _ = write_capture(tmp_path)
+    os.remove(tmp_path / "images" / "f_03.png")  # named "images/f_03": found as .jpg
+    imageio.imwrite(tmp_path / "images" / "f_03.jpg", images[3])
+    imageio.imwrite(tmp_path / "images" / "f_05.jpg", images[3])  # beside f_05.png, which comes first
+    rgb = blender.load(str(tmp_path), "train", 0, 1.0)[0]  # frames 1, 2, 3, 5, ...
+    assert torch.equal(rgb[2], torch.from_numpy(imageio.imread(tmp_path / "images" / "f_03.jpg") / 255).float())
+    assert torch.equal(rgb[3], torch.from_numpy(images[5] / 255).float())
+    os.remove(tmp_path / "images" / "f_03.jpg")
+    missing = os.path.join(str(tmp_path), "images", "f_03.png")
+    with pytest.raises(DataError, match=rf"{missing} not found \(nor .jpg, .jpeg\) \(frame \d of .*transforms.json\)"):
+        blender.load(str(tmp_path), "train", 0, 1.0)
+
+
+def test_capture_distortion_and_camera_models(tmp_path):
+    _, frames = write_capture(tmp_path)
+    path = os.path.join(str(tmp_path), "transforms.json")
+    edit_capture(tmp_path, lambda m: m.update(camera_model="OPENCV", k1=-0.05, k2=0.01, p1=0.001, p2=-0.002))
+    k = {f["file_path"][:11]: n for n, f in enumerate(frames)}["images/f_02"]
+    edit_capture(tmp_path, lambda m: m["frames"][k].update(k1=0.02, k3=-0.001))
+    dist = blender.load(str(tmp_path), "train", 0, 1.0)[3][3]
+    assert dist.dtype == torch.float64 and dist.tolist()[:3] == [
+        [-0.05, 0.01, 0.001, -0.002, 0.0],
+        [0.02, 0.01, 0.001, -0.002, -0.001],
+        [-0.05, 0.01, 0.001, -0.002, 0.0],
+    ]
+    edit_capture(tmp_path, lambda m: m.update(k1=-0.9))  # folds the image
+    with pytest.raises(DataError, match=rf"{re.escape(path)}: frame \d: its camera \(OPENCV.*folds the image"):
+        blender.load(str(tmp_path), "train", 0, 1.0)
+    edit_capture(tmp_path, lambda m: m.update(camera_model="PINHOLE", k1=0, k2=0, p1=0, p2=0))
+    with pytest.raises(DataError, match=rf"{re.escape(path)}: frame {k}: k1=0.02, but a PINHOLE camera has no k1"):
+        blender.load(str(tmp_path), "train", 0, 1.0)
+    edit_capture(tmp_path, lambda m: m["frames"][k].update(k1=0, k3=0))
+    assert blender.load(str(tmp_path), "train", 0, 1.0)[3][3] is None  # every term 0: no distortion
+    for model in ("OPENCV_FISHEYE", "EQUIRECTANGULAR"):
+        edit_capture(tmp_path, camera_model=model)
+        with pytest.raises(DataError, match=rf'{re.escape(path)}: camera_model "{model}" is not supported'):
+            blender.load(str(tmp_path), "test", 0, 1.0)
+    edit_capture(tmp_path, lambda m: m.update(camera_model="SIMPLE_RADIAL", k1=0.01))
+    with pytest.raises(DataError, match="a SIMPLE_RADIAL camera has one focal length, but fx=7 and fy=7.5"):
+        blender.load(str(tmp_path), "test", 0, 1.0)
+
+
+def test_capture_reads_instant_ngp_scale_offset_and_aabb_scale_but_does_not_apply_them(tmp_path):
+    write_capture(tmp_path)
+    before = all_splits(tmp_path)
+    edit_capture(tmp_path, lambda m: m.update(aabb_scale=16, scale=0.5, offset=[0.5, 0.25, 0.5]))
+    assert blender.read_split(str(tmp_path), "val")["ngp"] == {
+        "scale": 0.5,
+        "aabb_scale": 16.0,
+        "offset": (0.5, 0.25, 0.5),
+    }
+    for split, views in all_splits(tmp_path).items():
+        assert torch.equal(views[2], before[split][2])
+    edit_capture(tmp_path, lambda m: m.update(offset=0.5))  # one number serves all three
+    assert blender.read_split(str(tmp_path), "val")["ngp"]["offset"] == (0.5, 0.5, 0.5)
+    path = os.path.join(str(tmp_path), "transforms.json")
+    for key, bad, words in [
+        ("scale", "big", '"big", not a number'),
+        ("aabb_scale", 0, "must be a positive number"),
+        ("offset", [1, 2], "one number or three"),
+    ]:
+        edit_capture(tmp_path, **{key: bad})
+        with pytest.raises(DataError, match=rf"{re.escape(path)}: {key} .*{re.escape(words)}"):
+            blender.load(str(tmp_path), "val", 0, 1.0)
+        edit_capture(tmp_path, **{key: None})
+
+
+def test_capture_of_rgba_images_keeps_alpha_and_bad_captures_name_the_file(tmp_path):
+    images, frames = write_capture(tmp_path, channels=4)
+    rgb, alphas = blender.load(str(tmp_path), "test", 0, 0.0)[:2]
+    want = np.stack([images[0], images[8]]).astype(np.float32) / 255
+    torch.testing.assert_close(alphas, torch.from_numpy(want[..., 3]))
+    torch.testing.assert_close(rgb, torch.from_numpy(want[..., :3] * want[..., 3:]))
+    os.remove(tmp_path / "images" / "f_08.png")
+    with pytest.raises(DataError, match=rf"{re.escape(os.path.join(str(tmp_path), 'images', 'f_08.png'))} not found"):
+        blender.load(str(tmp_path), "test", 0, 0.0)
+    path = os.path.join(str(tmp_path), "transforms.json")
+    edit_capture(tmp_path, lambda m: m["frames"].__setitem__(slice(3, None), []))
+    with pytest.raises(DataError, match=rf"{re.escape(path)}: the val split of 3 frames is empty"):
+        blender.load(str(tmp_path), "val", 0, 0.0)

@@ -57,11 +57,11 @@ def test_rays_of_a_non_square_off_centre_scene_hit_the_shapes_at_the_gt_depth(tm
     W, H, cx, cy = 40, 26, 23.0, 10.5
     root = builtin.write_scene(str(tmp_path / "s"), W, height=H, center=(cx, cy), splits={"train": 2})
     v = load_blender(root, "train", W)
-    assert (v.camera.height, v.camera.width) == (H, W) and v.camera.center == (cx, cy)
+    assert (v.camera.height, v.camera.width) == (H, W) and v.camera.center[0].tolist() == [cx, cy]
     meta = json.load(open(os.path.join(root, "transforms_train.json")))
-    assert v.camera.focal == (meta["fl_x"], meta["fl_y"])
+    assert v.camera.focal[0].tolist() == pytest.approx([meta["fl_x"], meta["fl_y"]])
     for k in range(2):
-        rays_o, rays_d = ns.get_rays(H, W, v.camera.focal, v.poses[k], v.camera.center)
+        rays_o, rays_d = ns.get_rays(H, W, v.camera.focal[k], v.poses[k], v.camera.center[k])
         t = first_hit(rays_o.reshape(-1, 3), rays_d.reshape(-1, 3)).reshape(H, W)
         opaque = v.alphas[k] > 0.5
         assert opaque.float().mean() > 0.2
@@ -76,9 +76,9 @@ def test_rays_of_a_non_square_off_centre_scene_hit_the_shapes_at_the_gt_depth(tm
         assert (scene_sdf(at).abs() < 1e-4).all()
     # downsampled 2x: each pixel's ray is the mean of its four, its depth their alpha-weighted mean
     half = load_blender(root, "train", W // 2)
-    assert half.camera.center == (cx / 2, cy / 2)
-    _, d_half = ns.get_rays(H // 2, W // 2, half.camera.focal, half.poses[0], half.camera.center)
-    _, d_full = ns.get_rays(H, W, v.camera.focal, v.poses[0], v.camera.center)
+    assert half.camera.center[0].tolist() == [cx / 2, cy / 2]
+    _, d_half = ns.get_rays(H // 2, W // 2, half.camera.focal[0], half.poses[0], half.camera.center[0])
+    _, d_full = ns.get_rays(H, W, v.camera.focal[0], v.poses[0], v.camera.center[0])
     torch.testing.assert_close(d_half, d_full.reshape(H // 2, 2, W // 2, 2, 3).mean((1, 3)))
     a4 = v.alphas[0].reshape(H // 2, 2, W // 2, 2)
     d4 = v.depths[0].reshape(H // 2, 2, W // 2, 2)

@@ -31,9 +31,16 @@ def torchrun(*args, cwd, timeout=120):
     )
 
 
+def launch_log(p):
+    """What a launch said, without the launcher's own traceback and warnings, which would bury it."""
+    ours = [line for line in p.stderr.splitlines() if not line.startswith(("W1", "E1", "I1"))]
+    cut = next((k for k, line in enumerate(ours) if "torch/distributed/run.py" in line), len(ours))
+    return "\n".join(ours[: max(cut - 3, 0)] or ours)[-8000:]
+
+
 def worker(mode, out, scene):
     p = torchrun(os.path.join(ROOT, "tests", "ddp_worker.py"), mode, str(out), str(scene), cwd=out)
-    assert p.returncode == 0, p.stderr[-8000:]
+    assert p.returncode == 0, launch_log(p)
 
 
 @pytest.fixture(scope="module")
@@ -122,7 +129,7 @@ def tiny_flags(**kw):
 
 def test_torchrun_trains_saves_once_and_checkpoints_move_between_process_counts(tmp_path):
     p = torchrun(os.path.join(ROOT, "nerf_single.py"), "train", *tiny_flags(n_iters=8, run_name="two"), cwd=tmp_path)
-    assert p.returncode == 0, p.stderr[-8000:]
+    assert p.returncode == 0, launch_log(p)
     two = tmp_path / "checkpoints" / "two"
     assert sorted(os.listdir(two)) == [
         "ckpt_000004.pt",
@@ -152,13 +159,13 @@ def test_torchrun_trains_saves_once_and_checkpoints_move_between_process_counts(
         text=True,
         timeout=120,
     )
-    assert one.returncode == 0, one.stderr[-8000:]
+    assert one.returncode == 0, launch_log(one)
     assert torch.load(two / "latest.pt", weights_only=True)["iter"] == 10 and iterations_logged(two) == list(
         range(1, 11)
     )
     r1 = ns.run_eval(str(two / "latest.pt"))
     p = torchrun(os.path.join(ROOT, "nerf_single.py"), "eval", "--checkpoint", str(two / "latest.pt"), cwd=tmp_path)
-    assert p.returncode == 0, p.stderr[-8000:]
+    assert p.returncode == 0, launch_log(p)
     r2 = json.load(open(two / "eval_000010" / "results.json"))
     assert [v["view"] for v in r2["views"]] == [v["view"] for v in r1["views"]]
     assert r2["psnr"] == pytest.approx(r1["psnr"], abs=1e-4)
@@ -170,7 +177,7 @@ def test_torchrun_trains_saves_once_and_checkpoints_move_between_process_counts(
         text=True,
         timeout=120,
     )
-    assert p.returncode == 0, p.stderr[-8000:]
+    assert p.returncode == 0, launch_log(p)
     p = torchrun(
         os.path.join(ROOT, "nerf_single.py"),
         "train",
@@ -180,7 +187,7 @@ def test_torchrun_trains_saves_once_and_checkpoints_move_between_process_counts(
         "8",
         cwd=tmp_path,
     )
-    assert p.returncode == 0, p.stderr[-8000:]
+    assert p.returncode == 0, launch_log(p)
     assert torch.load(tmp_path / "checkpoints" / "one" / "latest.pt", weights_only=True)["iter"] == 8
 
 
@@ -190,10 +197,10 @@ def test_a_failure_of_one_process_stops_both_with_one_line_and_a_checkpoint_they
     exit 1, the first says in one line which process failed and why, and the iterations reached are
     saved by both together (not for non-finite numbers: nothing of them is saved)."""
     p = torchrun(os.path.join(ROOT, "tests", "ddp_worker.py"), "failures", str(tmp_path), str(scene), cwd=tmp_path)
-    assert p.returncode == 0, p.stderr[-8000:]
+    assert p.returncode == 0, launch_log(p)
     ranks = [json.load(open(tmp_path / f"failures_rank{r}.json")) for r in range(2)]
     errors = [line for line in p.stderr.splitlines() if line.startswith("error:")]
-    assert "Traceback" not in p.stderr, p.stderr[-8000:]
+    assert "Traceback" not in p.stderr, launch_log(p)
     want = {  # run: (what the line says, the iteration latest.pt holds)
         "step-oom": (
             "iteration 2: a training step failed on process 1 (out of memory: lower --batch_rays (now 256))",
@@ -217,7 +224,7 @@ def test_a_process_failing_where_no_agreement_reaches_it_ends_both_and_the_check
     the 30-minute collective timeout), and the last checkpoint on disk is whole."""
     t0 = time.time()
     p = torchrun(os.path.join(ROOT, "tests", "ddp_worker.py"), "lost", str(tmp_path), str(scene), cwd=tmp_path)
-    assert p.returncode != 0 and time.time() - t0 < 60, p.stderr[-8000:]
+    assert p.returncode != 0 and time.time() - t0 < 60, launch_log(p)
     errors = [line for line in p.stderr.splitlines() if line.startswith("error:")]
     failing = [e for e in errors if e.startswith("error: process 1: training stopped: iteration 2: a training step")]
     assert len(failing) == 1 and "out of memory: lower --batch_rays" in failing[0], errors

@@ -11,6 +11,7 @@ import torch.nn.functional as F
 
 import nerf_single as ns
 from conftest import occ_config, scene_config
+from data.blender import pose_spherical
 
 INF = math.inf
 
@@ -105,7 +106,7 @@ class Field(nn.Module):
 
 
 def camera_rays(H=16, W=16, theta=30.0, phi=-30.0, focal=24.0):
-    o, d = ns.get_rays(H, W, focal, ns.pose_spherical(theta, phi, 4.0))
+    o, d = ns.get_rays(H, W, focal, pose_spherical(theta, phi, 4.0))
     return o.reshape(-1, 3), d.reshape(-1, 3)
 
 
@@ -165,7 +166,9 @@ def test_update_marks_the_cells_a_ball_covers():
     assert 0 < g.occupied[boundary].sum() < boundary.sum()
 
 
-def test_update_keeps_a_decayed_running_maximum_of_the_cells_it_measures():
+def test_update_keeps_a_decayed_running_maximum_and_every_cell_forgets():
+    """Every cell decays at every update, measured or not: a cell the scene no longer holds fades
+    (a grid that decayed only what it re-measured kept its fog for thousands of iterations)."""
     g = ns.OccupancyGrid(1.0, 2, "cpu")
     cells = torch.tensor([0, 3, 5])
     rest = torch.tensor([1, 2, 4, 6, 7])
@@ -176,13 +179,14 @@ def test_update_keeps_a_decayed_running_maximum_of_the_cells_it_measures():
     measure_and_update(g, lambda x: torch.full_like(x[..., 0], 8.0), cells, decay=0.9, thresh=0.01)
     assert g.density[cells].tolist() == pytest.approx([8.1] * 3)  # 0.9 * 9 beats 8
     measure_and_update(g, lambda x: torch.full_like(x[..., 0], -5.0), cells[:1], decay=0.5, thresh=0.01)
-    assert g.density[cells].tolist() == pytest.approx([4.05, 8.1, 8.1])  # negative density is zero
+    assert g.density[cells].tolist() == pytest.approx([4.05, 4.05, 4.05])  # negative density is zero
     measure_and_update(g, lambda x: torch.full_like(x[..., 0], 20.0), cells[1:], decay=0.5, thresh=0.01)
-    assert g.density[cells].tolist() == pytest.approx([4.05, 20.0, 20.0])
-    assert (g.density[rest] == 0).all()  # cells not measured do not decay
-    measure_and_update(g, lambda x: torch.full_like(x[..., 0], -5.0), rest, decay=0.9, thresh=0.01)
+    assert g.density[cells].tolist() == pytest.approx([2.025, 20.0, 20.0])  # cell 0 not measured: it decays
     assert (g.density[rest] == 0).all()
-    assert g.occupied.tolist() == [True, False, False, True, False, True, False, False]
+    for _ in range(80):  # cell 0 gone once alpha across it, 1 - exp(-sigma), falls below the threshold
+        measure_and_update(g, lambda x: torch.full_like(x[..., 0], 20.0), cells[1:], decay=0.9, thresh=0.01)
+    assert g.density[0].item() == pytest.approx(2.025 * 0.9**80, rel=1e-5)
+    assert g.occupied.tolist() == [False, False, False, True, False, True, False, False]
 
 
 def test_low_density_keeps_the_densest_cells_occupied():
@@ -239,11 +243,19 @@ def test_update_grid_measures_every_cell_first_then_random_and_occupied_ones():
     assert len(pts) == n and sorted(grid.cell(pts).tolist()) == list(range(n))
     occupied = grid.occupied.clone()
     assert 0 < occupied.sum() < n // 8  # few occupied cells: a random pick is rarely one
-    measured.clear()
-    ns.update_grid(grid, ball, cfg.occ_warmup + cfg.occ_every, cfg)
-    cells = grid.cell(torch.cat(measured))
-    assert len(cells) == 2 * (n // 64)
-    assert occupied[cells[n // 64 :]].all() and not occupied[cells[: n // 64]].all()
+    swept = []
+    for it in range(cfg.occ_warmup + cfg.occ_every, cfg.occ_warmup + 70 * cfg.occ_every + 1, cfg.occ_every):
+        measured.clear()
+        occupied = grid.occupied.clone()
+        ns.update_grid(grid, ball, it, cfg)
+        cells = grid.cell(torch.cat(measured))
+        if len(cells) == n:
+            swept.append((it - cfg.occ_warmup) // cfg.occ_every)
+            assert sorted(cells.tolist()) == list(range(n))
+        else:  # 1/64 of the cells at random, and as many occupied ones
+            assert len(cells) == 2 * (n // 64)
+            assert occupied[cells[n // 64 :]].all() and not occupied[cells[: n // 64]].all()
+    assert swept == [ns.SWEEP_EVERY * k for k in range(1, ns.SWEEPS)]  # the warm-up's sweeps, then no more
 
 
 def test_without_a_warm_up_the_first_update_still_measures_every_cell():
@@ -297,8 +309,9 @@ def test_march_measures_the_occupied_length_of_each_ray():
     rays_o = torch.tensor([[-3.0, 0.5, 0.5], [-3.0, -0.5, 0.5]])
     rays_d = torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     z, s = grid.march(rays_o, rays_d, torch.full((2, 1), 2.0), torch.full((2, 1), 4.0))
-    assert z.shape == s.shape == (2, grid.cells + 1)
+    assert z.shape == s.shape == (2, 3 * (grid.cells + 1) + 2)  # the ends and where the faces' planes cut it
     torch.testing.assert_close(z[:, [0, -1]], torch.tensor([[2.0, 4.0], [2.0, 4.0]]))
+    assert (torch.diff(z) >= 0).all() and torch.isin(torch.tensor(3.0), z[0])  # it is cut at the face x = 0
     torch.testing.assert_close(s[:, -1], torch.tensor([1.0, 0.0]))
     # the clock stands still over the empty half (z < 3) and runs at z's pace over the other
     torch.testing.assert_close(s[0], (z[0] - 3.0).clamp(min=0.0))
@@ -461,7 +474,54 @@ def test_grid_schedule_and_checkpoints(builtin_root, tmp_path):
     for it in range(4, 9):  # each checkpoint's mask is the one its densities give, not an earlier update's
         grid = ns.OccupancyGrid(1.5, 16, "cpu")
         grid.density.copy_(grids[it]["density"])
-        grid.update(torch.zeros(0, dtype=torch.long), torch.zeros(0), cfg.occ_decay, cfg.occ_thresh)
+        grid.update(torch.zeros(0, dtype=torch.long), torch.zeros(0), 1.0, cfg.occ_thresh)  # classify only
         assert torch.equal(grid.occupied, grids[it]["occupied"]), it
     for a, b, changed in ((4, 5, False), (5, 6, True), (6, 7, False), (7, 8, True)):  # every occ_every
         assert torch.equal(grids[a]["density"], grids[b]["density"]) != changed, (a, b)
+
+
+def test_the_march_skips_no_occupied_length_of_a_one_cell_shell():
+    """A shell one cell thick (the cells whose centre lies within half a cell of radius 1.1) at 128^3,
+    and 1,000 rays of lego's cameras: the clock's occupied length of each ray is the sum of its exact
+    chords through the shell's cells (slab method, in float64, written here); no ray that crosses the
+    shell misses it. Steps a cell and more long, classified by their midpoints, skip 12% of the length."""
+    cells, bound = 128, 1.5
+    grid = ns.OccupancyGrid(bound, cells, "cpu")
+    size = 2 * bound / cells
+    ijk = torch.stack(torch.meshgrid(*[torch.arange(cells)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    centre = (ijk + 0.5) * size - bound
+    shell = (centre.norm(dim=-1) - 1.1).abs() < size / 2
+    grid.occupied = shell
+    g = torch.Generator().manual_seed(0)
+    theta, phi = torch.rand(1000, generator=g) * 360, -torch.rand(1000, generator=g) * 80
+    c2w = torch.stack([pose_spherical(float(a), float(b), 4.0) for a, b in zip(theta, phi)])
+    i, j = 20 + torch.rand(1000, generator=g) * 60, 20 + torch.rand(1000, generator=g) * 60  # the image's middle
+    rays_o, rays_d = ns.pixel_rays(i, j, (138.9, 138.9), (50.0, 50.0), c2w)
+    t_in, t_out = ns.ray_box(rays_o, rays_d, bound)
+    near, far = t_in.clamp(min=2.0)[:, None], t_out.clamp(max=6.0)[:, None]
+    _, s = grid.march(rays_o, rays_d, near, far)
+    lo, hi = (centre[shell] - size / 2).double(), (centre[shell] + size / 2).double()
+    exact = torch.zeros(1000, dtype=torch.float64)
+    for k in range(0, 1000, 50):  # chords through every shell cell: max(0, min of the exits - max of the entries)
+        o, d = rays_o[k : k + 50, None].double(), rays_d[k : k + 50, None].double()
+        t1, t2 = (lo - o) / d, (hi - o) / d
+        enter = torch.maximum(torch.minimum(t1, t2).amax(-1), near[k : k + 50].double())
+        leave = torch.minimum(torch.maximum(t1, t2).amin(-1), far[k : k + 50].double())
+        exact[k : k + 50] = ((leave - enter).clamp(min=0) * rays_d[k : k + 50, None].double().norm(dim=-1)).sum(-1)
+    marched = s[:, -1].double() * rays_d.double().norm(dim=-1)
+    crossing = exact > 0
+    assert crossing.sum() > 500
+    torch.testing.assert_close(marched, exact, atol=1e-4, rtol=1e-4)
+    assert (marched[crossing] > 0).all()
+
+
+def test_a_cell_measured_twice_in_one_update_keeps_the_larger_measurement_in_any_order():
+    """Updates draw random and occupied cells, so one cell can come twice: it keeps its decayed density
+    or the larger of its measurements, whichever order they come in (last-write-wins takes the
+    later one: the grids of two processes could then differ)."""
+    for order in ([0, 1, 2, 3], [1, 0, 3, 2], [3, 2, 1, 0]):
+        grid = ns.OccupancyGrid(1.0, 2, "cpu")
+        grid.density[5] = 10.0
+        ids, sigma = torch.tensor([3, 3, 5, 5]), torch.tensor([7.0, 2.0, 1.0, 4.0])
+        grid.update(ids[order], sigma[order], decay=0.5, thresh=0.01)
+        assert grid.density[[3, 5]].tolist() == [7.0, 5.0], order  # 5: its decayed 10 beats 1 and 4

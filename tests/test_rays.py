@@ -5,11 +5,15 @@ import json
 import math
 import os
 
+import numpy as np
 import pytest
 import torch
 
 import nerf_single as ns
 from conftest import LEGO, needs_lego
+from data import colmap
+from data.blender import pose_spherical
+from data.lens import undistort
 
 
 def test_centre_ray_is_camera_minus_z():
@@ -47,7 +51,7 @@ def test_every_ray_goes_through_its_pixel_centre():
     each ray of a batch with its own camera (pixel_rays), starts at its camera and passes, at unit
     depth along the viewing axis, through its pixel's centre (i + 0.5, j + 0.5)."""
     H, W, focal, center = 3, 5, (4.0, 6.0), (2.2, 1.3)
-    c2w = ns.pose_spherical(30.0, -40.0, 3.0)
+    c2w = pose_spherical(30.0, -40.0, 3.0)
     rays_o, rays_d = ns.get_rays(H, W, focal, c2w, center)
     for j in range(H):
         for i in range(W):
@@ -55,7 +59,7 @@ def test_every_ray_goes_through_its_pixel_centre():
             depth, pixel = pinhole_projection(rays_o[j, i], rays_d[j, i], c2w, focal, center)
             assert depth == pytest.approx(1.0, abs=1e-6) and pixel == pytest.approx((i + 0.5, j + 0.5), abs=1e-5)
     cams = ((0.0, -30.0, 4.0), (90.0, -60.0, 2.5), (200.0, 10.0, 3.0))
-    c2w = torch.stack([ns.pose_spherical(*cam) for cam in cams])
+    c2w = torch.stack([pose_spherical(*cam) for cam in cams])
     i, j = torch.tensor([1.0, 4.0, 0.0]), torch.tensor([2.0, 0.0, 7.0])
     o, d = ns.pixel_rays(i, j, focal, center, c2w)
     for k in range(3):
@@ -68,7 +72,7 @@ def test_every_ray_goes_through_its_pixel_centre():
 
 @pytest.mark.parametrize("theta, phi, radius", [(0.0, -30.0, 4.0), (-150.0, -80.0, 1.5), (75.0, 10.0, 4.031)])
 def test_pose_spherical_looks_at_the_origin_from_its_radius(theta, phi, radius):
-    c2w = ns.pose_spherical(theta, phi, radius).double()
+    c2w = pose_spherical(theta, phi, radius).double()
     R, t = c2w[:3, :3], c2w[:3, 3]
     torch.testing.assert_close(R.T @ R, torch.eye(3, dtype=torch.float64), atol=1e-6, rtol=0)
     assert torch.det(R).item() == pytest.approx(1.0, abs=1e-6)
@@ -89,7 +93,7 @@ def test_pose_spherical_reproduces_the_lego_test_cameras():
         r = t.norm().item()
         assert r == pytest.approx(4.0311, abs=1e-3)
         azimuth, elevation = math.degrees(math.atan2(t[1], t[0])), math.degrees(math.asin(t[2] / r))
-        torch.testing.assert_close(ns.pose_spherical(90 - azimuth, -elevation, r).double(), P, atol=1e-5, rtol=0)
+        torch.testing.assert_close(pose_spherical(90 - azimuth, -elevation, r).double(), P, atol=1e-5, rtol=0)
 
 
 def ndc_of_points(p, focal, width, height, near=1.0):
@@ -112,7 +116,7 @@ def test_ndc_rays_are_the_projection_of_their_world_rays():
     g = torch.Generator().manual_seed(0)
     rays_o = torch.cat([torch.rand(5, 2, generator=g, dtype=torch.float64) - 0.5, torch.zeros(5, 1)], -1)
     rays_d = torch.cat([0.6 * torch.rand(5, 2, generator=g, dtype=torch.float64) - 0.3, -torch.ones(5, 1)], -1)
-    o, d = ns.ndc_rays(rays_o, rays_d, focal, width, height)
+    o, d = ns.ndc_rays(rays_o, rays_d, (2 * focal[0] / width, 2 * focal[1] / height))
     for k in range(5):
         depths = torch.tensor([1.0, 1.5, 3.0, 10.0, 1e3], dtype=torch.float64)  # along -z: the ray's own t
         world = rays_o[k] + depths[:, None] * rays_d[k]
@@ -126,3 +130,32 @@ def test_ndc_rays_are_the_projection_of_their_world_rays():
         )
         off_ray = torch.linalg.cross(back - rays_o[k], rays_d[k].expand_as(back)).norm(dim=-1) / rays_d[k].norm()
         assert off_ray.max() < 1e-9
+
+
+LENSES = {  # COLMAP's models with distortion, as (k1, k2, p1, p2, k3)
+    "SIMPLE_RADIAL": (-0.15, 0.0, 0.0, 0.0, 0.0),
+    "RADIAL": (-0.15, 0.02, 0.0, 0.0, 0.0),
+    "OPENCV": (-0.15, 0.02, 0.002, -0.003, 0.0),
+    "FULL_OPENCV, k3": (-0.15, 0.02, 0.002, -0.003, 0.005),
+}
+
+
+@pytest.mark.parametrize("model", LENSES)
+def test_undistortion_inverts_the_lens_to_a_ten_thousandth_of_a_pixel(model):
+    """Every pixel of a 64 x 60 image, corners included: the undistorted point, distorted again by
+    COLMAP's forward model (data/colmap.py, numpy, written apart), lands within 1e-4 px of the pixel."""
+    k, (fx, fy, cx, cy) = LENSES[model], (52.0, 50.0, 33.0, 29.0)
+    v, u = np.meshgrid(np.linspace(0, 60, 61), np.linspace(0, 64, 65), indexing="ij")
+    xd, yd = (u - cx) / fx, (v - cy) / fy
+    xu, yu = undistort(torch.from_numpy(xd), torch.from_numpy(yd), torch.tensor(k))
+    x, y = colmap.distort(xu.numpy(), yu.numpy(), np.array(k))
+    assert max(np.abs(x - xd).max() * fx, np.abs(y - yd).max() * fy) < 1e-4
+    assert np.abs(xu.numpy() - xd).max() * fx > 1.0  # the lens moves the corners by pixels
+
+
+def test_a_camera_without_distortion_makes_the_same_rays_bit_for_bit():
+    c2w = pose_spherical(30.0, -40.0, 3.0)
+    i, j = torch.rand(100) * 64, torch.rand(100) * 60
+    plain = ns.pixel_rays(i, j, (52.0, 50.0), (33.0, 29.0), c2w)
+    zero = ns.pixel_rays(i, j, (52.0, 50.0), (33.0, 29.0), c2w, torch.zeros(100, 5))
+    assert all(torch.equal(a, b) for a, b in zip(plain, zero))

@@ -9,6 +9,8 @@ import torch
 
 import nerf_single as ns
 from conftest import PRECISIONS, scene_config
+from data.blender import pose_spherical
+from data.scenes import Camera
 
 
 def render(raw, z, d, white_bkgd=False):
@@ -245,9 +247,9 @@ def test_mixed_precision_render_agrees_with_fp32(precision):
         for p in model.parameters():
             p.mul_(2.0)
     cfg.chunk, cfg.sampler = 256, "uniform"
-    camera = ns.Camera(12, 12, (15.0, 15.0), (6.0, 6.0))
+    camera = Camera(12, 12, (15.0, 15.0), (6.0, 6.0))
     for theta in (30.0, 200.0):
-        c2w = ns.pose_spherical(theta, -30.0, 4.0).to(device)
+        c2w = pose_spherical(theta, -30.0, 4.0).to(device)
         ref, ref_depth, ref_acc = ns.render_image(model, camera, c2w, cfg, None)
         rgb, depth, acc = ns.render_image(model, camera, c2w, cfg, dtype)
         assert ref.std() > 0.05 and ref_acc.max() > 0.5  # a real image, not a constant

@@ -30,6 +30,7 @@ from conftest import (
     tiny_config,
     write_scene,
 )
+from data.blender import pose_spherical
 from data.builtin import prepare as builtin
 
 
@@ -126,8 +127,8 @@ def test_render_writes_each_orbit_frame_as_its_camera_sees_it(tmp_path):
     ckpt = str(tmp_path / "out" / "run" / "latest.pt")
     frames = np.stack(imageio.mimread(ns.run_render(ckpt, {}, n_frames=4, fps=10))).astype(np.float32) / 255
     r = ns.restore(ckpt)
-    camera = load_blender(str(tmp_path / "scene"), "test", 8).camera
-    want = np.stack([ns.render_image(r.model, camera, ns.pose_spherical(theta, -30.0, 4.0), r.cfg, r.dtype)[0].numpy()
+    camera = ns.view_camera(load_blender(str(tmp_path / "scene"), "test", 8).camera, 0)
+    want = np.stack([ns.render_image(r.model, camera, pose_spherical(theta, -30.0, 4.0), r.cfg, r.dtype)[0].numpy()
                      for theta in (-180.0, -90.0, 0.0, 90.0)])  # fmt: skip
     assert frames.shape == want.shape == (4, 8, 8, 3)
     for k in range(4):
@@ -194,7 +195,7 @@ def test_the_readme_commands_on_the_built_in_scene(tmp_path, monkeypatch, capsys
     # the depth error is over the pixels the ground truth marks opaque, and only those
     errs = []
     for k in range(len(views.poses)):
-        _, depth, _ = ns.render_image(model, views.camera, views.poses[k], cfg, None)
+        _, depth, _ = ns.render_image(model, ns.view_camera(views.camera, k), views.poses[k], cfg, None)
         m = views.alphas[k] > 0.5
         errs.append((depth[m] - views.depths[k][m]).abs().mean().item())
     assert r["depth_mae"] == pytest.approx(np.mean(errs), rel=1e-4)

@@ -30,7 +30,9 @@ def test_a_forward_facing_capture_takes_ndc_and_one_that_walks_around_a_box(forw
     scene, _ = forward
     cfg, says = ns.resolve_scene(ns.Config(scene_dir=scene))
     assert (cfg.scene_space, cfg.near, cfg.far, cfg.bound, cfg.white_bkgd, cfg.testskip) == ("ndc", 0, 1, 1, False, 1)
-    assert "forward-facing (views within 10 degrees of their mean): NDC" in says
+    assert cfg.factor == 2  # the smallest images there are: the 16-px images_2/
+    assert ns.resolve_scene(ns.Config(scene_dir=scene, res=32))[0].factor == 1  # 32 px: images/, not upsampled
+    assert says == "llff capture, views within 10 degrees of their mean: forward-facing, in NDC"
     boxed, says = ns.resolve_scene(ns.Config(scene_dir=scene, scene_space="box"))
     cams = llff.cameras(scene, boxed.factor, spherical=True)
     assert boxed.scene_space == "box" and boxed.near == pytest.approx(0.9 * cams["bounds"].min())
@@ -59,7 +61,7 @@ def test_a_short_run_on_a_real_capture_learns_it(tmp_path):
                       n_iters=200, warmup_iters=20, i_save=200, i_print=100, precision="bf16")  # fmt: skip
     run = ns.train(cfg)
     restored = ns.restore(os.path.join(run, "latest.pt"))
-    assert (restored.cfg.scene_space, restored.cfg.factor, restored.cfg.res) == ("box", 4, 60)
+    assert (restored.cfg.scene_space, restored.cfg.factor, restored.cfg.res, restored.cfg.bound) == ("box", 4, 60, 2)
     views = ns.load_views(restored.cfg, "test")
     assert views.images.shape == (8, 34, 60, 3)
     torch.manual_seed(0)

@@ -13,6 +13,8 @@ import torch.nn.functional as F
 
 import nerf_single as ns
 from conftest import cli_flags, cpu_fp16_autocast, tiny_config, write_scene
+from data.blender import pose_spherical
+from data.scenes import Camera, Views
 
 
 def test_sample_batch_reads_half_precision_images_as_float32():
@@ -22,8 +24,9 @@ def test_sample_batch_reads_half_precision_images_as_float32():
     torch.manual_seed(0)
     k, j, i = torch.meshgrid(torch.arange(N), torch.arange(H), torch.arange(W), indexing="ij")
     images = torch.stack([k / 4 + j / 32, i / W, torch.rand(N, H, W)], -1).half()
-    poses = torch.stack([ns.pose_spherical(120.0 * n, -30.0, 4.0) for n in range(N)])
-    views = ns.Views(images, torch.ones(N, H, W), poses, ns.Camera(H, W, (9.0, 11.0), (7.0, 4.5)))
+    poses = torch.stack([pose_spherical(120.0 * n, -30.0, 4.0) for n in range(N)])
+    camera = Camera(H, W, torch.tensor([[9.0, 11.0]]).expand(N, 2), torch.tensor([[7.0, 4.5]]).expand(N, 2))
+    views = Views(images, torch.ones(N, H, W), poses, camera)
     rays_o, rays_d, target = ns.sample_batch(views, 2000, torch.device("cpu"))
     assert target.dtype == torch.float32 and rays_o.dtype == rays_d.dtype == torch.float32
     kk, jj = (target[:, 0] * 4).floor().long(), ((target[:, 0] * 32) % 8).round().long()
@@ -31,7 +34,7 @@ def test_sample_batch_reads_half_precision_images_as_float32():
     assert len(set(zip(kk.tolist(), jj.tolist(), ii.tolist()))) > 350
     assert torch.equal(target, images[kk, jj, ii].float())
     for n in range(N):
-        o, d = ns.get_rays(H, W, views.camera.focal, poses[n], views.camera.center)
+        o, d = ns.get_rays(H, W, (9.0, 11.0), poses[n], (7.0, 4.5))
         m = kk == n
         assert m.sum() > 100
         torch.testing.assert_close(rays_d[m], d[jj[m], ii[m]])
@@ -42,15 +45,16 @@ def test_precrop_samples_only_the_centre():
     N, H, W = 3, 6, 10
     j, i = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
     images = torch.stack([torch.stack([j / H, i / W, torch.full((H, W), k / N)], -1) for k in range(N)]).float()
-    poses = torch.stack([ns.pose_spherical(120.0 * k, -30.0, 4.0) for k in range(N)])
-    views = ns.Views(images, torch.ones(N, H, W), poses, ns.Camera(H, W, (7.0, 7.0), (W / 2, H / 2)))
+    poses = torch.stack([pose_spherical(120.0 * k, -30.0, 4.0) for k in range(N)])
+    camera = Camera(H, W, torch.full((N, 2), 7.0), torch.tensor([[W / 2, H / 2]]).expand(N, 2))
+    views = Views(images, torch.ones(N, H, W), poses, camera)
     torch.manual_seed(0)
     for frac, rows, cols in [(0.5, range(2, 4), range(3, 7)), (None, range(H), range(W))]:
         rays_o, rays_d, target = ns.sample_batch(views, 3000, torch.device("cpu"), frac)
         jj, ii, kk = ((target[:, c] * n).round().long() for c, n in enumerate((H, W, N)))
         assert set(zip(jj.tolist(), ii.tolist())) == {(a, b) for a in rows for b in cols}
         for k in range(N):  # and each ray is its pixel's ray
-            o, d = ns.get_rays(H, W, views.camera.focal, poses[k])
+            o, d = ns.get_rays(H, W, 7.0, poses[k])
             m = kk == k
             torch.testing.assert_close(rays_d[m], d[jj[m], ii[m]])
             torch.testing.assert_close(rays_o[m], o[jj[m], ii[m]])

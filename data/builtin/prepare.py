@@ -18,6 +18,12 @@ The forward-facing scene (write_forward_scene) puts the same shapes before a tex
 and wall, so that every pixel is opaque, as in a photograph, and sees them from cameras on a
 small plane, as a hand-held capture does: in the LLFF layout (data/llff.py reads it) or, with
 the same cameras and images, in this Blender layout, so that the two readers can be compared.
+
+    python data/builtin/prepare.py --kind colmap --res 64    # data/builtin/colmap-64, a COLMAP model
+
+The COLMAP scene (write_colmap_scene) is the forward-facing one as a capture that COLMAP could
+have made: a camera a view (focal and principal point drawn per view), a distorting lens the
+images are rendered through, the model in sparse/0/ and points3D seen by the views.
 """
 
 import argparse
@@ -25,10 +31,15 @@ import json
 import math
 import os
 import shutil
+import sys
 
 import imageio.v2 as imageio
 import numpy as np
 import torch
+
+if __package__ in (None, ""):  # run as a script: the project root holds the data package
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+from data import colmap  # noqa: E402
 
 # every shape lies within radius 1.9 of the origin: seen from radius 4, each hit is inside
 # the default near = 2, far = 6
@@ -53,6 +64,9 @@ BACKDROP = [  # min corner, max corner, look
 ]
 FORWARD_EYE = (1.2, -3.6, 1.6)  # the cameras' plane passes through here, about RADIUS from the origin
 FORWARD_SPREAD = 0.6  # camera offsets within +-this in the plane's right and up axes
+# the COLMAP scene's lens (k1, k2, p1, p2, k3): barrel distortion and a tilted sensor, as a wide phone lens has
+COLMAP_DISTORTION = (-0.2, 0.03, 0.002, -0.003, 0.0)  # about 2 px at the corners of 64 px
+COLMAP_POINTS = 300  # about as many surface points in its points3D
 
 
 def look_at(eye):
@@ -222,6 +236,11 @@ def forward_cameras(n_views=24, seed=0):
     return torch.stack(c2ws)
 
 
+def view_names(n_views):
+    """view_<k> of every view, zero-padded so that the names sort in view order."""
+    return [f"view_{k:0{max(3, len(str(n_views - 1)))}d}" for k in range(n_views)]
+
+
 def write_forward_scene(root, width=64, height=None, n_views=24, seed=0, layout="llff"):
     """Write the forward-facing scene to root: forward_cameras(n_views, seed), lego's angle
     along the width, the principal point at the centre; every pixel hits the shapes or the
@@ -236,7 +255,7 @@ def write_forward_scene(root, width=64, height=None, n_views=24, seed=0, layout=
     height = height or width
     f = 0.5 * width / math.tan(0.5 * CAMERA_ANGLE_X)
     c2ws = forward_cameras(n_views, seed)
-    names = [f"view_{k:0{max(3, len(str(n_views - 1)))}d}" for k in range(n_views)]  # zero-padded: sorted = row order
+    names = view_names(n_views)
     imgs, depths = [], []
     for c2w in c2ws:
         t, rgb, hit = cast(*pinhole_rays(c2w, width, height, f, (width / 2, height / 2)), boxes=BOXES + BACKDROP)
@@ -292,22 +311,127 @@ def write_forward_scene(root, width=64, height=None, n_views=24, seed=0, layout=
     return root
 
 
+def lens_cameras(width=64, n_views=24, seed=0, distortion=True):
+    """The COLMAP scene's lenses, drawn from `seed`, one a view of width x width images: intrinsics
+    float64 [n_views, 4] (fx, fy, cx, cy in pixels): lego's focal times 0.9..1.1 across, that times
+    0.99..1.01 down, the principal point within 0.05 width of the centre in each axis; and dist
+    float64 [n_views, 5] (k1, k2, p1, p2, k3): COLMAP_DISTORTION, or zeros without distortion."""
+    rng = np.random.default_rng([seed, 1])  # a stream of its own: forward_cameras draws from `seed`
+    fx = 0.5 * width / math.tan(0.5 * CAMERA_ANGLE_X) * rng.uniform(0.9, 1.1, n_views)
+    fy = fx * rng.uniform(0.99, 1.01, n_views)
+    c = width / 2 + width * rng.uniform(-0.05, 0.05, (n_views, 2))
+    dist = np.tile(COLMAP_DISTORTION if distortion else (0.0,) * 5, (n_views, 1))
+    return np.stack([fx, fy, c[:, 0], c[:, 1]], 1), dist
+
+
+def lens_rays(c2w, width, height, intrinsics, k, pixels=None):
+    """Rays [P, 3] (origins, directions) that land on pixels [P, 2] (x right, y down, in pixels;
+    default: every pixel's centre, column i + 0.5 and row j + 0.5, row by row) of a camera with
+    intrinsics (fx, fy, cx, cy) and OpenCV's lens distortion k (k1, k2, p1, p2, k3): a pixel's
+    distorted normalised coordinates ((u - cx) / fx, (v - cy) / fy) undistorted (colmap.undistort)
+    to (x, y), direction (x, -y, -1) in camera space (OpenGL axes). k zero: pinhole_rays' rays."""
+    if pixels is None:
+        j, i = np.meshgrid(np.arange(height) + 0.5, np.arange(width) + 0.5, indexing="ij")
+        pixels = np.stack([i.ravel(), j.ravel()], -1)
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
+    x, y = colmap.undistort((pixels[:, 0] - cx) / fx, (pixels[:, 1] - cy) / fy, k)
+    rays_d = torch.from_numpy(np.stack([x, -y, -np.ones_like(x)], -1)) @ c2w[:3, :3].T
+    return c2w[:3, 3].expand_as(rays_d), rays_d
+
+
+def lens_project(c2w, intrinsics, k, points):
+    """Where world points [P, 3] land in a camera (c2w, intrinsics, distortion k as lens_rays):
+    pixels [P, 2] (x right, y down) and depths [P] along its viewing axis (<= 0: behind it)."""
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
+    cam = (points - c2w[:3, 3].numpy()) @ c2w[:3, :3].numpy()  # camera space, OpenGL axes
+    depth = -cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xd, yd = colmap.distort(cam[:, 0] / depth, -cam[:, 1] / depth, k)
+    return np.stack([fx * xd + cx, fy * yd + cy], -1), depth
+
+
+def write_colmap_scene(root, width=64, n_views=24, seed=0, binary=True, distortion=True):
+    """Write the forward-facing scene as a COLMAP capture to root: forward_cameras(n_views, seed),
+    each view with a camera of its own (lens_cameras: OPENCV with COLMAP_DISTORTION, or PINHOLE
+    without distortion), width x width images rendered through the lens (lens_rays: the ray that
+    lands on each pixel centre, after the distortion) as images/view_<k>.png (RGB), and the model
+    in sparse/0/ (colmap.write_model, .bin or .txt) in COLMAP's convention: world-to-camera, camera
+    axes right, down, forward. points3D: about COLMAP_POINTS surface points, the hits of rays
+    through random positions in every view, each with the track of the views that see it (in
+    front, inside the image and not hidden: the ray from that camera to the point hits nothing
+    before it) and its 2D point in each, so that colmap.read's bounds come from what the views see."""
+    c2ws = forward_cameras(n_views, seed)
+    intrinsics, dist = lens_cameras(width, n_views, seed, distortion)
+    boxes = BOXES + BACKDROP
+
+    def trace(rays_o, rays_d):
+        t, rgb, hit = cast(rays_o, rays_d, boxes=boxes)
+        if not hit.all():
+            raise RuntimeError(
+                "a ray of the COLMAP scene misses the backdrop: FORWARD_EYE, BACKDROP or the lens moved?"
+            )
+        return rays_o + t[:, None] * rays_d, (rgb.numpy() * 255 + 0.5).astype(np.uint8)
+
+    def through_lenses(pixels=None):  # every view's rays (lens_rays), cast at once
+        rays = [lens_rays(c2w, width, width, k, d, pixels) for c2w, k, d in zip(c2ws, intrinsics, dist)]
+        return trace(torch.cat([o for o, _ in rays]), torch.cat([d for _, d in rays]))
+
+    os.makedirs(os.path.join(root, "images"), exist_ok=True)
+    names = [name + ".png" for name in view_names(n_views)]
+    for name, img in zip(names, through_lenses()[1].reshape(n_views, width, width, 3)):
+        imageio.imwrite(os.path.join(root, "images", name), img)
+    rng = np.random.default_rng([seed, 2])
+    xyz, rgb = through_lenses(rng.uniform(0, width, (math.ceil(COLMAP_POINTS / n_views), 2)))
+    xyz = xyz.numpy()
+    # the point itself lies at t = 1 along the ray from a camera to it: nearer, something hides it
+    origins = c2ws[:, None, :3, 3].expand(n_views, len(xyz), 3).reshape(-1, 3)
+    t = cast(origins, torch.from_numpy(xyz).repeat(n_views, 1) - origins, boxes=boxes)[0].reshape(n_views, -1)
+    obs = [[] for _ in range(n_views)]  # a view's 2D points: (x, y, point3D_id)
+    track = [[] for _ in xyz]
+    for n, (c2w, k, d) in enumerate(zip(c2ws, intrinsics, dist)):
+        pix, depth = lens_project(c2w, k, d, xyz)
+        seen = (depth > 0) & (np.abs(t[n].numpy() - 1) < 1e-6) & (pix >= 0).all(1) & (pix < width).all(1)
+        for p in np.flatnonzero(seen):
+            track[p].append((n + 1, len(obs[n])))
+            obs[n].append((*pix[p], p + 1))
+    cameras = {
+        n + 1: dict(
+            model="OPENCV" if distortion else "PINHOLE",
+            width=width,
+            height=width,
+            params=np.concatenate([k, d[:4]]) if distortion else k,
+        )
+        for n, (k, d) in enumerate(zip(intrinsics, dist))
+    }
+    images = {}
+    for n, (name, c2w) in enumerate(zip(names, c2ws.numpy())):
+        qvec, tvec = colmap.from_c2w(c2w)
+        o = np.array(obs[n], np.float64).reshape(-1, 3)
+        images[n + 1] = dict(
+            qvec=qvec, tvec=tvec, camera_id=n + 1, name=name, xys=o[:, :2], point3D_ids=o[:, 2].astype(np.int64)
+        )
+    points = dict(ids=np.arange(1, len(xyz) + 1), xyz=xyz, rgb=rgb, track=track)
+    colmap.write_model(os.path.join(root, "sparse", "0"), cameras, images, points, binary)
+    return root
+
+
+KINDS = {"blender": "", "forward": "forward-facing ", "colmap": "COLMAP "}  # kind: how prepare's message names it
+
+
 def prepare(res, data_dir="data", kind="blender"):
     """The scene at width res, written if it is not there yet: kind "blender" (write_scene) in
     data_dir/builtin/<res>, "forward" (write_forward_scene, LLFF layout) in
-    data_dir/builtin/forward-<res>. Written into a temporary folder that is then renamed, so a
+    data_dir/builtin/forward-<res>, "colmap" (write_colmap_scene: binary model, distorted) in
+    data_dir/builtin/colmap-<res>. Written into a temporary folder that is then renamed, so a
     crash never leaves a scene that looks complete. Returns its folder."""
-    if kind not in ("blender", "forward"):
-        raise ValueError(f"kind must be 'blender' or 'forward', got {kind!r}")
-    root = os.path.join(data_dir, "builtin", str(res) if kind == "blender" else f"forward-{res}")
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {', '.join(map(repr, KINDS))}, got {kind!r}")
+    root = os.path.join(data_dir, "builtin", str(res) if kind == "blender" else f"{kind}-{res}")
     if not os.path.isdir(root):
         tmp = f"{root}.tmp{os.getpid()}"
-        print(f"writing the built-in {'forward-facing ' if kind == 'forward' else ''}scene to {root}")
+        print(f"writing the built-in {KINDS[kind]}scene to {root}")
         try:
-            if kind == "blender":
-                write_scene(tmp, res)
-            else:
-                write_forward_scene(tmp, res)
+            {"blender": write_scene, "forward": write_forward_scene, "colmap": write_colmap_scene}[kind](tmp, res)
             os.rename(tmp, root)
         except OSError:
             if not os.path.isdir(root):  # another process may have renamed its copy first
@@ -320,12 +444,13 @@ def prepare(res, data_dir="data", kind="blender"):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--res", type=int, default=100, help="image width and height in pixels")
-    p.add_argument("--data_dir", default="data", help="the scene goes to DATA_DIR/builtin/RES (forward-RES)")
+    p.add_argument("--data_dir", default="data", help="the scene goes to DATA_DIR/builtin/RES (KIND-RES)")
     p.add_argument(
         "--kind",
-        choices=("blender", "forward"),
+        choices=tuple(KINDS),
         default="blender",
-        help="blender: the 360-degree scene; forward: forward-facing, in the LLFF layout",
+        help="blender: the 360-degree scene; forward: forward-facing, in the LLFF layout; colmap: the "
+        "forward-facing scene as a COLMAP capture (a lens a view, distorted)",
     )
     args = p.parse_args(argv)
     if not 1 <= args.res <= 4096:

@@ -24,14 +24,14 @@ import zipfile
 
 from tqdm import tqdm
 
+if __package__ in (None, ""):  # run as a script: the project root holds the data package
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+from data import DataError, script  # noqa: E402
+
 DATA_URL = "http://cseweb.ucsd.edu/~viscomp/projects/LF/papers/ECCV20/nerf/nerf_example_data.zip"
 SPLITS = ("train", "val", "test")
 TRIES = 3  # connections per run; an interrupted one resumes where it stopped
 MAX_MEMBER = 1 << 30  # bytes a file of the scene may unpack to: lego's largest is under 1 MB
-
-
-class DataError(Exception):
-    """Bad input or a failed download: reported as one line, exit code 2, no traceback."""
 
 
 def no_network(url, e):
@@ -194,17 +194,14 @@ def download(scene="lego", url=DATA_URL, data_dir="data"):
     return dest
 
 
+@script
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scene", nargs="?", default="lego")
     p.add_argument("--data_url", default=DATA_URL, help="the archive to fetch")
     p.add_argument("--data_dir", default="data")
     args = p.parse_args(argv)
-    try:
-        download(args.scene, args.data_url, args.data_dir)
-    except DataError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    download(args.scene, args.data_url, args.data_dir)
     return 0
 
 

@@ -35,11 +35,15 @@ CONFIGS = {  # name: Config overrides; every run also gets the scene, resolution
     "uniform-bf16": dict(SMALL, sampler="uniform", precision="bf16"),
     # the sampler alone changed: the occupancy sampler puts its 12 + 24 samples into occupied space only
     "occupancy-bf16": dict(SMALL, sampler="occupancy", precision="bf16", N_coarse=12, N_fine=24),
-    "cpu": {
-        k: v
-        for k, v in ns.PRESETS["cpu"].items()
-        if k not in ("time_budget", "res", "device", "n_iters") and not k.startswith("i_")
-    },  # --preset cpu: the settings chosen on val
+    # --preset cpu and --preset capture-cpu: the settings chosen on val
+    **{
+        name: {
+            k: v
+            for k, v in ns.PRESETS[name].items()
+            if k not in ("time_budget", "res", "device", "n_iters") and not k.startswith("i_")
+        }  # fmt: skip
+        for name in ("cpu", "capture-cpu")
+    },
     "paper-uniform": dict(sampler="uniform", precision="bf16"),  # python nerf_single.py, with the paper's sampler
     "paper-occupancy": dict(sampler="occupancy", precision="bf16"),  # python nerf_single.py
 }
@@ -49,9 +53,9 @@ RUN = dict(i_print=50, i_save=10**9, i_video=10**9, testskip=0, n_iters=10**7)  
 
 def run_config(name, overrides, args):
     """Train one configuration, then score its final checkpoint on the test views."""
-    settings = {
-        **overrides,
+    settings = {  # --set may change RUN's (n_iters: a run to an iteration count)
         **RUN,
+        **overrides,
         "i_test": args.every,
         "scene_dir": args.scene_dir,
         "res": args.res,

@@ -34,9 +34,15 @@ scene box [-bound, bound]^3), plus one sample beyond each side, outside, so the 
 The level is sigma = 50 by default, a stated default, not a measured optimum: a sample's alpha
 is 1 - exp(-sigma * delta), and at the paper's Blender sampling (far - near = 4 over 64 + 128
 samples, delta ~ 0.02) sigma = 50 makes a single sample ~65% opaque, so the surface lies about
-where a ray would stop. Colours: the fine network at each vertex, seen along
-d = -n, n the vertex's outward normal (the mesh's area-weighted face normals): a camera outside
-the surface looking straight at it, which is how a view of it would colour that point.
+where a ray would stop. Colours: what a camera outside the surface looking straight at a vertex
+sees, along d = -n, n the vertex's outward normal (the mesh's area-weighted face normals): the
+fine network volume-rendered on a short segment through the vertex (seen_colours).
+
+Every scene kind: a Blender scene or a capture in its box is meshed where its grid is occupied,
+in the world of its (normalised) cameras. A forward-facing capture's grid and network live in
+NDC: the field is sampled there, from the near plane to the scene's farthest depth bound (NDC's
+z' = 1 is infinitely far), and the vertices are mapped back to the world (from_ndc); its
+density, and so the threshold, is per unit of NDC depth.
 """
 
 import argparse
@@ -47,6 +53,9 @@ import time
 
 import numpy as np
 import torch
+
+import nerf_single as ns
+from data import scenes
 
 # ----------------------------------------------------------------------------- the table
 # corner c of a cell sits at offset (c & 1, c >> 1 & 1, c >> 2 & 1) along (x, y, z); edge e joins
@@ -219,25 +228,17 @@ def write_ply(path, verts, faces, colors=None):
     header = ["ply", "format binary_little_endian 1.0", "comment mini-NeRF mesh.py", f"element vertex {len(verts)}"]
     header += [f"property {'float' if t == '<f4' else 'uchar'} {name}" for name, t in fields]
     header += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
-    folder, name = os.path.split(os.path.abspath(path))
-    stem = name[:-4] if name.lower().endswith(".ply") else name
-    tmp = os.path.join(folder, f".{stem}.{os.getpid()}.tmp.ply")
-    try:
+
+    def write(tmp):
         with open(tmp, "wb") as f:
             f.write(("\n".join(header) + "\n").encode("ascii"))
             f.write(vertex.tobytes())
             f.write(face.tobytes())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+
+    ns.write_atomic(str(path), write)
 
 
 # ----------------------------------------------------------------------------- from a checkpoint
-# the command line: nerf_single's API is about to change, and all that uses it is in the three functions below
 class MeshError(Exception):
     """Bad input from the user: one line on stderr, exit code 2."""
 
@@ -269,6 +270,13 @@ def memory_check(res, chunk, devices, width=256):
         )
 
 
+def from_ndc(pts, scale, near=1.0):
+    """World points of NDC points [..., 3] (nerf_single.ndc_rays' map inverted): z' = 1 + 2 near / z gives
+    z = 2 near / (z' - 1), then x = -x' z / a_x and y = -y' z / a_y."""
+    z = 2 * near / (pts[..., 2] - 1)
+    return torch.stack([-pts[..., 0] * z / scale[0], -pts[..., 1] * z / scale[1], z], -1)
+
+
 def checkpoint_mesh(r, res, threshold, chunk):
     """The restored run r's density level set at `threshold`: verts, faces, colours, and the
     (min, max) of the sampled field. The field is the fine network's sigma before ReLU (smooth,
@@ -285,6 +293,10 @@ def checkpoint_mesh(r, res, threshold, chunk):
     else:
         lo, hi = torch.full((3,), -bound, device=device), torch.full((3,), bound, device=device)
         inside = lambda p: (p.abs() <= bound).all(-1)
+    if r.cfg.scene_space == "ndc":  # up to the scene's farthest depth bound: z' = 1 there would be infinitely far
+        _, bounds = scenes.cameras(ns.scene_folder(r.cfg), r.cfg.factor)
+        hi[2] = min(hi[2].item(), 1.0 - 2.0 / float(bounds.max()))
+        scale = ns.load_views(r.cfg, "test", skip=sys.maxsize).camera.ndc
     step = (hi - lo) / (res - 3)  # res samples: res - 2 across the box, one more beyond each side, 0 there
     lo, hi = (lo - step).float(), (hi + step).float()
 
@@ -296,14 +308,62 @@ def checkpoint_mesh(r, res, threshold, chunk):
     with torch.no_grad():
         values = grid_values(field, lo, hi, res, chunk, device)
         seen = values.min().item(), values.max().item()
-        verts, faces = marching_cubes(values, threshold, lo, hi)
+        pts, faces = marching_cubes(values, threshold, lo, hi)
         del values
+        verts = pts
+        if r.cfg.scene_space == "ndc":
+            verts, faces = from_ndc(pts, scale), faces[:, [0, 2, 1]]  # NDC's map turns orientation inside out
         if not len(faces):
             return verts, faces, None, seen
         d = -vertex_normals(verts, faces)
         d[d.norm(dim=-1) == 0] = torch.tensor([0.0, 0.0, -1.0], device=device)  # a vertex of degenerate faces only
-        rgb = [fine(verts[k : k + chunk], d[k : k + chunk])[:, :3] for k in range(0, len(verts), chunk)]
-    return verts, faces, torch.sigmoid(torch.cat(rgb).float()), seen
+        rgb = seen_colours(fine, pts, -vertex_normals(pts, faces_in(r, faces)), d, step.max().item(), chunk)
+    return verts, faces, rgb, seen
+
+
+def faces_in(r, faces):  # the faces as oriented in the scene's space (NDC's map reverses them)
+    return faces[:, [0, 2, 1]] if r.cfg.scene_space == "ndc" else faces
+
+
+def seen_colours(fine, pts, inward, d, step, chunk, n=16):
+    """What a camera looking along world directions d [V, 3] sees at each vertex pts [V, 3] (scene space):
+    the fine network volume-rendered (Eq. 3) on n samples from 2 grid steps outside the vertex to 2 inside
+    along `inward` (the scene-space -n), over the opacity it reaches. A colour from the surface a ray stops
+    at, not from the one point of the level set, where the density is still rising."""
+    t = torch.linspace(0.0, 4 * step, n, device=pts.device)
+    out = []
+    for k in range(0, len(pts), chunk):
+        p = pts[k : k + chunk, None] + (t[:, None] - 2 * step) * inward[k : k + chunk, None]
+        raw = fine(p, d[k : k + chunk, None].expand(-1, n, -1)).float()
+        z = t.expand(len(p), n)
+        rgb, _, weights = ns.volume_render(raw, z, ns.intervals(z, inward[k : k + chunk], z[:, -1:]))
+        out.append(rgb / weights.sum(-1, keepdim=True).clamp(min=1e-6))
+    return torch.cat(out).clamp(0, 1)
+
+
+def picture(verts, faces, colors, camera, c2w, light=(0.3, 0.5, 0.8)):
+    """The mesh seen by `camera` (nerf_single's Camera of one view) from c2w, [H, W, 3] on white: each face a
+    point at its centroid, the nearest per pixel (a z-buffer by scatter_reduce), its vertex colours' mean times
+    0.4 + 0.6 |n . light|. Enough to see a dense mesh without a viewer; small faces leave no holes."""
+    v = (verts.float() - c2w[:3, 3]) @ c2w[:3, :3]  # camera coordinates, looking down -z
+    centre = v[faces].mean(1)
+    depth = -centre[:, 2]
+    fx, fy = camera.focal.tolist()
+    cx, cy = camera.center.tolist()
+    i = (centre[:, 0] / depth * fx + cx).floor().long()
+    j = (-centre[:, 1] / depth * fy + cy).floor().long()
+    keep = (depth > 0) & (i >= 0) & (i < camera.width) & (j >= 0) & (j < camera.height)
+    pixel = (j * camera.width + i)[keep]
+    nearest = torch.full((camera.height * camera.width,), math.inf).scatter_reduce(0, pixel, depth[keep], "amin")
+    front = depth[keep] == nearest[pixel]
+    n = torch.nn.functional.normalize(
+        torch.linalg.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
+    )
+    shade = 0.4 + 0.6 * (n @ torch.nn.functional.normalize(torch.tensor(light), dim=0)).abs()
+    rgb = colors.float()[faces].mean(1) * shade[:, None]
+    image = torch.ones(camera.height * camera.width, 3)
+    image[pixel[front]] = rgb[keep][front]
+    return image.reshape(camera.height, camera.width, 3)
 
 
 def main(argv=None):
@@ -324,9 +384,8 @@ def main(argv=None):
     )
     p.add_argument("--out", help="the PLY to write (default: mesh_<iter>.ply beside the checkpoint)")
     p.add_argument("--chunk", type=int, default=1 << 16, help="points per network call (default 65536)")
+    p.add_argument("--picture", metavar="PNG", help="also a picture of the mesh from the scene's first video camera")
     args = p.parse_args(argv)
-    import nerf_single as ns
-
     try:
         if args.res < 8:
             raise MeshError(f"--res {args.res}: at least 8 samples a side")
@@ -358,6 +417,13 @@ def main(argv=None):
         print(f"error: cannot write {out}: {e.strerror or e}", file=sys.stderr)
         return 1
     print(f"{len(verts)} vertices, {len(faces)} faces in {time.perf_counter() - t0:.1f} s: {out}")
+    if args.picture:
+        camera = ns.view_camera(ns.load_views(r.cfg, "test", skip=sys.maxsize).camera, 0)
+        path = scenes.camera_path(ns.scene_folder(r.cfg), 1, r.cfg.factor, r.cfg.scene_space, r.cfg.near, r.cfg.far)
+        camera = camera._replace(height=2 * camera.height, width=2 * camera.width, focal=2 * camera.focal,
+                                 center=2 * camera.center)  # fmt: skip
+        ns.save_image(args.picture, picture(verts.cpu(), faces.cpu(), colors.cpu(), camera, path[0].float()))
+        print(f"picture: {args.picture}")
     return 0
 
 

@@ -19,6 +19,7 @@ import itertools
 import json
 import math
 import os
+import pathlib
 import re
 import shutil
 import signal
@@ -38,7 +39,6 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 from tqdm import tqdm
 
 from data import DataError, scenes
-from data.builtin import prepare as builtin_scene
 from data.lens import undistort
 from data.scenes import view_camera
 
@@ -102,10 +102,9 @@ class Config:
 # --preset NAME: a named set of Config overrides, under the settings given
 # fmt: off
 PRESETS = {
-    # the paper's training (section 5.3, Appendix A): the uniform sampler, 64 + 128 samples, 4,096 rays, Adam at
-    # 5e-4 decaying to 5e-5 over 200k iterations with no warm-up, the raw weights evaluated (an EMA of decay 0 is
-    # them), fp32, lego at 800x800. As in the original code, the encoding omits pi; unlike it, no centre crops
-    # (its lego config pre-crops 500 iterations: add --precrop_iters 500 should the scene collapse to white)
+    # the paper's training (section 5.3, Appendix A): the uniform sampler, 64 + 128 samples, 4,096 rays, Adam at 5e-4
+    # decaying to 5e-5 over 200k iterations, no warm-up, the raw weights (EMA decay 0), fp32, lego at 800x800; as in the
+    # original code the encoding omits pi; no centre crops (its lego config's 500: --precrop_iters 500 if it collapses)
     "paper": dict(sampler="uniform", N_coarse=64, N_fine=128, batch_rays=4096, lr=5e-4, lr_decay=200, warmup_iters=0,
                   n_iters=200_000, ema_decay=0.0, precision="fp32", res=800, precrop_iters=0, near=2.0, far=6.0),
     # lego at 100x100 for 10 minutes on a 2-core CPU: the benchmark's best, chosen on val (docs/results.md)
@@ -117,6 +116,8 @@ PRESETS = {
                  batch_rays=1024, lr=2e-3, warmup_iters=50, precrop_iters=0, occ_warmup=100, occ_res=64, n_iters=1500,
                  i_print=250, i_test=10**7, i_save=500, i_video=10**7, device="cpu", precision="bf16"),
 }
+# a capture (--scene_dir) 240 px wide, 10 minutes on a CPU: cpu's settings but no centre crops (chosen on val, docs/)
+PRESETS["capture-cpu"] = dict(PRESETS["cpu"], res=240, precrop_iters=0)
 
 # closed ranges; the upper ends stop a value that would exhaust memory before anything is allocated
 LIMITS = {
@@ -183,15 +184,12 @@ def pick_device(name):
 
 
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+PRECISION_NAMES = {dtype: name for name, dtype in PRECISIONS.items()}
 
 
 def pick_precision(name, device):
     """The MLP's autocast dtype (None: fp32); encoding, rendering, sampling and the loss stay fp32."""
     return PRECISIONS[("fp16" if device.type == "cuda" else "bf16") if name == "auto" else name]
-
-
-def precision_name(dtype):
-    return next(name for name, d in PRECISIONS.items() if d == dtype)
 
 
 def autocast(device, dtype):
@@ -349,12 +347,8 @@ def sample_pdf(bins, weights, N, det=False, u=None):
     cdf = torch.cumsum(weights, -1)
     cdf = torch.cat([torch.zeros_like(cdf[..., :1]), cdf / cdf[..., -1:]], -1)  # ends at exactly 1
     if u is None:
-        shape = (*cdf.shape[:-1], N)
-        u = (
-            torch.linspace(0.0, 1.0, N, device=cdf.device).expand(shape)
-            if det
-            else torch.rand(shape, device=cdf.device)
-        )
+        shape, device = (*cdf.shape[:-1], N), cdf.device
+        u = torch.linspace(0.0, 1.0, N, device=device).expand(shape) if det else torch.rand(shape, device=device)
     return interp(u, cdf, bins)
 
 
@@ -568,9 +562,6 @@ def render_image(model, camera, c2w, cfg, dtype, grid=None):
 
 
 # ----------------------------------------------------------------------------- data
-BUILTIN = {"builtin": "blender", "builtin-forward": "forward"}  # --scene_dir NAME: the built-in scene of a kind
-
-
 @contextlib.contextmanager
 def scene_errors():  # a scene that cannot be read is the user's to mend: one line, exit 2
     try:
@@ -579,11 +570,8 @@ def scene_errors():  # a scene that cannot be read is the user's to mend: one li
         raise UserError(str(e)) from None
 
 
-def scene_folder(cfg):
-    """cfg.scene_dir, or the built-in scene it names, written under ./data (where the program runs) on first use."""
-    if cfg.scene_dir not in BUILTIN:
-        return cfg.scene_dir
-    return builtin_scene.prepare(cfg.res or 100, "data", BUILTIN[cfg.scene_dir])
+def scene_folder(cfg):  # a built-in scene is written under ./data (where the program runs) on first use
+    return scenes.folder(cfg.scene_dir, cfg.res, "data")
 
 
 def resolve_scene(cfg):
@@ -601,12 +589,6 @@ def load_views(cfg, split, skip=1):
     background = 1.0 if cfg.white_bkgd else 0.0
     with scene_errors():
         return scenes.load(scene_folder(cfg), split, cfg.res, skip, background, cfg.factor, cfg.scene_space)
-
-
-def camera_path(cfg, n_frames):
-    """The video's camera-to-world poses [n_frames, 4, 4]: the path the scene's cameras suggest (data/scenes.py)."""
-    with scene_errors():
-        return scenes.camera_path(scene_folder(cfg), n_frames, cfg.factor, cfg.scene_space, cfg.near, cfg.far)
 
 
 def scene_rays(rays_o, rays_d, camera, cfg):
@@ -686,14 +668,6 @@ def across_ranks(items, fn):
     if any(f is not None for _, f in parts):
         raise_together([f for _, f in parts], error)
     return [parts[k % world][0][k // world] for k in range(len(items))]
-
-
-def on_first(fn):
-    """fn() on the first process, its result on every process."""
-    result = [fn() if distributed()[0] == 0 else None]
-    if dist.is_initialized():
-        dist.broadcast_object_list(result, src=0)
-    return result[0]
 
 
 SWEEPS, SWEEP_EVERY = 4, 16  # the warm-up's full sweeps of the grid, one each this many updates
@@ -794,11 +768,7 @@ def write_atomic(path, write):
 
 
 def write_text(path, text):
-    def write(tmp):
-        with open(tmp, "w") as f:
-            f.write(text)
-
-    write_atomic(path, write)
+    write_atomic(path, lambda tmp: pathlib.Path(tmp).write_text(text))
 
 
 def remove_stale_temporaries(folder):
@@ -935,14 +905,6 @@ class Stopped(Exception):
 BUG = 3  # the exit code of an exception none of the above: a bug, with its traceback
 
 
-def held_checkpoints(folder):
-    return (
-        sorted(f for f in os.listdir(folder) if f == "latest.pt" or f.startswith("ckpt_"))
-        if os.path.isdir(folder)
-        else []
-    )
-
-
 class Run:
     """A training run: settings, data, networks, optimiser, grid and progress (`saved`: the newest checkpoint's
     iteration). `nets` are what the step calls: under torchrun, DDP wrappers that average the gradients."""
@@ -975,12 +937,11 @@ class Run:
         torch.manual_seed(cfg.seed + rank)  # each process draws its own rays
         if resume:
             self.resume(resume)
-        elif held := held_checkpoints(self.dir):  # a new run never overwrites one that saved a checkpoint
-            resume_with = os.path.join(self.dir, held[-1])
-            raise UserError(
-                f"{self.dir} already holds a run: continue it with --resume {resume_with}, or another --run_name"
-            )
         os.makedirs(self.dir, exist_ok=True)
+        held = sorted(f for f in os.listdir(self.dir) if f == "latest.pt" or f.startswith("ckpt_"))
+        if held and not resume:  # a new run never overwrites one that saved a checkpoint
+            again = f"continue it with --resume {os.path.join(self.dir, held[-1])}, or another --run_name"
+            raise UserError(f"{self.dir} already holds a run: {again}")
         if rank == 0:  # the log after the checkpoint (all of it, for a new run) goes, and dead processes' temporaries
             remove_stale_temporaries(self.dir)
             trim_metrics(self.dir, self.it)
@@ -1092,14 +1053,12 @@ def evaluate(model, views, cfg, dtype, grid=None, image_dir=None):
     def score(k):
         t0 = time.perf_counter()
         rgb, depth, acc = render_image(model, view_camera(views.camera, k), views.poses[k].to(device), cfg, dtype, grid)
-        gt, opaque = views.images[k], views.alphas[k] > 0.5
-        view = {"view": k * cfg.testskip, "psnr": psnr(rgb, gt), "ssim": ssim(rgb, gt)}
-        view["seconds"] = time.perf_counter() - t0
+        seconds, gt, opaque = time.perf_counter() - t0, views.images[k], views.alphas[k] > 0.5
+        view = {"view": k * cfg.testskip, "psnr": psnr(rgb, gt), "ssim": ssim(rgb, gt), "seconds": seconds}
         if views.depths is not None and opaque.any():
             view["depth_mae"] = (depth[opaque] - views.depths[k][opaque]).abs().mean().item()
         if image_dir:
-            disp = disparity(depth, acc, cfg)
-            side = torch.cat([rgb, gt, disp[..., None].expand(-1, -1, 3)], 1)
+            side = torch.cat([rgb, gt, depth_map(depth, acc, cfg)], 1)
             save_image(os.path.join(image_dir, f"r_{k * cfg.testskip:03d}.png"), side)
         return view
 
@@ -1116,19 +1075,40 @@ def result_text(r):
     return f"PSNR {r['psnr']:.2f} dB | SSIM {r['ssim']:.4f}{depth} | {r['seconds_per_image']:.2f} s/image"
 
 
-def disparity(depth, acc, cfg):
-    """Depth as a picture over the scene's own range, near bright: 1 - t' in NDC (linear in disparity
-    there), else 1 / depth from 1 / far (0) to 1 / near (1); 0 where the ray hit nothing."""
+def disparity(depth, cfg):
+    """Depth as disparity over the scene's own range, 0 far to 1 near: 1 - t' in NDC (linear in disparity
+    there), else 1 / depth from 1 / far to 1 / near (for a capture, its bounds')."""
     if cfg.scene_space == "ndc":
-        return (1.0 - depth).clamp(0, 1) * acc
+        return (1.0 - depth).clamp(0, 1)
     near = max(cfg.near, 1e-3 * cfg.far)
-    return ((1 / depth.clamp(min=near) - 1 / cfg.far) / (1 / near - 1 / cfg.far)).clamp(0, 1) * acc
+    return ((1 / depth.clamp(min=near) - 1 / cfg.far) / (1 / near - 1 / cfg.far)).clamp(0, 1)
+
+
+# Mikhailov's turbo colour map (2019) as Ruofei Du's polynomial fit: rows r, g, b; columns the powers x^0 .. x^5
+TURBO = torch.tensor([[0.13572138, 4.61539260, -42.66032258, 132.13108234, -152.94239396, 59.28637943],
+                      [0.09140261, 2.19418839, 4.84296658, -14.18503333, 4.27729857, 2.82956604],
+                      [0.10667330, 12.64194608, -60.58204836, 110.36276771, -89.90310912, 27.34824973]])  # fmt: skip
+NO_HIT = 0.05  # a ray whose acc is below this hit nothing: white in depth maps (a colour turbo never takes)
+
+
+def depth_map(depth, acc, cfg):
+    """A depth image [H, W, 3]: disparity through turbo (near red, far dark blue), white where no ray hit."""
+    rgb = (disparity(depth, cfg)[..., None] ** torch.arange(6.0)) @ TURBO.T
+    return torch.where(acc[..., None] < NO_HIT, 1.0, rgb.clamp(0, 1))
 
 
 def film(model, camera, cfg, dtype, n_frames, grid=None):
-    """The video along camera_path, seen through `camera` (one view's), as uint8 frames."""
-    poses = list(camera_path(cfg, n_frames).to(next(model.parameters()).device))
-    return across_ranks(poses, lambda c2w: to_uint8(render_image(model, camera, c2w, cfg, dtype, grid)[0]))
+    """The video along the path the scene's cameras suggest (data/scenes.py), seen through `camera` (one
+    view's), as uint8 frames: colour | depth_map."""
+    with scene_errors():
+        path = scenes.camera_path(scene_folder(cfg), n_frames, cfg.factor, cfg.scene_space, cfg.near, cfg.far)
+    poses = list(path.to(next(model.parameters()).device))
+
+    def frame(c2w):
+        rgb, depth, acc = render_image(model, camera, c2w, cfg, dtype, grid)
+        return to_uint8(torch.cat([rgb, depth_map(depth, acc, cfg)], 1))
+
+    return across_ranks(poses, frame)
 
 
 def log_progress(run, losses, loss, lr, rays_s, background):
@@ -1140,11 +1120,8 @@ def log_progress(run, losses, loss, lr, rays_s, background):
     log(f"iter {run.it:06d} | loss {loss:.4f} | train-batch psnr {train_psnr:.2f} dB | lr {lr:.2e} | {speed}{cells}")
     append_metrics(run, {"loss": loss, "train_psnr": train_psnr, "lr": lr, **occupied})
     if run.cfg.collapse_check <= run.it < run.cfg.collapse_check + run.cfg.i_print and train_psnr < background + 1.0:
-        log(
-            f"warning: train PSNR {train_psnr:.2f} dB after {run.it} iterations is at the background-only level "
-            f"({background:.2f} dB): the scene may have collapsed to empty space; try a longer --precrop_iters "
-            "or another --seed"
-        )
+        at = f"train PSNR {train_psnr:.2f} dB at iteration {run.it}, the background-only level ({background:.2f} dB)"
+        log(f"warning: {at}: the scene may have collapsed to empty space; try a longer --precrop_iters or a new --seed")
 
 
 def log_holdout(run, result):
@@ -1158,9 +1135,8 @@ def log_holdout(run, result):
 
 def log_expected_time(run, steps, seconds):
     """After the first steps on a CPU: how long the run will take, where that is more than an hour."""
-    left = (run.cfg.n_iters - run.it) * seconds / steps
-    if run.cfg.time_budget > 0:
-        left = min(left, run.cfg.time_budget - run.train_time)
+    budget = run.cfg.time_budget - run.train_time if run.cfg.time_budget > 0 else math.inf
+    left = min((run.cfg.n_iters - run.it) * seconds / steps, budget)
     if left > 3600:
         took = f"{seconds / steps:.2f} s a step on this CPU"
         days = f"{left / 86400:.1f} days" if left > 86400 else f"{left / 3600:.1f} hours"
@@ -1268,7 +1244,7 @@ def train(cfg, resume=None):
     with stop_signals(stop), bar:
         with phase(run, "writing the log"):
             log(
-                f"mini-NeRF | {run.device.type} {precision_name(run.dtype)} | {cfg.sampler} sampler | "
+                f"mini-NeRF | {run.device.type} {PRECISION_NAMES[run.dtype]} | {cfg.sampler} sampler | "
                 f"{len(views.poses)} train views {camera.width}x{camera.height} | {len(run.holdout_views.poses)} "
                 f"{cfg.holdout} views | run dir {run.dir}"
             )
@@ -1313,10 +1289,13 @@ def run_eval(path, overrides=None):
     an evaluation never overwrites another), with results.json saying the settings it ran with."""
     r = restore(path, overrides)
     views = load_views(r.cfg, "test", skip=r.cfg.testskip)
-    image_dir = on_first(lambda: new_folder(os.path.dirname(path) or ".", f"eval_{r.iter:06d}"))
+    image_dir = [new_folder(os.path.dirname(path) or ".", f"eval_{r.iter:06d}") if distributed()[0] == 0 else None]
+    if dist.is_initialized():  # the first process makes it, and every process writes its views' images there
+        dist.broadcast_object_list(image_dir, src=0)
+    image_dir = image_dir[0]
     result = evaluate(r.model, views, r.cfg, r.dtype, r.grid, image_dir)
     settings = {k: getattr(r.cfg, k) for k in ("sampler", "res", "testskip", "chunk", "N_coarse", "N_fine", "T_min")}
-    result.update(checkpoint=path, iter=r.iter, device=r.device.type, precision=precision_name(r.dtype))
+    result.update(checkpoint=path, iter=r.iter, device=r.device.type, precision=PRECISION_NAMES[r.dtype])
     result.update(settings=settings, overrides=overrides or {})
     if distributed()[0] == 0:
         write_text(os.path.join(image_dir, "results.json"), json.dumps(result, indent=1))
@@ -1357,8 +1336,9 @@ def parse_args(argv):
         prog="nerf_single.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     commands = parser.add_subparsers(dest="command", required=True)
-    about = dict(train="train from scratch (also what no command means), or resume", eval="score a checkpoint on the "
-                 "test views", render="a video of a checkpoint along the scene's camera path")  # fmt: skip
+    about = dict(train="train from scratch (also what no command means), or resume",
+                 eval="score a checkpoint on the test views",
+                 render="a video of a checkpoint along the scene's camera path: colour | depth")  # fmt: skip
     subs = {name: commands.add_parser(name, help=text, description=text) for name, text in about.items()}
     subs["train"].add_argument("--resume", metavar="PATH", help="continue the run of this checkpoint")
     subs["train"].add_argument("--preset", choices=PRESETS, help="a named set of settings, under the ones given")
@@ -1369,13 +1349,9 @@ def parse_args(argv):
     for sub in subs.values():
         group = sub.add_argument_group("settings: the fields of Config (on top of a checkpoint's own)")
         for f in fields(Config):
-            kind, help = (
-                bool_value if f.type is bool else f.type,
-                f"{comments[f.name]} [{f.default!r}]".replace("%", "%%"),
-            )
-            group.add_argument(
-                f"--{f.name}", type=kind, default=argparse.SUPPRESS, metavar=f.type.__name__.upper(), help=help
-            )
+            kind, help = bool_value if f.type is bool else f.type, f"{comments[f.name]} [{f.default!r}]"
+            metavar = f.type.__name__.upper()
+            group.add_argument(f"--{f.name}", type=kind, default=argparse.SUPPRESS, metavar=metavar, help=help)
     args, names = vars(parser.parse_args(argv)), {f.name for f in fields(Config)}
     opts = {k: v for k, v in args.items() if k not in names and k != "command" and v is not None}
     return args["command"], opts, {k: v for k, v in args.items() if k in names}

@@ -14,11 +14,12 @@ def undistort(x, y, k, iters=12):
         x = x_u (1 + k1 r^2 + k2 r^4 + k3 r^6) + 2 p1 x_u y_u + p2 (r^2 + 2 x_u^2)
         y = y_u (1 + k1 r^2 + k2 r^4 + k3 r^6) + p1 (r^2 + 2 y_u^2) + 2 p2 x_u y_u
 
-    inverted by Newton's method from (x_u, y_u) = (x, y) in float64, each step halved where it would
-    take the point further off (near a strong lens's fold, a full step overshoots); data/ refuses
-    lenses that fold their image, so the inverse is unique."""
-    k1, k2, p1, p2, k3 = k.to(torch.float64).unbind(-1)
-    xd, yd = x.double(), y.double()
+    inverted by Newton's method from (x_u, y_u) = (x, y) in float64 (float32 on MPS, which has none),
+    each step halved where it would take the point further off (near a strong lens's fold, a full step
+    overshoots); data/ refuses lenses that fold their image, so the inverse is unique."""
+    dtype = torch.float32 if x.device.type == "mps" else torch.float64
+    k1, k2, p1, p2, k3 = k.to(x.device, dtype).unbind(-1)
+    xd, yd = x.to(dtype), y.to(dtype)
 
     def off(xu, yu):  # how far the lens puts (xu, yu) from (xd, yd), and its r^2 and radial factor
         r2 = xu * xu + yu * yu

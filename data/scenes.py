@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from data import DataError, blender, colmap, layout, llff
+from data.builtin import prepare as builtin
 
 # the cameras of a split's views: their image size; per view (fx, fy) [N, 2] and (cx, cy) [N, 2] in pixels and the lens
 # distortion (k1, k2, p1, p2, k3) [N, 5] or None; and a capture's NDC projection scale (2 fx / W, 2 fy / H) or None.
@@ -37,6 +38,15 @@ Views = collections.namedtuple("Views", "images alphas poses camera depths", def
 FORWARD_ANGLE = 30.0  # degrees: a capture faces forward when every view direction is within this of their mean
 CAPTURE_BOX = 2.0  # the box around a capture's object: its cameras at radius 1, and the surroundings nearest them
 NEAR = 0.05  # where samples start in a capture's box without depth bounds (cameras at radius 1)
+
+
+BUILTIN = {"builtin": "blender", "builtin-forward": "forward", "builtin-colmap": "colmap"}  # name: the built-in kind
+
+
+def folder(scene_dir, res=0, data_dir="data"):
+    """scene_dir, or the folder of the built-in scene it names (BUILTIN) at width res (0: 100), written
+    under data_dir on first use."""
+    return builtin.prepare(res or 100, data_dir, BUILTIN[scene_dir]) if scene_dir in BUILTIN else scene_dir
 
 
 def kind(scene_dir):

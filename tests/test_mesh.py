@@ -1,5 +1,6 @@
 """mesh.py: marching cubes on fields with known answers, slabs, the PLY writer, the command line."""
 
+import json
 import math
 import os
 import subprocess
@@ -259,3 +260,123 @@ def test_command_line_meshes_a_ball_seen_from_outside(tmp_path, monkeypatch, cap
     # each vertex coloured as seen along d = -n: colour 2 rgb - 1 points back to the centre
     d = np.stack([v["red"], v["green"], v["blue"]], -1) / 255 * 2 - 1
     assert (d * -x / np.linalg.norm(x, axis=-1, keepdims=True)).sum(-1).min() > 0.9
+
+
+# ----------------------------------------------------------------------------- forward-facing scenes (NDC)
+class WorldBall(torch.nn.Module):
+    """A ball of radius r about the world point c, as a network of a forward-facing scene sees it: at NDC
+    points (mesh.from_ndc maps them back), looking along world directions (its colour: (1 + d) / 2)."""
+
+    def __init__(self, c, r, scale):
+        super().__init__()
+        self.c, self.r, self.scale = torch.tensor(c), r, scale
+
+    def density(self, x):
+        return 1000 * (self.r - (mesh.from_ndc(x, self.scale) - self.c).norm(dim=-1))
+
+    def forward(self, x, d):
+        rgb = ((1 + d) / 2).clamp(1e-4, 1 - 1e-4)
+        return torch.cat([torch.log(rgb / (1 - rgb)), self.density(x)[..., None]], -1)
+
+
+def test_ndc_points_map_back_to_the_world_points_they_came_from():
+    scale = (1.7, 2.3)
+    world = torch.rand(1000, 3, dtype=torch.float64) * torch.tensor([4.0, 4.0, -20.0]) + torch.tensor([-2, -2, -1.0])
+    x, y, z = world.unbind(-1)  # the appendix's projection, written out: near plane z = -1
+    ndc = torch.stack([-scale[0] * x / z, -scale[1] * y / z, 1 + 2 / z], -1)
+    torch.testing.assert_close(mesh.from_ndc(ndc, scale), world, rtol=1e-12, atol=1e-12)
+
+
+def test_a_forward_facing_scene_is_meshed_in_the_world_closed_and_outward(tmp_path):
+    """A ball in front of the built-in forward-facing scene's cameras, sampled through NDC: the mesh's
+    vertices lie on the world sphere, closed, oriented outward (NDC's map reverses orientation) and
+    coloured as seen along -n."""
+    import nerf_single as ns
+    from data.builtin import prepare as builtin
+
+    cfg = ns.resolve_scene(ns.Config(scene_dir=builtin.write_forward_scene(str(tmp_path / "s"), 16)))[0]
+    scale = ns.load_views(cfg, "test").camera.ndc
+    c, r = (0.1, -0.1, -3.0), 0.5
+    restored = ns.Restored(cfg, {"fine": WorldBall(c, r, scale)}, None, 1, torch.device("cpu"), None)
+    verts, faces, colors, _ = mesh.checkpoint_mesh(restored, 96, 50.0, 1 << 14)
+    area, volume, euler = measure(verts, faces)
+    level = r - 0.05  # sigma = 1000 (r - |x - c|) is 50 there
+    assert euler == 2 and volume == pytest.approx(4 / 3 * math.pi * level**3, rel=0.02)
+    assert ((verts - torch.tensor(c)).norm(dim=-1) - level).abs().max() < 0.01
+    n = torch.nn.functional.normalize(verts - torch.tensor(c), dim=-1)
+    assert (colors - (1 - n) / 2).abs().max() < 0.05  # seen along d = -n, the outward normal
+
+
+# ----------------------------------------------------------------------------- a trained scene
+MESH_RES, LEVEL = 48, 5.0  # samples a side over the occupied box; the density of the surface after a short run
+
+
+def surface_distance(p):
+    """Distance [P] from points [P, 3] (float64) to the nearest surface of the built-in scene's shapes."""
+    from data.builtin import prepare as builtin
+
+    d = [((p - torch.tensor(c, dtype=p.dtype)).norm(dim=-1) - r).abs() for c, r, _ in builtin.SPHERES]
+    for lo, hi, _ in builtin.BOXES:
+        lo, hi = torch.tensor(lo, dtype=p.dtype), torch.tensor(hi, dtype=p.dtype)
+        q = (p - (lo + hi) / 2).abs() - (hi - lo) / 2  # the box's signed distance, as |.|
+        d.append((q.clamp(min=0).norm(dim=-1) + q.amax(-1).clamp(max=0)).abs())
+    return torch.stack(d).amin(0)
+
+
+@pytest.fixture(scope="module")
+def trained_mesh(tmp_path_factory):
+    """The built-in scene at 32 px after 800 iterations with the occupancy sampler (about 30 s), and its mesh
+    at MESH_RES: the scene, vertices, faces, colours and the mesh's cell."""
+    import nerf_single as ns
+    from data.builtin import prepare as builtin
+
+    root = tmp_path_factory.mktemp("mesh")
+    scene = builtin.write_scene(str(root / "scene"), 32, splits={"train": 40, "val": 1, "test": 1})
+    cfg = ns.Config(scene_dir=scene, out_dir=str(root), run_name="run", res=32, W=64, D=4, skip=1, N_coarse=16,
+                    N_fine=32, batch_rays=512, lr=5e-3, warmup_iters=30, precrop_iters=0, occ_warmup=100,
+                    occ_res=64, n_iters=800, i_print=800, i_test=10**6, i_video=10**6, i_save=800, device="cpu",
+                    precision="bf16", ema_decay=0.99)  # fmt: skip
+    ns.train(cfg)
+    r = ns.restore(str(root / "run" / "latest.pt"))
+    verts, faces, colors, _ = mesh.checkpoint_mesh(r, MESH_RES, LEVEL, 1 << 15)
+    n = r.grid.cells
+    occ = r.grid.occupied.view(n, n, n).nonzero()
+    cell = ((occ.max(0).values - occ.min(0).values + 1) * (2 * r.cfg.bound / n)).max().item() / (MESH_RES - 3)
+    return scene, verts.double(), faces, colors.double(), cell
+
+
+def test_a_trained_scene_is_meshed_on_its_surfaces_and_covers_what_its_views_see(trained_mesh):
+    """Within 1.5 mesh cells of the analytic shapes: 90% of the vertices (precision), and 90% of the
+    surface points the training views see have a vertex that near (recall): a Chamfer distance both ways."""
+    from data.builtin import prepare as builtin
+
+    scene, verts, faces, _, cell = trained_mesh
+    near = surface_distance(verts) < 1.5 * cell
+    assert near.float().mean() > 0.9, (near.float().mean(), cell)
+    meta = json.load(open(os.path.join(scene, "transforms_train.json")))
+    seen = []
+    for frame in meta["frames"][::4]:
+        o, d = builtin.pinhole_rays(
+            torch.tensor(frame["transform_matrix"], dtype=torch.float64), 32, 32, meta["fl_x"], (16.0, 16.0)
+        )
+        t, _, hit = builtin.cast(o, d)
+        seen.append((o + t[:, None] * d)[hit][::3])
+    seen = torch.cat(seen)
+    covered = torch.cdist(seen, verts).amin(-1) < 1.5 * cell
+    assert len(seen) > 500 and covered.float().mean() > 0.9, covered.float().mean()
+
+
+def test_a_trained_scenes_vertex_colours_are_its_diffuse_colours_seen_along_minus_n(trained_mesh):
+    """Each vertex's colour against the scene's, seen along d = -n from just outside the vertex, on the
+    diffuse shapes the images resolve: the checker sphere and the tiles (the glossy sphere's highlight
+    moves; the stripes, 0.1 wide, are a pixel at 32 px)."""
+    from data.builtin import prepare as builtin
+
+    _, verts, faces, colors, cell = trained_mesh
+    n = mesh.vertex_normals(verts, faces)
+    diffuse = dict(spheres=builtin.SPHERES[:1], boxes=builtin.BOXES[:1])
+    t, rgb, hit = builtin.cast(verts + 0.1 * n, -n, **diffuse)
+    on = hit & ((t - 0.1).abs() < 1.5 * cell)  # the vertex lies on a diffuse shape
+    assert on.sum() > 0.3 * len(verts)
+    error = (colors[on] - rgb[on]).abs().mean().item()
+    assert error < 0.1, error

@@ -260,3 +260,26 @@ def test_mixed_precision_render_agrees_with_fp32(precision):
         torch.testing.assert_close(acc, ref_acc, rtol=0, atol=0.05)
         seen = ref_acc > 0.5  # depth means little where nothing is
         torch.testing.assert_close(depth[seen], ref_depth[seen], rtol=0, atol=0.05)
+
+
+# ----------------------------------------------------------------------------- depth maps
+@pytest.mark.parametrize("space, near, far", [("box", 2.0, 6.0), ("ndc", 0.0, 1.0)])
+def test_depth_maps_are_finite_monotone_in_depth_and_white_where_no_ray_hit(space, near, far):
+    """Disparity falls with depth (strictly within [near, far], held at the ends beyond them), turbo
+    tells 64 levels apart, and a ray whose acc is below NO_HIT is white, a colour no hit takes."""
+    cfg = ns.Config(scene_space=space, near=near, far=far)
+    depth = torch.cat([torch.zeros(1), torch.linspace(0.0, 1.5 * far, 999)])  # 0: what a ray that hit nothing says
+    x = ns.disparity(depth, cfg)
+    assert torch.isfinite(x).all() and (x[1:] <= x[:-1]).all()
+    inside = (depth[1:] > near) & (depth[1:] < far) & (depth[:-1] > near)
+    assert (x[1:][inside] < x[:-1][inside]).all() and inside.sum() > 400
+    assert (x[depth <= max(near, 1e-3 * far)] - 1).abs().max() < 1e-6 and (x[depth >= far] == 0).all()
+    acc = torch.rand(1000, generator=torch.Generator().manual_seed(0))
+    rgb = ns.depth_map(depth[None], acc[None], cfg)[0]
+    hit = acc >= ns.NO_HIT
+    assert 0 < (~hit).sum() < 200 and torch.equal(rgb[~hit], torch.ones(int((~hit).sum()), 3))
+    assert torch.isfinite(rgb).all() and (rgb[hit].min(-1).values < 0.5).all()  # far from white
+    levels = ns.depth_map(torch.linspace(near + 0.01, far - 0.01, 64)[None], torch.ones(1, 64), cfg)[0]
+    gaps = (levels[:, None] - levels[None]).abs().amax(-1) + 9 * torch.eye(64)
+    assert gaps.min() > 2 / 255  # distinct colours in an 8-bit image
+    assert levels[0, 0] > levels[0, 1:].max() and levels[-1].max() < 0.6  # near red, far dark

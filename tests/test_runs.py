@@ -119,21 +119,25 @@ def test_eval_matches_its_pngs_and_render_writes_frames(tmp_path):
     assert again["settings"]["chunk"] == 16 and again["overrides"] == {"chunk": 16} and snapshot(out_dir) == before
 
 
-def test_render_writes_each_orbit_frame_as_its_camera_sees_it(tmp_path):
+def test_render_writes_each_orbit_frame_as_its_camera_sees_it_colour_beside_depth(tmp_path):
     """Every frame of the video is the render of its own orbit camera (within H.264's loss), not a
-    copy of another frame: a video of one frame repeated, whose pixels still vary, fails."""
+    copy of another frame: a video of one frame repeated, whose pixels still vary, fails; beside the
+    colour, the same render's depth map."""
     write_scene(tmp_path / "scene", n=4)
     ns.train(tiny_config(tmp_path / "scene", tmp_path / "out", n_iters=20, W=32, L_pos=6))
     ckpt = str(tmp_path / "out" / "run" / "latest.pt")
     frames = np.stack(imageio.mimread(ns.run_render(ckpt, {}, n_frames=4, fps=10))).astype(np.float32) / 255
     r = ns.restore(ckpt)
     camera = ns.view_camera(load_blender(str(tmp_path / "scene"), "test", 8).camera, 0)
-    want = np.stack([ns.render_image(r.model, camera, pose_spherical(theta, -30.0, 4.0), r.cfg, r.dtype)[0].numpy()
-                     for theta in (-180.0, -90.0, 0.0, 90.0)])  # fmt: skip
-    assert frames.shape == want.shape == (4, 8, 8, 3)
+    renders = [ns.render_image(r.model, camera, pose_spherical(theta, -30.0, 4.0), r.cfg, r.dtype)
+               for theta in (-180.0, -90.0, 0.0, 90.0)]  # fmt: skip
+    want = np.stack([torch.cat([rgb, ns.depth_map(depth, acc, r.cfg)], 1).numpy() for rgb, depth, acc in renders])
+    assert frames.shape == want.shape == (4, 8, 16, 3)
+    luma = lambda x: x @ np.array([0.299, 0.587, 0.114], np.float32)  # H.264 in yuv420 keeps it at full size
     for k in range(4):
-        errors = [np.abs(frames[k] - w).mean() for w in want]
+        errors = [np.abs(frames[k, :, :8] - w[:, :8]).mean() for w in want]
         assert int(np.argmin(errors)) == k and errors[k] < 0.02, errors
+        assert np.abs(luma(frames[k, :, 8:]) - luma(want[k, :, 8:])).mean() < 0.03  # and its depth map beside it
 
 
 def test_eval_and_render_from_an_occupancy_checkpoint(builtin_root, tmp_path):
@@ -202,7 +206,7 @@ def test_the_readme_commands_on_the_built_in_scene(tmp_path, monkeypatch, capsys
 
     assert ns.main(["render", "--checkpoint", str(ckpt), "--n_frames", "3"]) == 0
     frames = imageio.mimread(tmp_path / "checkpoints" / "builtin" / "render_000400.mp4")
-    assert len(frames) == 3 and frames[0].shape == (32, 32, 3)
+    assert len(frames) == 3 and frames[0].shape == (32, 64, 3)  # colour | depth
     assert np.std(np.stack(frames).astype(np.float32)) > 10
 
 
@@ -213,7 +217,7 @@ def test_render_uses_the_scenes_intrinsics_and_aspect(tmp_path):
     cfg = tiny_config(root, tmp_path / "out", res=20, n_iters=2, i_save=2)
     ns.train(cfg)
     video = ns.run_render(str(tmp_path / "out" / "run" / "latest.pt"), {}, n_frames=2, fps=5)
-    assert imageio.mimread(video)[0].shape == (12, 20, 3)
+    assert imageio.mimread(video)[0].shape == (12, 40, 3)  # colour | depth
 
 
 def test_depth_error_is_reported_only_where_there_is_ground_truth(tmp_path):

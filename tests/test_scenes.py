@@ -2,16 +2,18 @@
 forward-facing captures, a box around the object otherwise), and short runs on the built-in
 forward-facing scene and on a real capture, whose bad input is one error line."""
 
+import json
 import os
 import shutil
 
+import imageio.v2 as imageio
 import numpy as np
 import pytest
 import torch
 
 import nerf_single as ns
-from conftest import JUICEBOX, needs_juicebox, tiny_config, user_error
-from data import llff
+from conftest import JUICEBOX, cli_flags, needs_juicebox, run_cli, tiny_config, user_error
+from data import colmap, llff
 from data.builtin import prepare as builtin
 
 
@@ -86,3 +88,74 @@ def test_a_bad_capture_is_one_error_line_naming_its_file(forward, tmp_path, monk
     breaks(scene)
     monkeypatch.chdir(tmp_path)
     user_error(capsys, ["train", "--scene_dir", scene], words)
+
+
+# ----------------------------------------------------------------------------- captures through a lens
+LENS_WIDTH, LENS_VIEWS = 32, 24
+
+
+@pytest.fixture(scope="module")
+def lens_scenes(tmp_path_factory):
+    """The built-in COLMAP capture (a camera a view), 32 px: through its lens, and through pinholes."""
+    root = tmp_path_factory.mktemp("lens")
+    return {
+        lens: builtin.write_colmap_scene(str(root / f"lens-{lens}"), LENS_WIDTH, LENS_VIEWS, 0, distortion=lens)
+        for lens in (True, False)
+    }
+
+
+def lens_config(scene, out, **kw):
+    base = dict(res=LENS_WIDTH, W=32, N_coarse=16, N_fine=16, batch_rays=512, lr=3e-3, n_iters=300, warmup_iters=20,
+                i_save=300, i_print=100, precision="bf16", testskip=0)  # fmt: skip
+    return tiny_config(scene, out, **{**base, **kw})
+
+
+def test_a_capture_through_a_lens_learns_as_a_pinhole_capture_does(lens_scenes, tmp_path):
+    """300 iterations each: the distorted capture's test PSNR within 0.5 dB of the undistorted one's, and
+    both learn the scene (an untrained network: about 9 dB). That the lens is undone in every ray made,
+    to 1e-4 px, is tests/test_rays.py's; at this size and length a run that drops the distortion scores
+    no lower (docs/results.md, section 11), so this test does not ask it to."""
+    psnr = {}
+    for name, lens in (("lens", True), ("pinhole", False)):
+        run = ns.train(lens_config(lens_scenes[lens], tmp_path / name))
+        psnr[name] = ns.run_eval(os.path.join(run, "latest.pt"))["psnr"]
+    assert abs(psnr["lens"] - psnr["pinhole"]) < 0.5 and min(psnr.values()) > 18.0, psnr
+
+
+def to_nerfstudio(colmap_scene, out):
+    """The capture of a COLMAP folder as nerfstudio's ns-process-data writes it: one transforms.json, a frame
+    each with its own fl_x fl_y cx cy w h k1 k2 k3 p1 p2 (OPENCV), OpenGL camera-to-world, file_path images/..."""
+    s = colmap.read(colmap_scene)
+    shutil.copytree(os.path.join(colmap_scene, "images"), os.path.join(out, "images"))
+    frames = []
+    for pose, (fx, fy, cx, cy), (k1, k2, p1, p2, k3), (h, w), name in zip(
+        s["poses"], s["intrinsics"], s["distortion"], s["sizes"], s["names"]
+    ):
+        lens = dict(fl_x=fx, fl_y=fy, cx=cx, cy=cy, w=int(w), h=int(h), k1=k1, k2=k2, k3=k3, p1=p1, p2=p2)
+        frames.append(dict(file_path=f"images/{os.path.splitext(name)[0]}", transform_matrix=pose.tolist(), **lens))
+    with open(os.path.join(out, "transforms.json"), "w") as f:
+        json.dump({"camera_model": "OPENCV", "frames": frames}, f)
+    return out
+
+
+@pytest.mark.parametrize("layout", ["colmap", "nerfstudio"])
+def test_a_capture_folder_trains_evaluates_and_renders_from_its_folder_alone(lens_scenes, tmp_path, layout):
+    """The distorted built-in capture, as COLMAP leaves it (images/, sparse/0/) and as nerfstudio's
+    transforms.json: train, eval and render on the command line, with nothing but --scene_dir for the scene."""
+    scene = lens_scenes[True] if layout == "colmap" else to_nerfstudio(lens_scenes[True], str(tmp_path / "ns"))
+    cfg = lens_config(scene, tmp_path / "out", n_iters=150, i_save=150)
+    scenes_own = ("near", "far", "bound", "factor", "testskip", "scene_space", "white_bkgd")  # left to the scene
+    flags = cli_flags(cfg, **{k: None for k in scenes_own})
+    done = run_cli("train", *flags)
+    assert done.returncode == 0, done.stderr
+    where = "in NDC" if layout == "colmap" else "in the box"  # nerfstudio's has no depth bounds: a box
+    assert f"scene: {layout} capture" in done.stdout and where in done.stdout, done.stdout
+    ckpt = str(tmp_path / "out" / "run" / "latest.pt")
+    done = run_cli("eval", "--checkpoint", ckpt)
+    assert done.returncode == 0, done.stderr
+    result = json.load(open(tmp_path / "out" / "run" / "eval_000150" / "results.json"))
+    assert len(result["views"]) == 3 and result["psnr"] > 14.0, result["psnr"]  # an untrained network: about 9 dB
+    done = run_cli("render", "--checkpoint", ckpt, "--n_frames", "3")
+    assert done.returncode == 0, done.stderr
+    frames = imageio.mimread(tmp_path / "out" / "run" / "render_000150.mp4")
+    assert len(frames) == 3 and frames[0].shape[:2] == (LENS_WIDTH, 2 * LENS_WIDTH) and np.ptp(frames[0]) > 50

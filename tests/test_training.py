@@ -256,7 +256,7 @@ def test_collapse_warning_fires_when_the_scene_is_empty(tmp_path, monkeypatch, c
     ns.train(cfg)
     out = capsys.readouterr().out
     warnings = [line for line in out.splitlines() if line.startswith("warning:")]
-    assert len(warnings) == 1 and "after 10 iterations" in warnings[0] and "collapsed" in warnings[0], out
+    assert len(warnings) == 1 and "at iteration 10," in warnings[0] and "collapsed" in warnings[0], out
     assert f"({-20 * math.log10(1 - 128 / 255):.2f} dB)" in warnings[0]
 
 

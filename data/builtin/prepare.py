@@ -315,12 +315,14 @@ def lens_cameras(width=64, n_views=24, seed=0, distortion=True):
     """The COLMAP scene's lenses, drawn from `seed`, one a view of width x width images: intrinsics
     float64 [n_views, 4] (fx, fy, cx, cy in pixels): lego's focal times 0.9..1.1 across, that times
     0.99..1.01 down, the principal point within 0.05 width of the centre in each axis; and dist
-    float64 [n_views, 5] (k1, k2, p1, p2, k3): COLMAP_DISTORTION, or zeros without distortion."""
+    float64 [n_views, 5] (k1, k2, p1, p2, k3): COLMAP_DISTORTION, the lenses `distortion` gives (the five
+    terms, or those of each view [n_views, 5]), or zeros without distortion."""
     rng = np.random.default_rng([seed, 1])  # a stream of its own: forward_cameras draws from `seed`
     fx = 0.5 * width / math.tan(0.5 * CAMERA_ANGLE_X) * rng.uniform(0.9, 1.1, n_views)
     fy = fx * rng.uniform(0.99, 1.01, n_views)
     c = width / 2 + width * rng.uniform(-0.05, 0.05, (n_views, 2))
-    dist = np.tile(COLMAP_DISTORTION if distortion else (0.0,) * 5, (n_views, 1))
+    lens = COLMAP_DISTORTION if distortion is True else distortion if distortion is not False else (0.0,) * 5
+    dist = np.broadcast_to(np.asarray(lens, np.float64), (n_views, 5)).copy()
     return np.stack([fx, fy, c[:, 0], c[:, 1]], 1), dist
 
 
@@ -396,10 +398,10 @@ def write_colmap_scene(root, width=64, n_views=24, seed=0, binary=True, distorti
             obs[n].append((*pix[p], p + 1))
     cameras = {
         n + 1: dict(
-            model="OPENCV" if distortion else "PINHOLE",
+            model="OPENCV" if distortion is not False else "PINHOLE",
             width=width,
             height=width,
-            params=np.concatenate([k, d[:4]]) if distortion else k,
+            params=np.concatenate([k, d[:4]]) if distortion is not False else k,
         )
         for n, (k, d) in enumerate(zip(intrinsics, dist))
     }

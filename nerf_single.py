@@ -116,8 +116,8 @@ PRESETS = {
                  batch_rays=1024, lr=2e-3, warmup_iters=50, precrop_iters=0, occ_warmup=100, occ_res=64, n_iters=1500,
                  i_print=250, i_test=10**7, i_save=500, i_video=10**7, device="cpu", precision="bf16"),
 }
-# a capture (--scene_dir) 240 px wide, 10 minutes on a CPU: cpu's settings but no centre crops (chosen on val, docs/)
-PRESETS["capture-cpu"] = dict(PRESETS["cpu"], res=240, precrop_iters=0)
+# a capture (--scene_dir) 240 px wide for 10 CPU minutes: cpu's network, the uniform sampler, no crops (chosen on val)
+PRESETS["capture-cpu"] = dict(PRESETS["cpu"], res=240, precrop_iters=0, sampler="uniform")
 
 # closed ranges; the upper ends stop a value that would exhaust memory before anything is allocated
 LIMITS = {

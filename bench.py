@@ -47,6 +47,8 @@ CONFIGS = {  # name: Config overrides; every run also gets the scene, resolution
     "paper-uniform": dict(sampler="uniform", precision="bf16"),  # python nerf_single.py, with the paper's sampler
     "paper-occupancy": dict(sampler="occupancy", precision="bf16"),  # python nerf_single.py
 }
+# a capture in each of its spaces: capture-cpu leaves it to the scene (contracted, unless it faces forward)
+CONFIGS.update({f"capture-cpu-{space}": dict(CONFIGS["capture-cpu"], scene_space=space) for space in ("box", "ndc")})
 DEFAULT = ["uniform-fp32", "uniform-bf16", "occupancy-bf16", "cpu"]
 RUN = dict(i_print=50, i_save=10**9, i_video=10**9, testskip=0, n_iters=10**7)  # testskip 0: the scene's
 

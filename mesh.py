@@ -42,7 +42,9 @@ Every scene kind: a Blender scene or a capture in its box is meshed where its gr
 in the world of its (normalised) cameras. A forward-facing capture's grid and network live in
 NDC: the field is sampled there, from the near plane to the scene's farthest depth bound (NDC's
 z' = 1 is infinitely far), and the vertices are mapped back to the world (from_ndc); its
-density, and so the threshold, is per unit of NDC depth.
+density, and so the threshold, is per unit of NDC depth. A contracted capture is meshed within
+the ball where the contraction is the identity (the object and the cameras; what lies beyond
+is the background, held coarsely), in the world of its cameras.
 """
 
 import argparse
@@ -55,7 +57,7 @@ import numpy as np
 import torch
 
 import nerf_single as ns
-from data import scenes
+from data import DataError, scenes
 
 # ----------------------------------------------------------------------------- the table
 # corner c of a cell sits at offset (c & 1, c >> 1 & 1, c >> 2 & 1) along (x, y, z); edge e joins
@@ -282,6 +284,8 @@ def checkpoint_mesh(r, res, threshold, chunk):
     (min, max) of the sampled field. The field is the fine network's sigma before ReLU (smooth,
     so the edges' interpolation is linear in what was learnt), 0 where no ray samples it."""
     fine, device, bound = r.model["fine"].eval(), r.device, r.cfg.bound
+    if r.cfg.scene_space == "contract":  # the world within the ball, where contract is the identity
+        fine = Contracted(fine, bound / 2)
     if r.grid is not None:
         n = r.grid.cells
         occ = r.grid.occupied.view(n, n, n).nonzero()
@@ -289,14 +293,16 @@ def checkpoint_mesh(r, res, threshold, chunk):
             raise MeshError("the occupancy grid has no occupied cell: the scene is empty")
         cell = 2 * bound / n
         lo, hi = occ.min(0).values * cell - bound, (occ.max(0).values + 1) * cell - bound
-        inside = r.grid.lookup
+        inside = r.grid.lookup if r.cfg.scene_space != "contract" else lambda p: r.grid.lookup(fine.contract(p))
     else:
         lo, hi = torch.full((3,), -bound, device=device), torch.full((3,), bound, device=device)
         inside = lambda p: (p.abs() <= bound).all(-1)
+    if r.cfg.scene_space == "contract":
+        lo, hi = lo.clamp(min=-bound / 2), hi.clamp(max=bound / 2)
     if r.cfg.scene_space == "ndc":  # up to the scene's farthest depth bound: z' = 1 there would be infinitely far
-        _, bounds = scenes.cameras(ns.scene_folder(r.cfg), r.cfg.factor)
+        _, bounds = scenes.cameras(scenes.scene_folder(r.cfg), r.cfg.factor)
         hi[2] = min(hi[2].item(), 1.0 - 2.0 / float(bounds.max()))
-        scale = ns.load_views(r.cfg, "test", skip=sys.maxsize).camera.ndc
+        scale = scenes.load_views(r.cfg, "test", skip=sys.maxsize).camera.ndc
     step = (hi - lo) / (res - 3)  # res samples: res - 2 across the box, one more beyond each side, 0 there
     lo, hi = (lo - step).float(), (hi + step).float()
 
@@ -319,6 +325,20 @@ def checkpoint_mesh(r, res, threshold, chunk):
         d[d.norm(dim=-1) == 0] = torch.tensor([0.0, 0.0, -1.0], device=device)  # a vertex of degenerate faces only
         rgb = seen_colours(fine, pts, -vertex_normals(pts, faces_in(r, faces)), d, step.max().item(), chunk)
     return verts, faces, rgb, seen
+
+
+class Contracted(torch.nn.Module):
+    """A contracted scene's network seen from the world: the points it is given are contracted first."""
+
+    def __init__(self, net, radius):
+        super().__init__()
+        self.net, self.contract = net, lambda p: ns.contract(p, radius)
+
+    def density(self, p):
+        return self.net.density(self.contract(p))
+
+    def forward(self, p, d):
+        return self.net(self.contract(p), d)
 
 
 def faces_in(r, faces):  # the faces as oriented in the scene's space (NDC's map reverses them)
@@ -408,7 +428,7 @@ def main(argv=None):
                 f"no surface at density {args.threshold:g}: the sampled density runs from {low:.4g} to {high:.4g}; "
                 f"choose a --threshold within it"
             )
-    except (ns.UserError, MeshError) as e:
+    except (ns.UserError, DataError, MeshError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     try:
@@ -418,8 +438,8 @@ def main(argv=None):
         return 1
     print(f"{len(verts)} vertices, {len(faces)} faces in {time.perf_counter() - t0:.1f} s: {out}")
     if args.picture:
-        camera = ns.view_camera(ns.load_views(r.cfg, "test", skip=sys.maxsize).camera, 0)
-        path = scenes.camera_path(ns.scene_folder(r.cfg), 1, r.cfg.factor, r.cfg.scene_space, r.cfg.near, r.cfg.far)
+        camera = ns.view_camera(scenes.load_views(r.cfg, "test", skip=sys.maxsize).camera, 0)
+        path = scenes.video_path(r.cfg, 1)
         camera = camera._replace(height=2 * camera.height, width=2 * camera.width, focal=2 * camera.focal,
                                  center=2 * camera.center)  # fmt: skip
         ns.save_image(args.picture, picture(verts.cpu(), faces.cpu(), colors.cpu(), camera, path[0].float()))

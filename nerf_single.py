@@ -6,7 +6,7 @@ for View Synthesis") in one file of PyTorch.
     python nerf_single.py [--preset cpu]        # lego at 400x400 (a GPU), or 100x100 in 10 minutes on a CPU
     python nerf_single.py train --resume checkpoints/lego/latest.pt --n_iters 300000   # any Config field: --name value
     python nerf_single.py eval --checkpoint checkpoints/lego/latest.pt                 # score the test views
-    python nerf_single.py render --checkpoint checkpoints/lego/latest.pt               # a 360-degree video
+    python nerf_single.py render --checkpoint checkpoints/lego/latest.pt               # a video (--path orbit, arc)
 """
 
 import argparse
@@ -53,7 +53,7 @@ class Config:
     white_bkgd: bool = True  # composite on white: Blender scenes are rendered on transparency (photographs never are)
     holdout: str = "val"  # the views scored during training: val (choose settings on them) | test
     testskip: int = 0  # score every testskip-th held-out view (0: every 8th of Blender's, all of LLFF's 1 in 8)
-    scene_space: str = "auto"  # ndc: forward-facing, the paper's NDC | box: a box around the cameras' object
+    scene_space: str = "auto"  # ndc: forward-facing (the paper's) | box: around the object | contract: all of space
     near: float = 0.0  # t_n: where samples start along a ray (0: the scene's: 2 for Blender, from the bounds)
     far: float = 0.0  # t_f: where they end (0: the scene's: 6 for Blender, from the bounds)
     # model (paper, Appendix A)
@@ -67,7 +67,7 @@ class Config:
     N_fine: int = 128  # extra samples per ray from sample_pdf; the fine network sees both sets
     # samplers
     sampler: str = "occupancy"  # occupancy: query the MLP only where a grid says the scene is | uniform: the paper's
-    bound: float = 0.0  # occupancy: the scene lies in [-bound, bound]^3 (0: 1.5 for Blender, 1 in NDC or a box)
+    bound: float = 0.0  # the scene lies in [-bound, bound]^3 (0: 1.5 for Blender, else the scene's; contract: 2 radii)
     occ_res: int = 128  # occupancy: grid cells per side
     occ_thresh: float = 0.05  # occupancy: a cell is empty when alpha across it stays below this (or the mean)
     occ_warmup: int = 256  # occupancy: iterations before the grid's first measurement
@@ -130,7 +130,7 @@ LIMITS = {
 }
 CHOICES = {
     "holdout": ("val", "test"), "sampler": ("occupancy", "uniform"), "device": ("auto", "cuda", "mps", "cpu"),
-    "precision": ("auto", "fp32", "bf16", "fp16"), "scene_space": ("auto", "ndc", "box"),
+    "precision": ("auto", "fp32", "bf16", "fp16"), "scene_space": ("auto", "ndc", "box", "contract"),
 }
 # fmt: on
 
@@ -366,10 +366,11 @@ def interp(x, xp, fp):
 # ----------------------------------------------------------------------------- render_rays
 # The stretch of each ray that samples are drawn on, from s_near to s_far (floats or [R, 1]) on a sampling clock s:
 # t itself for the paper's sampler; the occupancy sampler's s runs only through occupied cells, mapped to t through
-# the knots (s_knots, t_knots) [R, K], and its last interval ends at s_end [R, 1] (None: at infinity, the paper's).
-# viewdirs [R, 3]: the unit directions the rays are seen along (None: rays_d's; NDC rays keep their world ones).
+# the knots (s_knots, t_knots) [R, K]; deltas are measured on the length clock w_knots [R, K] (None: s itself), whose
+# last interval ends at s_end [R, 1] (None: at infinity, the paper's). viewdirs [R, 3]: the unit directions the rays
+# are seen along (None: rays_d's; NDC rays keep their world ones); radius: the network sees contract(x, radius).
 Segments = collections.namedtuple(
-    "Segments", "rays_o rays_d s_near s_far s_knots t_knots s_end viewdirs", defaults=(None,) * 4
+    "Segments", "rays_o rays_d s_near s_far s_knots t_knots s_end viewdirs w_knots radius", defaults=(None,) * 6
 )
 
 
@@ -396,8 +397,9 @@ def render_rays(coarse, fine, seg, N_coarse, N_fine, perturb=True, white_bkgd=Tr
 
     def shade(net, s):
         t = s if seg.t_knots is None else interp(s, seg.s_knots, seg.t_knots)
-        delta = intervals(s, seg.rays_d, seg.s_end)
+        delta = intervals(s if seg.w_knots is None else interp(s, seg.s_knots, seg.w_knots), seg.rays_d, seg.s_end)
         pts = seg.rays_o[:, None] + seg.rays_d[:, None] * t[..., None]
+        pts = pts if seg.radius is None else contract(pts, seg.radius)
         return volume_render(query(net, pts, viewdirs, delta), t, delta, white_bkgd)
 
     s_c = stratified(seg.s_near, seg.s_far, len(seg.rays_o), N_coarse, perturb, seg.rays_o.device)
@@ -436,12 +438,16 @@ class OccupancyGrid:
     """cells^3 cells over the scene box, each a decayed running maximum of the density measured at
     random points in it (as Instant-NGP, NerfAcc). Occupied: alpha across it, 1 - exp(-sigma *
     size), could exceed the threshold (all, before the first update); elsewhere sigma is 0.
-    A cell is named by its flat index (i * cells + j) * cells + k."""
+    A cell is named by its flat index (i * cells + j) * cells + k. ball: over contracted space, which fills the
+    ball of radius `bound`: the cells wholly outside it are never sampled, and stay empty."""
 
-    def __init__(self, bound, cells, device):
+    def __init__(self, bound, cells, device, ball=False):
         self.bound, self.cells = bound, cells
         self.density = torch.zeros(cells**3, device=device)
-        self.occupied = torch.ones(cells**3, dtype=torch.bool, device=device)
+        near = (((torch.arange(cells, device=device) + 0.5) * 2 / cells - 1).abs() - 1 / cells).clamp(min=0)
+        reach = (near[:, None, None] ** 2 + near[:, None] ** 2 + near**2).flatten() < 1  # nearest points, in bounds
+        self.reach = reach if ball else torch.ones(cells**3, dtype=torch.bool, device=device)
+        self.occupied = self.reach.clone()
 
     def cell(self, pts):
         ijk = ((pts + self.bound) * (self.cells / (2 * self.bound))).long().clamp(0, self.cells - 1)
@@ -512,7 +518,7 @@ class OccupancyGrid:
         alpha = -torch.expm1(-self.density * (2 * self.bound / self.cells))
         # below the mean too: early, when all density is low, the densest cells stay rather than an
         # empty scene; and a grid that measured nothing (all alpha 0) stays full, so training recovers
-        self.occupied = alpha >= min(thresh, alpha.mean().item())
+        self.occupied = (alpha >= min(thresh, alpha.mean().item())) & self.reach
 
     def state_dict(self):
         return {"bound": self.bound, "cells": self.cells, "density": self.density, "occupied": self.occupied}
@@ -525,6 +531,48 @@ class OccupancyGrid:
         self.occupied.copy_(state["occupied"])
 
 
+# ----------------------------------------------------------------------------- unbounded scenes: space contracted
+def contract(x, radius):
+    """mip-NeRF 360's contraction (Barron et al., 2022, Eq. 10) of points x [..., 3]: x where |x| <= r, else
+    (2 - r / |x|) r x / |x|. The ball of radius r (the object, the cameras) is kept as it is, and all space beyond
+    goes into the shell r < |x'| < 2r at a depth linear in disparity r / |x|: a wall ten radii away and the sky take
+    a few cells, the object all the grid's and the encoding's resolution. C1 at |x| = r, monotone in |x|."""
+    n = x.norm(dim=-1, keepdim=True).clamp(min=radius)  # inside the ball n = r, and the formula is x
+    return (2 - radius / n) * (radius / n) * x
+
+
+def ray_clock(t, t_r, inverse=False):
+    """The sampling clock of a ray that leaves the ball at t_r: s = t up to t_r, then t_r (2 - t_r / t), linear in
+    disparity as contract is, C1 at t_r, 2 t_r at infinity (inverse: t of s)."""
+    if inverse:
+        return torch.where(t <= t_r, t, t_r**2 / (2 * t_r - t.clamp(min=t_r)).clamp(min=1e-6 * t_r))
+    return torch.where(t <= t_r, t, t_r * (2 - t_r / t.clamp(min=t_r)))
+
+
+def contracted_segments(rays_o, rays_d, viewdirs, near, far, radius, knots, grid=None):
+    """As grid.segments, for a contracted scene: `knots` knots even on ray_clock from near to far, so that samples
+    spread evenly inside the ball and in disparity beyond it (about half of them there, as mip-NeRF 360's); an
+    interval is occupied where the grid over the contracted cube holds its midpoint (all are without a grid). The
+    sampling clock runs through occupied intervals, the length clock w_knots measures them in the world."""
+    b, dd = (rays_o * rays_d).sum(-1, keepdim=True), (rays_d * rays_d).sum(-1, keepdim=True)
+    disc = b**2 - dd * ((rays_o * rays_o).sum(-1, keepdim=True) - radius**2)
+    t_r = torch.where(disc > 0, (disc.clamp(min=0).sqrt() - b) / dd, 0).clamp(min=near)  # leaves the ball (or misses)
+    s_near, s_far = (ray_clock(torch.full_like(t_r, v), t_r) for v in (near, far))
+    s = s_near + (s_far - s_near) * torch.linspace(0.0, 1.0, knots, device=rays_o.device)
+    t = ray_clock(s, t_r, inverse=True)
+    mid = rays_o[:, None] + rays_d[:, None] * (0.5 * (t[:, 1:] + t[:, :-1]))[..., None]
+    occ = 1.0 if grid is None else grid.lookup(contract(mid, radius))
+    s, w = (F.pad(torch.cumsum(occ * x.diff(dim=-1), -1), (1, 0)) for x in (s, t))
+    idx = (s[:, -1] > 0).nonzero()[:, 0]
+    end = None if grid is None or grid.occupied.all() else w[idx, -1:]  # as grid.segments ends them
+    return idx, Segments(rays_o[idx], rays_d[idx], 0.0, s[idx, -1:], s[idx], t[idx], end, viewdirs[idx], w[idx], radius)
+
+
+def make_grid(cfg, device):  # the occupancy sampler's grid, over the contracted cube in a contracted scene
+    ball = cfg.scene_space == "contract"
+    return OccupancyGrid(cfg.bound, cfg.occ_res, device, ball) if cfg.sampler == "occupancy" else None
+
+
 # ----------------------------------------------------------------------------- rendering batches and images
 RENDER_STEP = 8  # rendering queries a ray's samples this many at a time, front to back, to stop it once opaque
 
@@ -534,11 +582,16 @@ def render_batch(model, rays_o, rays_d, cfg, grid=None, training=False, viewdirs
     training's random samples, or rendering's with early stops."""
     kw = dict(N_coarse=cfg.N_coarse, N_fine=cfg.N_fine, perturb=training, white_bkgd=cfg.white_bkgd)
     viewdirs = rays_d / rays_d.norm(dim=-1, keepdim=True) if viewdirs is None else viewdirs
-    if grid is None:
+    if cfg.scene_space == "contract":  # the grid, if any, over the contracted cube: the radius is half its side
+        knots = 2 * (cfg.occ_res if grid is None else grid.cells) + 1  # intervals of about half a cell's clock
+        idx, seg = contracted_segments(rays_o, rays_d, viewdirs, cfg.near, cfg.far, cfg.bound / 2, knots, grid)
+    elif grid is None:
         seg = Segments(rays_o, rays_d, cfg.near, cfg.far, viewdirs=viewdirs)
         return render_rays(model["coarse"], model["fine"], seg, **kw)
-    query = grid.query if training else functools.partial(grid.query, T_min=cfg.T_min, step=RENDER_STEP)
-    idx, seg = grid.segments(rays_o, rays_d, viewdirs, cfg.near, cfg.far)
+    else:
+        idx, seg = grid.segments(rays_o, rays_d, viewdirs, cfg.near, cfg.far)
+    stops = {} if training else dict(T_min=cfg.T_min, step=RENDER_STEP)  # rendering's early stops
+    query = query_all if grid is None else functools.partial(grid.query, **stops)
     out = render_rays(model["coarse"], model["fine"], seg, query=query, **kw)
     bg = 1.0 if cfg.white_bkgd else 0.0  # the colour of the rays not rendered; their depth and acc are 0
     unrendered = lambda v: v.new_full((len(rays_o), *v.shape[1:]), bg if v.ndim == 2 else 0.0)
@@ -562,35 +615,6 @@ def render_image(model, camera, c2w, cfg, dtype, grid=None):
 
 
 # ----------------------------------------------------------------------------- data
-@contextlib.contextmanager
-def scene_errors():  # a scene that cannot be read is the user's to mend: one line, exit 2
-    try:
-        yield
-    except DataError as e:
-        raise UserError(str(e)) from None
-
-
-def scene_folder(cfg):  # a built-in scene is written under ./data (where the program runs) on first use
-    return scenes.folder(cfg.scene_dir, cfg.res, "data")
-
-
-def resolve_scene(cfg):
-    """cfg with the scene's own settings where cfg leaves them to it (0, auto; data/scenes.py says what a
-    scene decides: NDC or a box, near and far, ...), and the line that says so."""
-    with scene_errors():
-        found = scenes.settings(scene_folder(cfg), cfg.factor, cfg.scene_space, cfg.res)
-    mine = {k: getattr(cfg, k) or v for k, v in found.items() if k in ("factor", "near", "far", "bound", "testskip")}
-    white_bkgd = cfg.white_bkgd if found["white_bkgd"] is None else found["white_bkgd"]
-    return replace(cfg, **mine, scene_space=found["scene_space"], white_bkgd=white_bkgd), found["says"]
-
-
-def load_views(cfg, split, skip=1):
-    """Every skip-th view of a split at width cfg.res: Views, with each view's Camera (data/scenes.py)."""
-    background = 1.0 if cfg.white_bkgd else 0.0
-    with scene_errors():
-        return scenes.load(scene_folder(cfg), split, cfg.res, skip, background, cfg.factor, cfg.scene_space)
-
-
 def scene_rays(rays_o, rays_d, camera, cfg):
     """Rays in the scene's space, and the unit directions they are seen along (the world rays': NDC keeps
     them): NDC rays for a forward-facing scene, the world rays otherwise."""
@@ -831,7 +855,7 @@ def restore(path, overrides=None):
     """What eval and render start from: a run's EMA networks and grid, built from its own config, not today's Config."""
     ckpt, cfg = load_checkpoint(path, overrides)
     device, model = pick_device(cfg.device), make_model(cfg)
-    grid = OccupancyGrid(cfg.bound, cfg.occ_res, device) if cfg.sampler == "occupancy" else None
+    grid = make_grid(cfg, device)
     try:
         model.load_state_dict(ckpt["ema"]["shadow"])
     except (KeyError, TypeError, RuntimeError) as e:
@@ -917,13 +941,13 @@ class Run:
             raise UserError(f"batch_rays must divide by the {world} processes, got {cfg.batch_rays}")
         self.device = pick_device(cfg.device)
         self.dtype = pick_precision(cfg.precision, self.device)
-        cfg, self.scene = resolve_scene(cfg)
-        views = load_views(cfg, "train")
+        cfg, self.scene = scenes.resolve(cfg)
+        views = scenes.load_views(cfg, "train")
         self.cfg = cfg = replace(cfg, res=views.camera.width)  # what the scene decided goes into the checkpoints
         # the training images held once, in half precision; rays made per batch, not cached per pixel
         images, poses = views.images.to(self.device, torch.float16), views.poses.to(self.device)
         self.train_views = views._replace(images=images, poses=poses)
-        self.holdout_views = load_views(cfg, cfg.holdout, skip=cfg.testskip)
+        self.holdout_views = scenes.load_views(cfg, cfg.holdout, skip=cfg.testskip)
         torch.manual_seed(cfg.seed)
         self.model = make_model(cfg).to(self.device)
         device_ids = [self.device.index] if self.device.type == "cuda" else None
@@ -931,7 +955,7 @@ class Run:
         self.ema = EMA(self.model, cfg.ema_decay)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr, betas=(0.9, 0.999), eps=1e-7)
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.dtype == torch.float16)
-        self.grid = OccupancyGrid(cfg.bound, cfg.occ_res, self.device) if cfg.sampler == "occupancy" else None
+        self.grid = make_grid(cfg, self.device)
         self.dir = os.path.join(cfg.out_dir, cfg.run_name or os.path.basename(os.path.normpath(cfg.scene_dir)))
         self.it, self.train_time, self.saved = 0, 0.0, -1
         torch.manual_seed(cfg.seed + rank)  # each process draws its own rays
@@ -986,10 +1010,8 @@ class Run:
         self.saved = self.it
 
     def rng_state(self):  # this process's random states, CPU and device
-        device = (
-            {self.device.type: getattr(torch, self.device.type).get_rng_state()} if self.device.type != "cpu" else {}
-        )
-        return {"cpu": torch.get_rng_state(), **device}
+        kind = self.device.type
+        return {"cpu": torch.get_rng_state(), **({} if kind == "cpu" else {kind: getattr(torch, kind).get_rng_state()})}
 
     def save_unsaved(self):
         if self.saved < self.it:
@@ -1058,7 +1080,7 @@ def evaluate(model, views, cfg, dtype, grid=None, image_dir=None):
         if views.depths is not None and opaque.any():
             view["depth_mae"] = (depth[opaque] - views.depths[k][opaque]).abs().mean().item()
         if image_dir:
-            side = torch.cat([rgb, gt, depth_map(depth, acc, cfg)], 1)
+            side = torch.cat([rgb, gt, scenes.depth_map(depth, acc, cfg.scene_space, cfg.near, cfg.far)], 1)
             save_image(os.path.join(image_dir, f"r_{k * cfg.testskip:03d}.png"), side)
         return view
 
@@ -1075,38 +1097,15 @@ def result_text(r):
     return f"PSNR {r['psnr']:.2f} dB | SSIM {r['ssim']:.4f}{depth} | {r['seconds_per_image']:.2f} s/image"
 
 
-def disparity(depth, cfg):
-    """Depth as disparity over the scene's own range, 0 far to 1 near: 1 - t' in NDC (linear in disparity
-    there), else 1 / depth from 1 / far to 1 / near (for a capture, its bounds')."""
-    if cfg.scene_space == "ndc":
-        return (1.0 - depth).clamp(0, 1)
-    near = max(cfg.near, 1e-3 * cfg.far)
-    return ((1 / depth.clamp(min=near) - 1 / cfg.far) / (1 / near - 1 / cfg.far)).clamp(0, 1)
-
-
-# Mikhailov's turbo colour map (2019) as Ruofei Du's polynomial fit: rows r, g, b; columns the powers x^0 .. x^5
-TURBO = torch.tensor([[0.13572138, 4.61539260, -42.66032258, 132.13108234, -152.94239396, 59.28637943],
-                      [0.09140261, 2.19418839, 4.84296658, -14.18503333, 4.27729857, 2.82956604],
-                      [0.10667330, 12.64194608, -60.58204836, 110.36276771, -89.90310912, 27.34824973]])  # fmt: skip
-NO_HIT = 0.05  # a ray whose acc is below this hit nothing: white in depth maps (a colour turbo never takes)
-
-
-def depth_map(depth, acc, cfg):
-    """A depth image [H, W, 3]: disparity through turbo (near red, far dark blue), white where no ray hit."""
-    rgb = (disparity(depth, cfg)[..., None] ** torch.arange(6.0)) @ TURBO.T
-    return torch.where(acc[..., None] < NO_HIT, 1.0, rgb.clamp(0, 1))
-
-
-def film(model, camera, cfg, dtype, n_frames, grid=None):
-    """The video along the path the scene's cameras suggest (data/scenes.py), seen through `camera` (one
-    view's), as uint8 frames: colour | depth_map."""
-    with scene_errors():
-        path = scenes.camera_path(scene_folder(cfg), n_frames, cfg.factor, cfg.scene_space, cfg.near, cfg.far)
-    poses = list(path.to(next(model.parameters()).device))
+def film(model, camera, cfg, dtype, n_frames, grid=None, path="auto"):
+    """The video along a path from the scene's own cameras (data/scenes.py's video_path), seen through `camera`
+    (one view's), as uint8 frames: colour | depth map (scenes.depth_map)."""
+    poses = scenes.video_path(cfg, n_frames, path)
+    poses = list(poses.to(next(model.parameters()).device))
 
     def frame(c2w):
         rgb, depth, acc = render_image(model, camera, c2w, cfg, dtype, grid)
-        return to_uint8(torch.cat([rgb, depth_map(depth, acc, cfg)], 1))
+        return to_uint8(torch.cat([rgb, scenes.depth_map(depth, acc, cfg.scene_space, cfg.near, cfg.far)], 1))
 
     return across_ranks(poses, frame)
 
@@ -1128,9 +1127,8 @@ def log_holdout(run, result):
     """The EMA weights' score on the held-out views: a log line, and val_psnr ... (or test_) records."""
     split, n = run.cfg.holdout, len(run.holdout_views.poses)
     log(f"iter {run.it:06d} | {split.upper()} {result_text(result)} (EMA weights, {n} {split} views)")
-    append_metrics(
-        run, {k if k == "seconds_per_image" else f"{split}_{k}": v for k, v in result.items() if k != "views"}
-    )
+    scores = {k if k == "seconds_per_image" else f"{split}_{k}": v for k, v in result.items() if k != "views"}
+    append_metrics(run, scores)
 
 
 def log_expected_time(run, steps, seconds):
@@ -1288,7 +1286,7 @@ def run_eval(path, overrides=None):
     """The test views scored, into a new folder beside the checkpoint (eval_<iter>, or eval_<iter>_2, ...:
     an evaluation never overwrites another), with results.json saying the settings it ran with."""
     r = restore(path, overrides)
-    views = load_views(r.cfg, "test", skip=r.cfg.testskip)
+    views = scenes.load_views(r.cfg, "test", skip=r.cfg.testskip)
     image_dir = [new_folder(os.path.dirname(path) or ".", f"eval_{r.iter:06d}") if distributed()[0] == 0 else None]
     if dist.is_initialized():  # the first process makes it, and every process writes its views' images there
         dist.broadcast_object_list(image_dir, src=0)
@@ -1303,14 +1301,14 @@ def run_eval(path, overrides=None):
     return result
 
 
-def run_render(path, overrides=None, n_frames=120, fps=30):
+def run_render(path, overrides=None, n_frames=120, fps=30, camera_path="auto"):
     if n_frames < 1 or fps < 1:
         raise UserError(f"--n_frames and --fps must be positive, got {n_frames} and {fps}")
     r = restore(path, overrides)
     # the test cameras' intrinsics and image size at the run's resolution (one view read)
-    camera = view_camera(load_views(r.cfg, "test", skip=sys.maxsize).camera, 0)
+    camera = view_camera(scenes.load_views(r.cfg, "test", skip=sys.maxsize).camera, 0)
     video = os.path.join(os.path.dirname(path) or ".", f"render_{r.iter:06d}.mp4")
-    save_video(video, film(r.model, camera, r.cfg, r.dtype, n_frames, r.grid), fps)
+    save_video(video, film(r.model, camera, r.cfg, r.dtype, n_frames, r.grid, camera_path), fps)
     log(f"wrote {video} ({n_frames} frames at {fps} fps)")
     return video
 
@@ -1346,6 +1344,7 @@ def parse_args(argv):
         subs[name].add_argument("--checkpoint", metavar="PATH", required=True)
     subs["render"].add_argument("--n_frames", type=int, default=120)
     subs["render"].add_argument("--fps", type=int, default=30)
+    subs["render"].add_argument("--path", choices=("auto", *scenes.PATHS), default="auto", help="the camera path")
     for sub in subs.values():
         group = sub.add_argument_group("settings: the fields of Config (on top of a checkpoint's own)")
         for f in fields(Config):
@@ -1369,7 +1368,7 @@ def main(argv=None):
         if command == "eval":
             run_eval(opts["checkpoint"], overrides)
         elif command == "render":
-            run_render(opts["checkpoint"], overrides, opts["n_frames"], opts["fps"])
+            run_render(opts["checkpoint"], overrides, opts["n_frames"], opts["fps"], opts["path"])
         elif "resume" in opts:  # a resumed run keeps its own config, plus any overrides
             if "preset" in opts:
                 raise UserError("--preset is for a new run: a resumed run keeps the settings of its checkpoint")
@@ -1377,13 +1376,14 @@ def main(argv=None):
         else:
             train(Config(**{**PRESETS.get(opts.get("preset"), {}), **overrides}))
         return 0
-    except (UserError, RunError, Stopped) as e:
+    except (UserError, DataError, RunError, Stopped) as e:  # DataError: a scene that cannot be read, the user's
         if rank == 0 or isinstance(e, RunError) and not e.agreed:  # an outcome all agreed on is said once
             process = f"process {rank}: " if rank else ""
-            what = {UserError: "error", Stopped: "stopped"}.get(type(e), f"error: {process}training stopped")
+            what = "stopped" if isinstance(e, Stopped) else "error"
+            what += f": {process}training stopped" if isinstance(e, RunError) else ""
             if str(e):  # a closed output (SIGPIPE) stops in silence
                 print(f"{what}: {e}", file=sys.stderr)
-        return e.code
+        return getattr(e, "code", UserError.code)
     except Exception as e:
         if lost_peer(e):  # another process ended and said why: this one follows it
             print(f"error: process {rank}: training stopped: another process ended ({first_line(e)})", file=sys.stderr)

@@ -1,5 +1,5 @@
 """Any scene, whatever its layout: the settings its cameras decide, its views and its cameras, each
-through its layout's reader (data/README.md):
+through its layout's reader (data/README.md), the video paths its cameras give and how its depth is drawn:
 
     synthetic    Blender transforms_<split>.json: rendered on transparency, cameras around the object
     llff         poses_bounds.npy (data/llff.py): a capture with each view's depth bounds
@@ -13,12 +13,23 @@ The settings a scene decides (settings), where the user leaves them to it:
   - captures keep their own background (no white), and their held-out views are already 1 in 8. A
     capture faces forward when every view direction lies within FORWARD_ANGLE of their mean; with
     depth bounds (llff, colmap) it then takes NDC (Appendix C): t' in [0, 1] and the grid over the
-    NDC cube [-1, 1]^3. Any other capture goes in a box around what its cameras look at: the reader's
-    spherify puts that at the origin and the cameras at radius 1; the box is +-CAPTURE_BOX, from 0.9
-    of the nearest depth bound (NEAR without bounds) to the box's far side.
+    NDC cube [-1, 1]^3. Any other capture is centred on what its cameras look at: the reader's
+    spherify puts the point nearest every optical axis at the origin and the cameras at an RMS
+    radius of 1. Where its depth bounds end within reach of a box +-CAPTURE_BOX (the farthest
+    camera's distance plus the box's half-diagonal), nothing lies beyond it: the box, from 0.9 of
+    the nearest bound to the farthest. Otherwise (farther bounds, or none: a photograph always has
+    a background) all of space, contracted (nerf_single.contract) beyond radius 1, the cameras'
+    RMS distance: the ball holds the object and the cameras, the shell the world behind them, and
+    the grid covers the contracted cube +-2; t runs from 0.9 of the nearest bound (NEAR without
+    bounds) to the farthest (FAR without).
+
+A video's path (camera_path) comes from the scene's own cameras: the spiral for a forward-facing
+capture, an orbit at their centre, up, height and radius where they go around (circle), an arc
+across the azimuths they cover where they do not; `render --path` chooses.
 """
 
 import collections
+import dataclasses
 
 import numpy as np
 import torch
@@ -37,10 +48,10 @@ Views = collections.namedtuple("Views", "images alphas poses camera depths", def
 
 FORWARD_ANGLE = 30.0  # degrees: a capture faces forward when every view direction is within this of their mean
 CAPTURE_BOX = 2.0  # the box around a capture's object: its cameras at radius 1, and the surroundings nearest them
-NEAR = 0.05  # where samples start in a capture's box without depth bounds (cameras at radius 1)
+NEAR, FAR = 0.05, 1000.0  # where samples start and end in a capture without depth bounds (cameras at radius 1)
 
 
-BUILTIN = {"builtin": "blender", "builtin-forward": "forward", "builtin-colmap": "colmap"}  # name: the built-in kind
+BUILTIN = {"builtin": "blender", "builtin-forward": "forward", "builtin-colmap": "colmap", "builtin-around": "around"}
 
 
 def folder(scene_dir, res=0, data_dir="data"):
@@ -81,6 +92,10 @@ def settings(scene_dir, factor=0, space="auto", res=0):
     if scene == "synthetic":
         if space == "ndc":
             raise DataError(f"scene_space ndc is for forward-facing captures: {scene_dir}'s cameras look around it")
+        if space == "contract":
+            raise DataError(
+                f"scene_space contract is for captures: {scene_dir} is a Blender scene, nothing beyond its box"
+            )
         says = "Blender scene in the box +-1.5"
         return dict(layout=scene, factor=factor, scene_space="box", near=2.0, far=6.0, bound=1.5, testskip=8,
                     white_bkgd=None, says=says)  # fmt: skip
@@ -88,26 +103,33 @@ def settings(scene_dir, factor=0, space="auto", res=0):
     poses, bounds = cameras(scene_dir, factor)
     angle = float(llff.view_angles(poses).max())
     forward = angle <= FORWARD_ANGLE and bounds is not None
-    space = space if space != "auto" else "ndc" if forward else "box"
+    space = "ndc" if space == "auto" and forward else space
     if space == "ndc" and (bounds is None or angle >= 90):
         why = "it has no depth bounds" if bounds is None else f"a view looks {angle:.0f} degrees from the mean"
         raise DataError(f"scene_space ndc: {scene_dir} cannot go in NDC: {why}")
-    found = dict(layout=scene, factor=factor, scene_space=space, testskip=1, white_bkgd=False)
     why = f"{scene} capture, views within {angle:.0f} degrees of their mean"
     if space == "ndc":
-        return dict(found, near=0.0, far=1.0, bound=1.0, says=f"{why}: forward-facing, in NDC")
-    poses, bounds = cameras(scene_dir, factor, spherical=True)
-    reach = np.linalg.norm(poses[:, :3, 3], axis=-1).max() + CAPTURE_BOX * 3**0.5
-    near, far = (NEAR, reach) if bounds is None else (0.9 * bounds.min(), min(bounds.max(), reach))
-    says = f"{why}: in the box +-{CAPTURE_BOX:g} around what its cameras look at"
-    return dict(found, near=float(near), far=float(far), bound=CAPTURE_BOX, says=says)
+        found = dict(near=0.0, far=1.0, bound=1.0, says=f"{why}: forward-facing, in NDC")
+    else:
+        poses, bounds = cameras(scene_dir, factor, spherical=True)
+        reach = np.linalg.norm(poses[:, :3, 3], axis=-1).max() + CAPTURE_BOX * 3**0.5
+        if space == "auto":
+            space = "box" if bounds is not None and bounds.max() <= reach else "contract"
+        near = NEAR if bounds is None else 0.9 * bounds.min()
+        if space == "box":
+            far, says = reach if bounds is None else min(bounds.max(), reach), f"in the box +-{CAPTURE_BOX:g}"
+        else:
+            far = FAR if bounds is None else max(bounds.max(), reach)
+            says = "contracted beyond radius 1 (the cameras' RMS distance) about the point their axes pass nearest"
+        found = dict(near=float(near), far=float(far), bound=CAPTURE_BOX, says=f"{why}: {says}")
+    return dict(found, layout=scene, factor=factor, scene_space=space, testskip=1, white_bkgd=False)
 
 
 def load(scene_dir, split, res=0, skip=1, background=1.0, factor=0, space="box"):
     """Every skip-th view of a split at width res as Views (float32 cameras), from the form every reader's
     load gives (data/__init__.py): synthetic scenes composited on the background, captures in the box of
     space box (spherify)."""
-    scene, spherical = kind(scene_dir), space == "box"
+    scene, spherical = kind(scene_dir), space != "ndc"
     if scene == "llff":
         views = llff.load(scene_dir, split, res, skip, factor, spherical)
     elif scene == "colmap":
@@ -121,18 +143,129 @@ def load(scene_dir, split, res=0, skip=1, background=1.0, factor=0, space="box")
     )
 
 
+def scene_folder(cfg):
+    """The folder of cfg's scene (cfg: nerf_single's Config): a built-in one written under ./data, where the
+    program runs, on first use."""
+    return folder(cfg.scene_dir, cfg.res, "data")
+
+
+def resolve(cfg):
+    """cfg with the scene's own settings where it leaves them to it (0, auto: settings() says what a scene
+    decides), and the line that says so."""
+    found = settings(scene_folder(cfg), cfg.factor, cfg.scene_space, cfg.res)
+    mine = {k: getattr(cfg, k) or v for k, v in found.items() if k in ("factor", "near", "far", "bound", "testskip")}
+    white_bkgd = cfg.white_bkgd if found["white_bkgd"] is None else found["white_bkgd"]
+    return dataclasses.replace(cfg, **mine, scene_space=found["scene_space"], white_bkgd=white_bkgd), found["says"]
+
+
+def video_path(cfg, n_frames, path="auto"):
+    """camera_path of cfg's scene, in its space."""
+    return camera_path(scene_folder(cfg), n_frames, cfg.factor, cfg.scene_space, cfg.near, cfg.far, path)
+
+
+def load_views(cfg, split, skip=1):
+    """Every skip-th view of a split of cfg's scene at width cfg.res: Views, with each view's Camera."""
+    background = 1.0 if cfg.white_bkgd else 0.0
+    return load(scene_folder(cfg), split, cfg.res, skip, background, cfg.factor, cfg.scene_space)
+
+
 def view_camera(camera, k):
     """The Camera of view k of a split's."""
     dist = None if camera.dist is None else camera.dist[k]
     return camera._replace(focal=camera.focal[k], center=camera.center[k], dist=dist)
 
 
-def camera_path(scene_dir, n_frames, factor=0, space="box", near=2.0, far=6.0):
-    """A video's camera-to-world poses [n_frames, 4, 4]: for synthetic scenes an orbit at elevation 30 degrees,
-    radius 4 (their test cameras'), for captures the original code's spiral around their average camera (its
-    depths from the bounds, else from near and far)."""
-    poses, bounds = cameras(scene_dir, factor, spherical=space == "box")
+PATHS = ("orbit", "arc", "spiral")  # a video's camera paths (camera_path); the spiral is a capture's
+
+
+def camera_path(scene_dir, n_frames, factor=0, space="box", near=2.0, far=6.0, path="auto"):
+    """A video's camera-to-world poses [n_frames, 4, 4] (float32) along `path`, from the scene's own cameras (a
+    synthetic scene's test cameras): orbit, a circle at their centre, up, height and radius (circle); arc, the same
+    over the azimuths they span and back; spiral, the original code's around their average camera (a capture's:
+    its depths from the bounds, else from near and far). auto: the spiral for a forward-facing scene (ndc), else
+    the orbit where the cameras go around (no gap of more than ARC_GAP between their azimuths), else the arc."""
+    poses, bounds = cameras(scene_dir, factor, spherical=space != "ndc")
     if poses is None:
-        angles = np.linspace(-180.0, 180.0, n_frames + 1)[:-1]
-        return torch.stack([blender.pose_spherical(a, -30.0, 4.0) for a in angles])
-    return torch.from_numpy(llff.spiral(poses, np.array([[near, far]]) if bounds is None else bounds, n_frames))
+        if path == "spiral":
+            raise DataError(f"path spiral is a capture's: {scene_dir}'s cameras look around it")
+        meta, where = blender.read_transforms(scene_dir, "test")
+        poses = np.stack([blender.read_pose(where, k, frame) for k, frame in enumerate(meta["frames"])])
+    return path_poses(poses, bounds, n_frames, space, near, far, path)
+
+
+def path_poses(poses, bounds, n_frames, space="box", near=2.0, far=6.0, path="auto"):
+    """camera_path's poses from the cameras [N, 4, 4] and depth bounds [N, 2] (or None) themselves."""
+    if path not in ("auto", *PATHS):
+        raise DataError(f"path must be auto or {', '.join(PATHS)}, got {path!r}")
+    if path == "spiral" or path == "auto" and space == "ndc":
+        return torch.from_numpy(llff.spiral(poses, np.array([[near, far]]) if bounds is None else bounds, n_frames))
+    c = circle(poses)
+    if path == "auto":
+        gaps = np.diff(np.sort(c["azimuths"]), append=np.sort(c["azimuths"])[0] + 2 * np.pi)
+        path = "orbit" if gaps.max() <= np.radians(ARC_GAP) else "arc"
+    k = np.arange(n_frames) / n_frames
+    if path == "orbit":
+        angles = c["azimuths"][0] + 2 * np.pi * k
+    else:  # from the first of the azimuths (going round from the widest gap) to the last, and back
+        lo, span = c["start"], c["span"]
+        angles = lo + span * 0.5 * (1 - np.cos(2 * np.pi * k))
+    up, a, b = c["up"], c["axes"][0], c["axes"][1]
+    eyes = c["centre"] + c["height"] * up + c["radius"] * (np.cos(angles)[:, None] * a + np.sin(angles)[:, None] * b)
+    return torch.from_numpy(np.stack([llff._viewmatrix(eye - c["centre"], up, eye) for eye in eyes]).astype(np.float32))
+
+
+ARC_GAP = 120.0  # degrees: cameras whose azimuths leave no larger gap go around the object (auto's orbit)
+UPRIGHT = 0.2  # the cameras' right axes turn enough to give the up vector (circle) when s_1 >= this s_0
+
+
+def circle(poses):
+    """The circle a set of cameras [N, 4, 4] lies on, as a person walking around an object holds them: its centre,
+    the point nearest every optical axis (least squares; the origin of a capture in its box); its up vector, the
+    direction most nearly at right angles to every camera's right axis (a camera held upright has a level right
+    axis: the smallest singular vector of the right axes; signed as the cameras' mean up axis, which serves
+    instead where the right axes barely turn: s_1 < UPRIGHT s_0); the cameras' mean height above the centre
+    along up and mean distance from that axis; orthonormal axes (a, b) across up, a towards the first camera;
+    the cameras' azimuths about up from a; and the span of azimuths they cover, from `start`, the end of the
+    widest gap between them."""
+    right, y, o = poses[:, :3, 0], poses[:, :3, 1], poses[:, :3, 3]
+    A = np.eye(3) - poses[:, :3, 2, None] * poses[:, None, :3, 2]  # projects across each optical axis
+    centre = np.linalg.lstsq(A.sum(0), (A @ o[..., None]).sum(0)[:, 0], rcond=None)[0]
+    mean_up = y.mean(0) / np.linalg.norm(y.mean(0))
+    _, sv, vt = np.linalg.svd(right)
+    up = vt[2] if len(sv) > 1 and sv[1] >= UPRIGHT * sv[0] else mean_up
+    up = up * np.sign(up @ mean_up or 1.0)
+    rel = o - centre
+    height = rel @ up
+    across = rel - height[:, None] * up
+    a = across[0] / np.linalg.norm(across[0])
+    b = np.cross(up, a)
+    azimuths = np.arctan2(across @ b, across @ a) % (2 * np.pi)
+    order = np.sort(azimuths)
+    gaps = np.diff(order, append=order[0] + 2 * np.pi)
+    widest = int(gaps.argmax())
+    start = order[(widest + 1) % len(order)]
+    return dict(centre=centre, up=up, height=float(height.mean()), radius=float(np.linalg.norm(across, axis=-1).mean()),
+                axes=(a, b), azimuths=azimuths, start=start, span=float(2 * np.pi - gaps[widest]))  # fmt: skip
+
+
+def disparity(depth, space, near, far):
+    """Depth as disparity over a scene's own range, 0 far to 1 near: 1 - t' in NDC (linear in disparity
+    there), else 1 / depth from 1 / far to 1 / near (for a capture, its bounds')."""
+    if space == "ndc":
+        return (1.0 - depth).clamp(0, 1)
+    near = max(near, 1e-3 * far)
+    return ((1 / depth.clamp(min=near) - 1 / far) / (1 / near - 1 / far)).clamp(0, 1)
+
+
+# Mikhailov's turbo colour map (2019) as Ruofei Du's polynomial fit: rows r, g, b; columns the powers x^0 .. x^5
+TURBO = torch.tensor([[0.13572138, 4.61539260, -42.66032258, 132.13108234, -152.94239396, 59.28637943],
+                      [0.09140261, 2.19418839, 4.84296658, -14.18503333, 4.27729857, 2.82956604],
+                      [0.10667330, 12.64194608, -60.58204836, 110.36276771, -89.90310912, 27.34824973]])  # fmt: skip
+NO_HIT = 0.05  # a ray whose acc is below this hit nothing: white in depth maps (a colour turbo never takes)
+
+
+def depth_map(depth, acc, space, near, far):
+    """The picture [H, W, 3] of rendered depths [H, W] in a scene's space (scene_space, near, far): disparity
+    through turbo (near red, far dark blue), white where no ray hit (acc < NO_HIT)."""
+    rgb = (disparity(depth, space, near, far)[..., None] ** torch.arange(6.0)) @ TURBO.T
+    return torch.where(acc[..., None] < NO_HIT, 1.0, rgb.clamp(0, 1))

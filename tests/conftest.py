@@ -13,6 +13,7 @@ import pytest
 import torch
 
 import nerf_single as ns
+from data import scenes
 from data.blender import pose_spherical
 from data.builtin import prepare as builtin
 
@@ -77,13 +78,13 @@ def write_scene(root, n=4, H=8, W=8, camera_angle_x=0.8, seed=0, splits=("train"
 
 
 def scene_config(**kw):
-    """A Config as resolve_scene leaves it for a Blender scene: t in [2, 6], the box +-1.5."""
+    """A Config as scenes.resolve leaves it for a Blender scene: t in [2, 6], the box +-1.5."""
     return ns.Config(**{"near": 2.0, "far": 6.0, "bound": 1.5, "scene_space": "box", "testskip": 8, **kw})
 
 
 def load_blender(scene_dir, split, res, white_bkgd=True, skip=1):
     """A split of a Blender scene at width res, as the program loads it."""
-    return ns.load_views(ns.Config(scene_dir=str(scene_dir), res=res, white_bkgd=white_bkgd), split, skip)
+    return scenes.load_views(ns.Config(scene_dir=str(scene_dir), res=res, white_bkgd=white_bkgd), split, skip)
 
 
 def tiny_config(scene_dir, out_dir, **kw):

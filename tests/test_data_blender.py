@@ -43,7 +43,7 @@ def test_loader_area_downsamples_and_scales_focal(tmp_path):
     full = load_blender(str(tmp_path), "train", 8)
     torch.testing.assert_close(v.camera.focal, full.camera.focal / 2)
     assert (v.camera.height, v.camera.width) == (4, 4)
-    with pytest.raises(ns.UserError, match="larger"):
+    with pytest.raises(DataError, match="larger"):
         load_blender(str(tmp_path), "train", 16)
 
 
@@ -56,7 +56,7 @@ def test_loader_testskip(tmp_path):
 
 
 def test_loader_missing_scene_says_how_to_get_it(tmp_path):
-    with pytest.raises(ns.UserError, match="data/README.md"):
+    with pytest.raises(DataError, match="data/README.md"):
         load_blender(str(tmp_path / "nope"), "train", 8)
 
 

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import mesh
+from data import scenes
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BOX = ([-1.0] * 3, [1.0] * 3)
@@ -294,8 +295,8 @@ def test_a_forward_facing_scene_is_meshed_in_the_world_closed_and_outward(tmp_pa
     import nerf_single as ns
     from data.builtin import prepare as builtin
 
-    cfg = ns.resolve_scene(ns.Config(scene_dir=builtin.write_forward_scene(str(tmp_path / "s"), 16)))[0]
-    scale = ns.load_views(cfg, "test").camera.ndc
+    cfg = scenes.resolve(ns.Config(scene_dir=builtin.write_forward_scene(str(tmp_path / "s"), 16)))[0]
+    scale = scenes.load_views(cfg, "test").camera.ndc
     c, r = (0.1, -0.1, -3.0), 0.5
     restored = ns.Restored(cfg, {"fine": WorldBall(c, r, scale)}, None, 1, torch.device("cpu"), None)
     verts, faces, colors, _ = mesh.checkpoint_mesh(restored, 96, 50.0, 1 << 14)
@@ -305,6 +306,43 @@ def test_a_forward_facing_scene_is_meshed_in_the_world_closed_and_outward(tmp_pa
     assert ((verts - torch.tensor(c)).norm(dim=-1) - level).abs().max() < 0.01
     n = torch.nn.functional.normalize(verts - torch.tensor(c), dim=-1)
     assert (colors - (1 - n) / 2).abs().max() < 0.05  # seen along d = -n, the outward normal
+
+
+# ----------------------------------------------------------------------------- contracted scenes
+class ContractedBalls(torch.nn.Module):
+    """Balls of radius r about world points cs, as a contracted scene's network sees them: at contracted
+    points (inverted here: |x| = r^2 / (2r - |x'|) beyond r), its colour (1 + d) / 2."""
+
+    def __init__(self, cs, r, radius):
+        super().__init__()
+        self.cs, self.r, self.radius = torch.tensor(cs), r, radius
+
+    def density(self, y):
+        n = y.norm(dim=-1, keepdim=True).clamp(min=self.radius)
+        x = y * (self.radius**2 / (2 * self.radius - n)) / n  # the world point of y (y itself inside the ball)
+        return 1000 * (self.r - (x[..., None, :] - self.cs).norm(dim=-1)).amax(-1)
+
+    def forward(self, x, d):
+        rgb = ((1 + d) / 2).clamp(1e-4, 1 - 1e-4)
+        return torch.cat([torch.log(rgb / (1 - rgb)), self.density(x)[..., None]], -1)
+
+
+def test_a_contracted_scene_is_meshed_in_the_world_within_the_ball():
+    """A ball inside the contraction's radius and one in the shell (5 radii out): the mesh is the first, in
+    world units, closed and outward; the background is left out."""
+    import nerf_single as ns
+
+    cfg = ns.Config(scene_space="contract", bound=2.0, near=0.05, far=100.0)
+    c, r = (0.2, -0.1, 0.1), 0.4
+    net = ContractedBalls([c, (5.0, 0.0, 0.0)], r, cfg.bound / 2)
+    restored = ns.Restored(cfg, {"fine": net}, None, 1, torch.device("cpu"), None)
+    verts, faces, colors, _ = mesh.checkpoint_mesh(restored, 64, 50.0, 1 << 14)
+    area, volume, euler = measure(verts, faces)
+    level = r - 0.05
+    assert euler == 2 and volume == pytest.approx(4 / 3 * math.pi * level**3, rel=0.02)
+    assert ((verts - torch.tensor(c)).norm(dim=-1) - level).abs().max() < 0.01
+    n = torch.nn.functional.normalize(verts - torch.tensor(c), dim=-1)
+    assert (colors - (1 - n) / 2).abs().max() < 0.05
 
 
 # ----------------------------------------------------------------------------- a trained scene

@@ -9,6 +9,7 @@ import torch
 
 import nerf_single as ns
 from conftest import PRECISIONS, scene_config
+from data import scenes
 from data.blender import pose_spherical
 from data.scenes import Camera
 
@@ -267,19 +268,18 @@ def test_mixed_precision_render_agrees_with_fp32(precision):
 def test_depth_maps_are_finite_monotone_in_depth_and_white_where_no_ray_hit(space, near, far):
     """Disparity falls with depth (strictly within [near, far], held at the ends beyond them), turbo
     tells 64 levels apart, and a ray whose acc is below NO_HIT is white, a colour no hit takes."""
-    cfg = ns.Config(scene_space=space, near=near, far=far)
     depth = torch.cat([torch.zeros(1), torch.linspace(0.0, 1.5 * far, 999)])  # 0: what a ray that hit nothing says
-    x = ns.disparity(depth, cfg)
+    x = scenes.disparity(depth, space, near, far)
     assert torch.isfinite(x).all() and (x[1:] <= x[:-1]).all()
     inside = (depth[1:] > near) & (depth[1:] < far) & (depth[:-1] > near)
     assert (x[1:][inside] < x[:-1][inside]).all() and inside.sum() > 400
     assert (x[depth <= max(near, 1e-3 * far)] - 1).abs().max() < 1e-6 and (x[depth >= far] == 0).all()
     acc = torch.rand(1000, generator=torch.Generator().manual_seed(0))
-    rgb = ns.depth_map(depth[None], acc[None], cfg)[0]
-    hit = acc >= ns.NO_HIT
+    rgb = scenes.depth_map(depth[None], acc[None], space, near, far)[0]
+    hit = acc >= scenes.NO_HIT
     assert 0 < (~hit).sum() < 200 and torch.equal(rgb[~hit], torch.ones(int((~hit).sum()), 3))
     assert torch.isfinite(rgb).all() and (rgb[hit].min(-1).values < 0.5).all()  # far from white
-    levels = ns.depth_map(torch.linspace(near + 0.01, far - 0.01, 64)[None], torch.ones(1, 64), cfg)[0]
+    levels = scenes.depth_map(torch.linspace(near + 0.01, far - 0.01, 64)[None], torch.ones(1, 64), space, near, far)[0]
     gaps = (levels[:, None] - levels[None]).abs().amax(-1) + 9 * torch.eye(64)
     assert gaps.min() > 2 / 255  # distinct colours in an 8-bit image
     assert levels[0, 0] > levels[0, 1:].max() and levels[-1].max() < 0.6  # near red, far dark

@@ -30,6 +30,7 @@ from conftest import (
     tiny_config,
     write_scene,
 )
+from data import scenes
 from data.blender import pose_spherical
 from data.builtin import prepare as builtin
 
@@ -130,8 +131,9 @@ def test_render_writes_each_orbit_frame_as_its_camera_sees_it_colour_beside_dept
     r = ns.restore(ckpt)
     camera = ns.view_camera(load_blender(str(tmp_path / "scene"), "test", 8).camera, 0)
     renders = [ns.render_image(r.model, camera, pose_spherical(theta, -30.0, 4.0), r.cfg, r.dtype)
-               for theta in (-180.0, -90.0, 0.0, 90.0)]  # fmt: skip
-    want = np.stack([torch.cat([rgb, ns.depth_map(depth, acc, r.cfg)], 1).numpy() for rgb, depth, acc in renders])
+               for theta in (0.0, -90.0, -180.0, -270.0)]  # fmt: skip  # the test cameras' orbit, from the first
+    space = (r.cfg.scene_space, r.cfg.near, r.cfg.far)
+    want = np.stack([torch.cat([rgb, scenes.depth_map(depth, acc, *space)], 1).numpy() for rgb, depth, acc in renders])
     assert frames.shape == want.shape == (4, 8, 16, 3)
     luma = lambda x: x @ np.array([0.299, 0.587, 0.114], np.float32)  # H.264 in yuv420 keeps it at full size
     for k in range(4):

@@ -1,5 +1,5 @@
 """The program on each kind of scene it reads: what it decides from a scene's cameras (NDC for
-forward-facing captures, a box around the object otherwise), and short runs on the built-in
+forward-facing captures, all of space contracted or a box for those that walk around), and short runs on the built-in
 forward-facing scene and on a real capture, whose bad input is one error line."""
 
 import json
@@ -13,7 +13,7 @@ import torch
 
 import nerf_single as ns
 from conftest import JUICEBOX, cli_flags, needs_juicebox, run_cli, tiny_config, user_error
-from data import colmap, llff
+from data import DataError, colmap, llff, scenes
 from data.builtin import prepare as builtin
 
 
@@ -30,18 +30,18 @@ def forward(tmp_path_factory):
 
 def test_a_forward_facing_capture_takes_ndc_and_one_that_walks_around_a_box(forward):
     scene, _ = forward
-    cfg, says = ns.resolve_scene(ns.Config(scene_dir=scene))
+    cfg, says = scenes.resolve(ns.Config(scene_dir=scene))
     assert (cfg.scene_space, cfg.near, cfg.far, cfg.bound, cfg.white_bkgd, cfg.testskip) == ("ndc", 0, 1, 1, False, 1)
     assert cfg.factor == 2  # the smallest images there are: the 16-px images_2/
-    assert ns.resolve_scene(ns.Config(scene_dir=scene, res=32))[0].factor == 1  # 32 px: images/, not upsampled
+    assert scenes.resolve(ns.Config(scene_dir=scene, res=32))[0].factor == 1  # 32 px: images/, not upsampled
     assert says == "llff capture, views within 10 degrees of their mean: forward-facing, in NDC"
-    boxed, says = ns.resolve_scene(ns.Config(scene_dir=scene, scene_space="box"))
+    boxed, says = scenes.resolve(ns.Config(scene_dir=scene, scene_space="box"))
     cams = llff.cameras(scene, boxed.factor, spherical=True)
     assert boxed.scene_space == "box" and boxed.near == pytest.approx(0.9 * cams["bounds"].min())
     assert boxed.far > 2 * np.linalg.norm(cams["poses"][:, :3, 3], axis=-1).min() and "box" in says
     blender = builtin.write_scene(os.path.join(scene, "..", "b"), 8, splits={"train": 1})
-    with pytest.raises(ns.UserError, match="forward-facing captures"):
-        ns.resolve_scene(ns.Config(scene_dir=blender, scene_space="ndc"))
+    with pytest.raises(DataError, match="forward-facing captures"):
+        scenes.resolve(ns.Config(scene_dir=blender, scene_space="ndc"))
 
 
 def test_a_short_run_on_the_forward_facing_scene_learns_its_test_views(forward):
@@ -49,7 +49,7 @@ def test_a_short_run_on_the_forward_facing_scene_learns_its_test_views(forward):
     _, ckpt = forward
     r = ns.run_eval(ckpt)
     restored = ns.restore(ckpt)
-    views = ns.load_views(restored.cfg, "test")
+    views = scenes.load_views(restored.cfg, "test")
     torch.manual_seed(0)
     untrained = ns.evaluate(ns.make_model(restored.cfg), views, restored.cfg, None)["psnr"]
     assert r["psnr"] > 18.0 and r["psnr"] > untrained + 6, (r["psnr"], untrained)
@@ -58,13 +58,18 @@ def test_a_short_run_on_the_forward_facing_scene_learns_its_test_views(forward):
 
 @needs_juicebox
 def test_a_short_run_on_a_real_capture_learns_it(tmp_path):
-    """juicebox at 60 px, 200 iterations in its box: far above an untrained network on its test views."""
+    """juicebox at 60 px, 200 iterations contracted: far above an untrained network on its test views."""
     cfg = tiny_config(JUICEBOX, tmp_path, res=60, W=32, N_coarse=16, N_fine=16, batch_rays=512, lr=3e-3,
                       n_iters=200, warmup_iters=20, i_save=200, i_print=100, precision="bf16")  # fmt: skip
     run = ns.train(cfg)
     restored = ns.restore(os.path.join(run, "latest.pt"))
-    assert (restored.cfg.scene_space, restored.cfg.factor, restored.cfg.res, restored.cfg.bound) == ("box", 4, 60, 2)
-    views = ns.load_views(restored.cfg, "test")
+    assert (restored.cfg.scene_space, restored.cfg.factor, restored.cfg.res, restored.cfg.bound) == (
+        "contract",
+        4,
+        60,
+        2,
+    )
+    views = scenes.load_views(restored.cfg, "test")
     assert views.images.shape == (8, 34, 60, 3)
     torch.manual_seed(0)
     untrained = ns.evaluate(ns.make_model(restored.cfg), views, restored.cfg, None)["psnr"]
@@ -148,7 +153,7 @@ def test_a_capture_folder_trains_evaluates_and_renders_from_its_folder_alone(len
     flags = cli_flags(cfg, **{k: None for k in scenes_own})
     done = run_cli("train", *flags)
     assert done.returncode == 0, done.stderr
-    where = "in NDC" if layout == "colmap" else "in the box"  # nerfstudio's has no depth bounds: a box
+    where = "in NDC" if layout == "colmap" else "contracted"  # nerfstudio's has no depth bounds: all of space
     assert f"scene: {layout} capture" in done.stdout and where in done.stdout, done.stdout
     ckpt = str(tmp_path / "out" / "run" / "latest.pt")
     done = run_cli("eval", "--checkpoint", ckpt)

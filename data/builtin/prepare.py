@@ -24,6 +24,12 @@ the same cameras and images, in this Blender layout, so that the two readers can
 The COLMAP scene (write_colmap_scene) is the forward-facing one as a capture that COLMAP could
 have made: a camera a view (focal and principal point drawn per view), a distorting lens the
 images are rendered through, the model in sparse/0/ and points3D seen by the views.
+
+    python data/builtin/prepare.py --kind around --res 64    # data/builtin/around-64, LLFF layout
+
+The walk-around scene (write_around_scene) is a capture that circles its object with the world
+behind it: the shapes on a floor that runs out to 9, inside a textured dome of radius 40, seen
+by cameras walked once around them at a phone's height, 64 x 48 through a wide lens.
 """
 
 import argparse
@@ -67,6 +73,12 @@ FORWARD_SPREAD = 0.6  # camera offsets within +-this in the plane's right and up
 # the COLMAP scene's lens (k1, k2, p1, p2, k3): barrel distortion and a tilted sensor, as a wide phone lens has
 COLMAP_DISTORTION = (-0.2, 0.03, 0.002, -0.003, 0.0)  # about 2 px at the corners of 64 px
 COLMAP_POINTS = 300  # about as many surface points in its points3D
+# the walk-around scene: cameras walking around the shapes at a phone's height, a floor and a dome far beyond them
+AROUND_RADIUS, AROUND_HEIGHT = 3.2, 0.9  # the cameras' distance from the vertical axis and height above the origin
+AROUND_FOV = 1.05  # radians across the width: a phone's wide lens (about 60 degrees)
+AROUND_FLOOR = ((-9.0, -9.0, -1.3), (9.0, 9.0, -0.96), "ground")  # just under the tiles, out to 9
+AROUND_DOME = 40.0  # the dome's radius: 12 times the cameras' distance from the shapes
+AROUND_FAR = 10.0  # beyond this from the origin a hit is the background: the dome, the floor's corners (cast_around)
 
 
 def look_at(eye):
@@ -149,6 +161,15 @@ def shade(look, p, n, d):
         base = torch.tensor((0.6, 0.52, 0.42), dtype=p.dtype) * w[:, None] + torch.tensor(
             (0.2, 0.28, 0.38), dtype=p.dtype
         ) * (1 - w[:, None])
+    elif look == "ground":  # blotches 3 apart: seen from a phone's height, the far floor is not noise at 32 px
+        w = 0.5 + 0.5 * torch.sin(2 * math.pi * p[:, 0] / 3.0) * torch.sin(2 * math.pi * p[:, 1] / 2.5)
+        light, dark = (torch.tensor(c, dtype=p.dtype) for c in ((0.55, 0.5, 0.4), (0.25, 0.3, 0.3)))
+        base = light * w[:, None] + dark * (1 - w[:, None])
+    elif look == "dome":  # by direction, bands 15 degrees apart in azimuth; unlit, as a sky is
+        lon, lat = torch.atan2(p[:, 1], p[:, 0]), torch.asin((p[:, 2] / p.norm(dim=-1)).clamp(-1, 1))
+        w = (0.5 + 0.5 * torch.sin(24 * lon) * torch.cos(12 * lat))[:, None]
+        sky, haze = (torch.tensor(c, dtype=p.dtype) for c in ((0.55, 0.7, 0.9), (0.9, 0.8, 0.6)))
+        return (sky * w + haze * (1 - w)).clamp(0, 1)
     else:  # glossy
         base = torch.tensor((0.15, 0.3, 0.85), dtype=p.dtype).expand_as(p)
     rgb = base * diffuse
@@ -267,18 +288,7 @@ def write_forward_scene(root, width=64, height=None, n_views=24, seed=0, layout=
     for name, img in zip(names, imgs):
         imageio.imwrite(os.path.join(root, "images", name + ".png"), img)
     if layout == "llff":
-        os.makedirs(os.path.join(root, "images_2"), exist_ok=True)
-        x = torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).double()
-        half = torch.nn.functional.interpolate(x, size=(round(height / 2), round(width / 2)), mode="area")
-        for name, img in zip(names, half.permute(0, 2, 3, 1).numpy()):
-            imageio.imwrite(os.path.join(root, "images_2", name + ".png"), (img + 0.5).astype(np.uint8))
-        rows = []
-        for c2w, depth in zip(c2ws.numpy(), depths):
-            R = c2w[:3, :3]
-            llff = np.stack([-R[:, 1], R[:, 0], R[:, 2]], 1)  # OpenGL (right, up, back) to (down, right, back)
-            pose = np.concatenate([llff, c2w[:3, 3:], np.array([[height], [width], [f]], dtype=np.float64)], 1)
-            rows.append(np.concatenate([pose.ravel(), [depth.min(), depth.max()]]))
-        np.save(os.path.join(root, "poses_bounds.npy"), np.stack(rows))
+        write_llff(root, names, imgs, c2ws, depths, f)
     else:
         os.makedirs(os.path.join(root, "depth"), exist_ok=True)
         frames = {"train": [], "val": [], "test": []}
@@ -308,6 +318,79 @@ def write_forward_scene(root, width=64, height=None, n_views=24, seed=0, layout=
                     fh,
                     indent=1,
                 )
+    return root
+
+
+def write_llff(root, names, imgs, c2ws, depths, f):
+    """The LLFF layout of views already in root/images: images_2/ at half size (area average of the 8-bit
+    images, as a resize tool makes it) and poses_bounds.npy (LLFF axes: down, right, back; h, w, f; near and
+    far = the least and greatest z-depth the view sees)."""
+    height, width = imgs[0].shape[:2]
+    os.makedirs(os.path.join(root, "images_2"), exist_ok=True)
+    x = torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).double()
+    half = torch.nn.functional.interpolate(x, size=(round(height / 2), round(width / 2)), mode="area")
+    for name, img in zip(names, half.permute(0, 2, 3, 1).numpy()):
+        imageio.imwrite(os.path.join(root, "images_2", name + ".png"), (img + 0.5).astype(np.uint8))
+    rows = []
+    for c2w, depth in zip(np.asarray(c2ws), depths):
+        R = c2w[:3, :3]
+        llff = np.stack([-R[:, 1], R[:, 0], R[:, 2]], 1)  # OpenGL (right, up, back) to (down, right, back)
+        pose = np.concatenate([llff, c2w[:3, 3:], np.array([[height], [width], [f]], dtype=np.float64)], 1)
+        rows.append(np.concatenate([pose.ravel(), [depth.min(), depth.max()]]))
+    np.save(os.path.join(root, "poses_bounds.npy"), np.stack(rows))
+
+
+def hit_dome(o, d, r):
+    """The far t > 0 with |o + t d| = r: where a ray from inside the sphere of radius r about the origin
+    leaves it (inf where none), and the inward normal."""
+    a, b, q = (d * d).sum(-1), 2 * (d * o).sum(-1), (o * o).sum(-1) - r * r
+    disc = b * b - 4 * a * q
+    t = (-b + disc.clamp(min=0).sqrt()) / (2 * a)
+    t = torch.where((disc >= 0) & (t > 0), t, torch.full_like(t, math.inf))
+    return t, -(o + t[:, None] * d) / r
+
+
+def around_cameras(n_views=48, seed=0):
+    """Camera-to-world [n_views, 4, 4] (float64, OpenGL axes) of the walk-around scene: a walk once around the
+    shapes at the height of a phone held by a person, AROUND_RADIUS from them (azimuths evenly spaced, each
+    jittered by a quarter step; radius within 5%, height within 0.1), each looking at the origin."""
+    rng = np.random.default_rng([seed, 2])
+    c2ws = []
+    for k in range(n_views):
+        azimuth = 2 * math.pi * (k + rng.uniform(-0.25, 0.25)) / n_views
+        radius, z = AROUND_RADIUS * rng.uniform(0.95, 1.05), AROUND_HEIGHT + rng.uniform(-0.1, 0.1)
+        c2ws.append(look_at([radius * math.cos(azimuth), radius * math.sin(azimuth), z]))
+    return torch.stack(c2ws)
+
+
+def cast_around(rays_o, rays_d):
+    """The walk-around scene: the shapes on a floor that reaches AROUND_FLOOR, inside a textured dome of radius
+    AROUND_DOME; (t, rgb, hit) as cast, and far, whether the hit lies beyond AROUND_FAR of the origin."""
+    t, rgb, hit = cast(rays_o, rays_d, boxes=BOXES + [AROUND_FLOOR])
+    t_dome, n = hit_dome(rays_o, rays_d, AROUND_DOME)
+    dome = ~hit | (t_dome < t)
+    rgb[dome] = shade("dome", rays_o[dome] + t_dome[dome, None] * rays_d[dome], n[dome], rays_d[dome])
+    t = torch.where(dome, t_dome, t)
+    far = (rays_o + t[:, None] * rays_d).norm(dim=-1) > AROUND_FAR
+    return t, rgb, torch.isfinite(t), far
+
+
+def write_around_scene(root, width=64, n_views=48, seed=0):
+    """Write the walk-around scene to root in the LLFF layout (write_llff): around_cameras(n_views, seed),
+    AROUND_FOV across width x 3/4 width images; every pixel sees the shapes, the floor or the dome."""
+    height = round(width * 3 / 4)
+    f = 0.5 * width / math.tan(0.5 * AROUND_FOV)
+    c2ws, names = around_cameras(n_views, seed), view_names(n_views)
+    os.makedirs(os.path.join(root, "images"), exist_ok=True)
+    imgs, depths = [], []
+    for name, c2w in zip(names, c2ws):
+        t, rgb, hit, _ = cast_around(*pinhole_rays(c2w, width, height, f, (width / 2, height / 2)))
+        if not hit.all():
+            raise RuntimeError("a ray of the walk-around scene leaves the dome: AROUND_DOME moved?")
+        imgs.append((rgb.reshape(height, width, 3).numpy() * 255 + 0.5).astype(np.uint8))
+        depths.append(t.numpy())  # z-depth: the rays' directions are 1 deep
+        imageio.imwrite(os.path.join(root, "images", name + ".png"), imgs[-1])
+    write_llff(root, names, imgs, c2ws, depths, f)
     return root
 
 
@@ -417,14 +500,16 @@ def write_colmap_scene(root, width=64, n_views=24, seed=0, binary=True, distorti
     return root
 
 
-KINDS = {"blender": "", "forward": "forward-facing ", "colmap": "COLMAP "}  # kind: how prepare's message names it
+# kind: how prepare's message names it
+KINDS = {"blender": "", "forward": "forward-facing ", "colmap": "COLMAP ", "around": "walk-around "}
 
 
 def prepare(res, data_dir="data", kind="blender"):
     """The scene at width res, written if it is not there yet: kind "blender" (write_scene) in
     data_dir/builtin/<res>, "forward" (write_forward_scene, LLFF layout) in
     data_dir/builtin/forward-<res>, "colmap" (write_colmap_scene: binary model, distorted) in
-    data_dir/builtin/colmap-<res>. Written into a temporary folder that is then renamed, so a
+    data_dir/builtin/colmap-<res>, "around" (write_around_scene, LLFF layout) in
+    data_dir/builtin/around-<res>. Written into a temporary folder that is then renamed, so a
     crash never leaves a scene that looks complete. Returns its folder."""
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {', '.join(map(repr, KINDS))}, got {kind!r}")
@@ -433,7 +518,8 @@ def prepare(res, data_dir="data", kind="blender"):
         tmp = f"{root}.tmp{os.getpid()}"
         print(f"writing the built-in {KINDS[kind]}scene to {root}")
         try:
-            {"blender": write_scene, "forward": write_forward_scene, "colmap": write_colmap_scene}[kind](tmp, res)
+            write = dict(blender=write_scene, forward=write_forward_scene, colmap=write_colmap_scene)
+            dict(write, around=write_around_scene)[kind](tmp, res)
             os.rename(tmp, root)
         except OSError:
             if not os.path.isdir(root):  # another process may have renamed its copy first
@@ -451,8 +537,9 @@ def main(argv=None):
         "--kind",
         choices=tuple(KINDS),
         default="blender",
-        help="blender: the 360-degree scene; forward: forward-facing, in the LLFF layout; colmap: the "
-        "forward-facing scene as a COLMAP capture (a lens a view, distorted)",
+        help="blender: the 360-degree Blender scene; forward: forward-facing, in the LLFF layout; colmap: the "
+        "forward-facing scene as a COLMAP capture (a lens a view, distorted); around: a walk around the shapes, "
+        "a floor and a dome far beyond them, in the LLFF layout",
     )
     args = p.parse_args(argv)
     if not 1 <= args.res <= 4096:

@@ -13,9 +13,7 @@ import argparse
 import collections
 import contextlib
 import copy
-import functools
 import inspect
-import itertools
 import json
 import math
 import os
@@ -151,11 +149,9 @@ def check_config(cfg):
             raise UserError(f"{f.name} must be in [{lo}, {'...' if hi is None else hi}], got {v}")
         if v not in CHOICES.get(f.name, (v,)):
             raise UserError(f"{f.name} must be {' or '.join(CHOICES[f.name])}, got {v!r}")
+    near_far = 0 <= cfg.near and (cfg.far == 0 or cfg.near < cfg.far < math.inf)
     for ok, msg in [
-        (
-            0 <= cfg.near and (cfg.far == 0 or cfg.near < cfg.far < math.inf),
-            f"need 0 <= near < far, got {cfg.near}, {cfg.far}",
-        ),
+        (near_far, f"need 0 <= near < far, got {cfg.near}, {cfg.far}"),
         (cfg.W_coarse != 1, "W_coarse must be 0 (the width W) or at least 2"),
         (0 <= cfg.skip < cfg.D - 1, f"skip must be a layer index below D-1={cfg.D - 1} (a layer follows it)"),
         (0 < cfg.lr < math.inf, f"lr must be positive, got {cfg.lr}"),
@@ -229,12 +225,10 @@ def ndc_rays(rays_o, rays_d, scale, near=1.0):
     in front of it (z < 0) into the cube [-1, 1]^3, the plane z = -near to z' = -1, infinity to z' = 1:
 
         (x', y', z') = (-a_x x / z, -a_y y / z, 1 + 2 near / z),   scale (a_x, a_y) = (2 fx / width, 2 fy / height)
-
     A ray o + t d, first moved along itself to the near plane (o_z = -near), maps to the ray o' + t' d':
 
         o' = (-a_x o_x / o_z, -a_y o_y / o_z, 1 + 2 near / o_z)
         d' = (-a_x (d_x / d_z - o_x / o_z), -a_y (d_y / d_z - o_y / o_z), -2 near / o_z)
-
     so straight lines stay straight, and t' = 1 - o_z / z runs from 0 at the near plane to 1 at infinity,
     linear in disparity: samples spread evenly in t' spend most of themselves near the camera, and the
     whole depth of an unbounded forward-facing scene fits in t' in [0, 1]."""
@@ -268,10 +262,8 @@ class NeRF(nn.Module):
         pos_ch, dir_ch = 3 + 6 * cfg.L_pos, 3 + 6 * cfg.L_dir
         widths_in = [pos_ch] + [W + (pos_ch if i == cfg.skip + 1 else 0) for i in range(1, cfg.D)]
         self.pts_layers = nn.ModuleList(nn.Linear(w_in, W) for w_in in widths_in)
-        self.sigma_layer = nn.Linear(W, 1)
-        self.feature_layer = nn.Linear(W, W)
-        self.dir_layer = nn.Linear(W + dir_ch, W // 2)
-        self.rgb_layer = nn.Linear(W // 2, 3)
+        self.sigma_layer, self.feature_layer = nn.Linear(W, 1), nn.Linear(W, W)  # sigma, and the trunk's features
+        self.dir_layer, self.rgb_layer = nn.Linear(W + dir_ch, W // 2), nn.Linear(W // 2, 3)  # with gamma(d): colour
 
     def trunk(self, x):
         g = h = positional_encoding(x, self.L_pos)
@@ -369,9 +361,8 @@ def interp(x, xp, fp):
 # the knots (s_knots, t_knots) [R, K]; deltas are measured on the length clock w_knots [R, K] (None: s itself), whose
 # last interval ends at s_end [R, 1] (None: at infinity, the paper's). viewdirs [R, 3]: the unit directions the rays
 # are seen along (None: rays_d's; NDC rays keep their world ones); radius: the network sees contract(x, radius).
-Segments = collections.namedtuple(
-    "Segments", "rays_o rays_d s_near s_far s_knots t_knots s_end viewdirs w_knots radius", defaults=(None,) * 6
-)
+SEGMENT_FIELDS = "rays_o rays_d s_near s_far s_knots t_knots s_end viewdirs w_knots radius"
+Segments = collections.namedtuple("Segments", SEGMENT_FIELDS, defaults=(None,) * 6)
 
 
 def stratified(near, far, R, N, perturb, device):
@@ -400,16 +391,15 @@ def render_rays(coarse, fine, seg, N_coarse, N_fine, perturb=True, white_bkgd=Tr
         delta = intervals(s if seg.w_knots is None else interp(s, seg.s_knots, seg.w_knots), seg.rays_d, seg.s_end)
         pts = seg.rays_o[:, None] + seg.rays_d[:, None] * t[..., None]
         pts = pts if seg.radius is None else contract(pts, seg.radius)
-        return volume_render(query(net, pts, viewdirs, delta), t, delta, white_bkgd)
+        return *volume_render(query(net, pts, viewdirs, delta), t, delta, white_bkgd), t
 
     s_c = stratified(seg.s_near, seg.s_far, len(seg.rays_o), N_coarse, perturb, seg.rays_o.device)
-    rgb_c, _, w_c = shade(coarse, s_c)
-    # the PDF lives on the intervals between the coarse samples' midpoints, weighted by the
-    # inner samples; detached: the samples' placement is no path for the coarse gradient
+    rgb_c, _, w_c, _ = shade(coarse, s_c)
+    # the PDF on the intervals between coarse midpoints, by the inner samples' weights; detached: no gradient through it
     s_mid = 0.5 * (s_c[:, 1:] + s_c[:, :-1])
     s_f = sample_pdf(s_mid, w_c[:, 1:-1].detach(), N_fine, det=not perturb)
-    rgb, depth, w = shade(fine, torch.sort(torch.cat([s_c, s_f], -1), -1).values)
-    return {"rgb_c": rgb_c, "rgb": rgb, "depth": depth, "acc": w.sum(-1)}
+    rgb, depth, w, t = shade(fine, torch.sort(torch.cat([s_c, s_f], -1), -1).values)
+    return {"rgb_c": rgb_c, "rgb": rgb, "depth": depth, "acc": w.sum(-1), "z_vals": t, "weights": w}
 
 
 # ----------------------------------------------------------------------------- occupancy grid: model only what is there
@@ -425,6 +415,21 @@ def ray_box(rays_o, rays_d, bound):
     return t_lo.amax(-1), t_hi.amin(-1)
 
 
+def occupied_segments(rays_o, rays_d, viewdirs, t, s, w, grid=None, see=False, radius=None):
+    """The rays [R] that cross occupied space (indices [R']) and their Segments, from their knots [R, K] in t, on the
+    sampling clock s and the length clock w (both still over empty intervals); see (training): the others see each cell
+    they cross with T = 1. The last interval is infinite while the grid is full (so a ray's last sample may take the
+    colour it lacks while the geometry forms: +0.8 dB at iteration 1250, docs/results.md), then ends past the last."""
+    kept = s[:, -1] > 0
+    if see and grid is not None:
+        grid.see(rays_o[~kept], rays_d[~kept], t[~kept], radius)
+    idx = kept.nonzero()[:, 0]
+    end = None if grid is None or grid.occupied.all() else w[idx, -1:]
+    lengths = None if radius is None else w[idx]  # in a box the sampling clock is the length clock
+    seg = Segments(rays_o[idx], rays_d[idx], 0.0, s[idx, -1:], s[idx], t[idx], end, viewdirs[idx], lengths, radius)
+    return idx, seg
+
+
 PAD = 1024  # CPU kernels are built per shape: a batch of a new size each step made training 1.5x slower
 
 
@@ -435,19 +440,20 @@ def packed(net, pts, viewdirs, flat, N):
 
 
 class OccupancyGrid:
-    """cells^3 cells over the scene box, each a decayed running maximum of the density measured at
-    random points in it (as Instant-NGP, NerfAcc). Occupied: alpha across it, 1 - exp(-sigma *
-    size), could exceed the threshold (all, before the first update); elsewhere sigma is 0.
-    A cell is named by its flat index (i * cells + j) * cells + k. ball: over contracted space, which fills the
-    ball of radius `bound`: the cells wholly outside it are never sampled, and stay empty."""
+    """cells^3 cells over the scene box, each a decayed running maximum of the density measured at random points in it
+    (as Instant-NGP, NerfAcc) and of the transmittance T training rays entered it with (`seen`). Occupied: alpha across
+    it, 1 - exp(-sigma size), and that T could both exceed the threshold (all, before the first update); elsewhere
+    sigma is 0. A cell is named by its flat index (i * cells + j) * cells + k. ball: over contracted space, which fills
+    the ball of radius `bound`: no ray enters a cell wholly outside it, and it stays empty."""
+
+    STATE = ("density", "occupied", "seen")  # what a checkpoint holds of a grid, beside its size
 
     def __init__(self, bound, cells, device, ball=False):
-        self.bound, self.cells = bound, cells
-        self.density = torch.zeros(cells**3, device=device)
+        self.bound, self.cells, self.density = bound, cells, torch.zeros(cells**3, device=device)
         near = (((torch.arange(cells, device=device) + 0.5) * 2 / cells - 1).abs() - 1 / cells).clamp(min=0)
         reach = (near[:, None, None] ** 2 + near[:, None] ** 2 + near**2).flatten() < 1  # nearest points, in bounds
-        self.reach = reach if ball else torch.ones(cells**3, dtype=torch.bool, device=device)
-        self.occupied = self.reach.clone()
+        self.seen = (reach if ball else torch.ones_like(reach)).float()
+        self.occupied = self.seen > 0
 
     def cell(self, pts):
         ijk = ((pts + self.bound) * (self.cells / (2 * self.bound))).long().clamp(0, self.cells - 1)
@@ -466,23 +472,17 @@ class OccupancyGrid:
         t = torch.cat([near, far, t.flatten(1).clamp(near, far)], -1).sort(-1).values
         mid = 0.5 * (t[:, 1:] + t[:, :-1])
         occ = self.occupied[self.cell(rays_o[:, None] + rays_d[:, None] * mid[..., None])]
-        s = torch.cumsum(occ * (t[:, 1:] - t[:, :-1]), -1)
-        return t, torch.cat([torch.zeros_like(s[:, :1]), s], -1)
+        return t, F.pad(torch.cumsum(occ * t.diff(dim=-1), -1), (1, 0))
 
-    def segments(self, rays_o, rays_d, viewdirs, near, far):
-        """The rays that cross an occupied cell (indices [R']) and their Segments on march's clock
-        s: samples land in occupied space only, and intervals on s leave out the empty stretches."""
+    def segments(self, rays_o, rays_d, viewdirs, near, far, see=False):
+        """occupied_segments of rays [R] on march's clock s: samples land in occupied space only, and intervals on s
+        leave out the empty stretches."""
         t_in, t_out = ray_box(rays_o, rays_d, self.bound)
         t_in, t_out = t_in.clamp(min=near), t_out.clamp(max=far)
         idx = (t_in < t_out).nonzero()[:, 0]
-        t_knots, s_knots = self.march(rays_o[idx], rays_d[idx], t_in[idx, None], t_out[idx, None])
-        crosses = s_knots[:, -1] > 0
-        idx, t_knots, s_knots = idx[crosses], t_knots[crosses], s_knots[crosses]
-        # the last interval: the paper's infinite one until the grid's first measurement, so a ray's
-        # last sample may take the colour it lacks while the geometry forms (+0.8 dB at iteration
-        # 1250 against ending at the box, docs/results.md); then beyond the last occupied cell sigma is 0
-        s_end = None if self.occupied.all() else s_knots[:, -1:]
-        return idx, Segments(rays_o[idx], rays_d[idx], 0.0, s_knots[:, -1:], s_knots, t_knots, s_end, viewdirs[idx])
+        t, s = self.march(rays_o[idx], rays_d[idx], t_in[idx, None], t_out[idx, None])
+        kept, seg = occupied_segments(rays_o[idx], rays_d[idx], viewdirs[idx], t, s, s, self, see)
+        return idx[kept], seg
 
     def query(self, net, pts, viewdirs, delta, T_min=0.0, step=None):
         """The network at the occupied samples, packed, `step` a ray at a time (None: all), front
@@ -500,6 +500,17 @@ class OccupancyGrid:
         return raw
 
     @torch.no_grad()
+    def see(self, rays_o, rays_d, t_knots, radius=None, z_vals=None, weights=None):
+        """Note in each cell that rays [R] cross (t_knots [R, K]: a cell an interval) the T they enter it with: at the
+        first of their samples z_vals [R, N] past the entry T_i = 1 - sum_{j<i} weights_j (past all 1 - acc; else 1)."""
+        pts = rays_o[:, None] + rays_d[:, None] * (0.5 * (t_knots[:, 1:] + t_knots[:, :-1]))[..., None]
+        T = torch.ones_like(t_knots[:, 1:])
+        if z_vals is not None:
+            T = (1 - F.pad(torch.cumsum(weights, -1), (1, 0))).gather(-1, torch.searchsorted(z_vals, t_knots)[:, :-1])
+        cells = self.cell(pts if radius is None else contract(pts, radius))
+        self.seen.scatter_reduce_(0, cells.flatten(), T.flatten(), "amax")
+
+    @torch.no_grad()
     def measure(self, density_fn, ids, chunk=65536):
         """sigma at one uniformly random point in each cell of `ids` (flat indices) [len(ids)]."""
         n = self.cells
@@ -509,26 +520,26 @@ class OccupancyGrid:
         return torch.cat(sigma) if sigma else pts.new_zeros(0)
 
     def update(self, ids, sigma, decay, thresh):
-        """Every cell decays (as Instant-NGP: a cell the scene no longer holds fades in 45 updates at
-        0.95, measured or not); each cell of `ids` keeps the larger of that and its new measurement
-        `sigma`; then every cell is classified again."""
+        """Every cell's density decays (a cell the scene no longer holds fades, measured or not, as in Instant-NGP), as
+        does the T rays entered it with; the cells of `ids` keep the larger of that and their new measurement `sigma`;
+        occupied: dense and in sight (docs/results.md §14: on val the seeds 0.94 dB apart at 9k, 2.39 without)."""
         self.density *= decay
-        # a cell measured twice keeps the larger value, whatever order the writes come in
-        self.density.scatter_reduce_(0, ids, sigma, "amax")
+        self.seen *= decay  # in sight: a ray entered it with T >= thresh within the last 58 updates (at 0.95)
+        self.density.scatter_reduce_(0, ids, sigma, "amax")  # measured twice: the larger, whatever the writes' order
         alpha = -torch.expm1(-self.density * (2 * self.bound / self.cells))
-        # below the mean too: early, when all density is low, the densest cells stay rather than an
-        # empty scene; and a grid that measured nothing (all alpha 0) stays full, so training recovers
-        self.occupied = (alpha >= min(thresh, alpha.mean().item())) & self.reach
+        # below the mean too: while all density is low the densest stay, and a grid that measured nothing stays full
+        self.occupied = (alpha >= min(thresh, alpha.mean().item())) & (self.seen >= thresh)
 
     def state_dict(self):
-        return {"bound": self.bound, "cells": self.cells, "density": self.density, "occupied": self.occupied}
+        return {"bound": self.bound, "cells": self.cells, **{k: getattr(self, k) for k in self.STATE}}
 
     def load_state_dict(self, state):
         if (state["bound"], state["cells"]) != (self.bound, self.cells):
             theirs, ours = f"{state['cells']}^3 cells in +-{state['bound']}", f"{self.cells}^3 in +-{self.bound}"
             raise ValueError(f"grid of {theirs}, not {ours}")
-        self.density.copy_(state["density"])
-        self.occupied.copy_(state["occupied"])
+        state = {"seen": torch.ones_like(self.seen), **state}  # saved before the record was: every cell in sight
+        for k in self.STATE:
+            getattr(self, k).copy_(state[k])
 
 
 # ----------------------------------------------------------------------------- unbounded scenes: space contracted
@@ -549,7 +560,7 @@ def ray_clock(t, t_r, inverse=False):
     return torch.where(t <= t_r, t, t_r * (2 - t_r / t.clamp(min=t_r)))
 
 
-def contracted_segments(rays_o, rays_d, viewdirs, near, far, radius, knots, grid=None):
+def contracted_segments(rays_o, rays_d, viewdirs, near, far, radius, knots, grid=None, see=False):
     """As grid.segments, for a contracted scene: `knots` knots even on ray_clock from near to far, so that samples
     spread evenly inside the ball and in disparity beyond it (about half of them there, as mip-NeRF 360's); an
     interval is occupied where the grid over the contracted cube holds its midpoint (all are without a grid). The
@@ -563,9 +574,7 @@ def contracted_segments(rays_o, rays_d, viewdirs, near, far, radius, knots, grid
     mid = rays_o[:, None] + rays_d[:, None] * (0.5 * (t[:, 1:] + t[:, :-1]))[..., None]
     occ = 1.0 if grid is None else grid.lookup(contract(mid, radius))
     s, w = (F.pad(torch.cumsum(occ * x.diff(dim=-1), -1), (1, 0)) for x in (s, t))
-    idx = (s[:, -1] > 0).nonzero()[:, 0]
-    end = None if grid is None or grid.occupied.all() else w[idx, -1:]  # as grid.segments ends them
-    return idx, Segments(rays_o[idx], rays_d[idx], 0.0, s[idx, -1:], s[idx], t[idx], end, viewdirs[idx], w[idx], radius)
+    return occupied_segments(rays_o, rays_d, viewdirs, t, s, w, grid, see, radius)
 
 
 def make_grid(cfg, device):  # the occupancy sampler's grid, over the contracted cube in a contracted scene
@@ -584,18 +593,21 @@ def render_batch(model, rays_o, rays_d, cfg, grid=None, training=False, viewdirs
     viewdirs = rays_d / rays_d.norm(dim=-1, keepdim=True) if viewdirs is None else viewdirs
     if cfg.scene_space == "contract":  # the grid, if any, over the contracted cube: the radius is half its side
         knots = 2 * (cfg.occ_res if grid is None else grid.cells) + 1  # intervals of about half a cell's clock
-        idx, seg = contracted_segments(rays_o, rays_d, viewdirs, cfg.near, cfg.far, cfg.bound / 2, knots, grid)
+        ray_args = rays_o, rays_d, viewdirs, cfg.near, cfg.far, cfg.bound / 2, knots
+        idx, seg = contracted_segments(*ray_args, grid, see=training)
     elif grid is None:
         seg = Segments(rays_o, rays_d, cfg.near, cfg.far, viewdirs=viewdirs)
         return render_rays(model["coarse"], model["fine"], seg, **kw)
     else:
-        idx, seg = grid.segments(rays_o, rays_d, viewdirs, cfg.near, cfg.far)
+        idx, seg = grid.segments(rays_o, rays_d, viewdirs, cfg.near, cfg.far, see=training)
     stops = {} if training else dict(T_min=cfg.T_min, step=RENDER_STEP)  # rendering's early stops
-    query = query_all if grid is None else functools.partial(grid.query, **stops)
+    query = query_all if grid is None else lambda *args: grid.query(*args, **stops)
     out = render_rays(model["coarse"], model["fine"], seg, query=query, **kw)
+    if training and grid is not None:
+        grid.see(seg.rays_o, seg.rays_d, seg.t_knots, seg.radius, out.pop("z_vals"), out.pop("weights"))
     bg = 1.0 if cfg.white_bkgd else 0.0  # the colour of the rays not rendered; their depth and acc are 0
     unrendered = lambda v: v.new_full((len(rays_o), *v.shape[1:]), bg if v.ndim == 2 else 0.0)
-    return {k: unrendered(v).index_put((idx,), v) for k, v in out.items()}
+    return {k: unrendered(v).index_put((idx,), v) for k, v in out.items() if k in ("rgb_c", "rgb", "depth", "acc")}
 
 
 @torch.no_grad()
@@ -634,8 +646,7 @@ def sample_batch(views, n, device, crop_frac=None):
         dh, dw = max(1, int(height / 2 * crop_frac)), max(1, int(width / 2 * crop_frac))
         j = height // 2 - dh + torch.randint(2 * dh, (n,), device=device)
         i = width // 2 - dw + torch.randint(2 * dw, (n,), device=device)
-    cam = views.camera
-    dist = None if cam.dist is None else cam.dist[img]
+    cam, dist = views.camera, None if views.camera.dist is None else views.camera.dist[img]
     rays_o, rays_d = pixel_rays(i.float(), j.float(), cam.focal[img], cam.center[img], views.poses[img], dist)
     return rays_o, rays_d, views.images[img, j, i].float()
 
@@ -713,11 +724,11 @@ def update_grid(grid, density_fn, it, cfg):
         occ, k = grid.occupied.nonzero()[:, 0], max(1, n // 64)
         uniform = torch.randint(n, (k,), device=device, generator=g)
         ids = torch.cat([uniform, occ[torch.randint(len(occ), (k,), device=device, generator=g)] if len(occ) else occ])
-    rank, world = distributed()
-    sigma = torch.zeros(len(ids), device=device)
+    (rank, world), sigma = distributed(), torch.zeros(len(ids), device=device)
     sigma[rank::world] = grid.measure(density_fn, ids[rank::world])
     if world > 1:
         dist.all_reduce(sigma)
+        dist.all_reduce(grid.seen, dist.ReduceOp.MAX)  # what every process's rays saw
     grid.update(ids, sigma, cfg.occ_decay, cfg.occ_thresh)
 
 
@@ -727,8 +738,7 @@ class EMA:
     / (10 + n)) after n updates: a short run's is not dominated by the initialisation."""
 
     def __init__(self, model, decay):
-        self.decay, self.n = decay, 0
-        self.shadow = copy.deepcopy(model).eval().requires_grad_(False)
+        self.decay, self.n, self.shadow = decay, 0, copy.deepcopy(model).eval().requires_grad_(False)
 
     @torch.no_grad()
     def update(self, model):
@@ -895,7 +905,7 @@ def log(text):
 
 def new_folder(parent, name):
     """parent/name, or name_2, name_3, ...: the first that is not there yet, made."""
-    for k in itertools.count(1):
+    for k in range(1, sys.maxsize):
         with contextlib.suppress(FileExistsError):
             os.makedirs(path := os.path.join(parent, name if k == 1 else f"{name}_{k}"))
             return path
@@ -1024,15 +1034,13 @@ class Run:
         return f"; {latest} holds iteration {self.saved}: resume with python nerf_single.py train --resume {latest}"
 
 
-FINITE = "the last checkpoint on disk is finite"
-OVERFLOW = "try --precision fp32 or a lower --lr"
+FINITE, OVERFLOW = "the last checkpoint on disk is finite", "try --precision fp32 or a lower --lr"
 
 
 def train_step(run, i):
     """Iteration i: one step of Adam on L = |C_c - C|^2 + |C_f - C|^2 (Eq. 6, means over a batch
     of random rays, each process its share). Returns (loss, fine loss, lr)."""
-    cfg = run.cfg
-    lr = get_lr(i, cfg)
+    cfg, lr = run.cfg, get_lr(i, run.cfg)
     for g in run.opt.param_groups:
         g["lr"] = lr
     crop = cfg.precrop_frac if i < cfg.precrop_iters and cfg.precrop_frac < 1 else None
@@ -1052,9 +1060,8 @@ def train_step(run, i):
         raise_together(across_ranks(list(range(distributed()[1])), lambda _: failure(error)), error)
     if nonfinite:
         whose = f"is {loss.item()}" if not torch.isfinite(loss) else "of another process is not finite"
-        raise NonFiniteError(
-            f"iteration {i + 1}: the loss {whose}; the network's output overflowed ({OVERFLOW}); {FINITE}", agreed=True
-        )
+        why = f"the loss {whose}; the network's output overflowed ({OVERFLOW}); {FINITE}"
+        raise NonFiniteError(f"iteration {i + 1}: {why}", agreed=True)
     run.opt.zero_grad(set_to_none=True)
     run.scaler.scale(loss).backward()
     # with fp16 the GradScaler skips steps with inf gradients and lowers its scale
@@ -1100,8 +1107,7 @@ def result_text(r):
 def film(model, camera, cfg, dtype, n_frames, grid=None, path="auto"):
     """The video along a path from the scene's own cameras (data/scenes.py's video_path), seen through `camera`
     (one view's), as uint8 frames: colour | depth map (scenes.depth_map)."""
-    poses = scenes.video_path(cfg, n_frames, path)
-    poses = list(poses.to(next(model.parameters()).device))
+    poses = list(scenes.video_path(cfg, n_frames, path).to(next(model.parameters()).device))
 
     def frame(c2w):
         rgb, depth, acc = render_image(model, camera, c2w, cfg, dtype, grid)
@@ -1157,9 +1163,8 @@ def stop_signals(stop):
             with contextlib.suppress(OSError):  # a closed terminal takes no more lines
                 os.write(2, f"{signal.Signals(signum).name}: stopping after this step, with a checkpoint\n".encode())
 
-    old = {}
-    if threading.current_thread() is threading.main_thread():  # signals reach the main thread only
-        old = {sig: signal.signal(sig, ask) for sig in STOP_SIGNALS}
+    main = threading.current_thread() is threading.main_thread()  # signals reach the main thread only
+    old = {sig: signal.signal(sig, ask) for sig in STOP_SIGNALS} if main else {}
     try:
         yield
     finally:
@@ -1241,11 +1246,9 @@ def train(cfg, resume=None):
     bar = tqdm(range(run.it, cfg.n_iters), initial=run.it, total=cfg.n_iters, dynamic_ncols=True, disable=quiet)
     with stop_signals(stop), bar:
         with phase(run, "writing the log"):
-            log(
-                f"mini-NeRF | {run.device.type} {PRECISION_NAMES[run.dtype]} | {cfg.sampler} sampler | "
-                f"{len(views.poses)} train views {camera.width}x{camera.height} | {len(run.holdout_views.poses)} "
-                f"{cfg.holdout} views | run dir {run.dir}"
-            )
+            held = f"{len(views.poses)} train views {camera.width}x{camera.height} | {len(run.holdout_views.poses)}"
+            log(f"mini-NeRF | {run.device.type} {PRECISION_NAMES[run.dtype]} | {cfg.sampler} sampler | {held} "
+                f"{cfg.holdout} views | run dir {run.dir}")  # fmt: skip
             log(f"scene: {run.scene}; near {cfg.near:g}, far {cfg.far:g}")
         for i in bar:
             with phase(run, "a training step", f"--batch_rays (now {cfg.batch_rays})", step=True):
@@ -1330,9 +1333,7 @@ def parse_args(argv):
     if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help")):
         argv = ["train", *argv]
     comments = dict(re.findall(r"^ +(\w+): \w+ = .+?# (.+)$", inspect.getsource(Config), re.M))
-    parser = ArgumentParser(
-        prog="nerf_single.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = ArgumentParser("nerf_single.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     commands = parser.add_subparsers(dest="command", required=True)
     about = dict(train="train from scratch (also what no command means), or resume",
                  eval="score a checkpoint on the test views",

@@ -103,8 +103,11 @@ def work(mode, out, scene):
         cfg = run.cfg  # with what the scene decided
         if mode == "grid":
             for it in range(cfg.occ_warmup, cfg.occ_warmup + 5 * cfg.occ_every, cfg.occ_every):
+                ns.train_step(run, it)  # each process's rays see their own cells ...
+                run.grid.seen[rank::world] *= 0.5  # ... and, so that the records surely differ, half of each fades
                 ns.update_grid(run.grid, run.model["fine"].density, it, cfg)
-            torch.save({"density": run.grid.density, "occupied": run.grid.occupied}, f"{out}/grid_rank{rank}.pt")
+            state = {k: getattr(run.grid, k) for k in ("density", "occupied", "seen")}
+            torch.save(state, f"{out}/grid_rank{rank}.pt")
             continue
         if run.grid is not None:
             run.grid.occupied = fixed_grid(cfg)

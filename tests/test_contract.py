@@ -123,7 +123,8 @@ def test_a_contracted_ray_finds_a_far_wall_at_its_world_depth(with_grid):
         ijk = torch.stack(torch.meshgrid(*[torch.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3)
         centres = (ijk + 0.5) * (2 * grid.bound / n) - grid.bound
         grid.update(torch.arange(n**3), torch.where(centres.norm(dim=-1) > dome.edge - 0.1, 100.0, 0.0), 1.0, 0.01)
-        assert not grid.occupied[~grid.reach].any() and 0 < grid.occupied.float().mean() < 0.5
+        outside = (centres.abs() - grid.bound / n).clamp(min=0).norm(dim=-1) >= grid.bound  # wholly outside the ball
+        assert outside.any() and not grid.occupied[outside].any() and 0 < grid.occupied.float().mean() < 0.5
     idx, seg = ns.contracted_segments(o, d, d, 0.05, 1000.0, radius, 129, grid)
     assert len(idx) == 200
     clock = seg.s_knots[:, -1] / ns.contracted_segments(o, d, d, 0.05, 1000.0, radius, 129)[1].s_knots[:, -1]

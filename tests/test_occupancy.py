@@ -111,6 +111,7 @@ def camera_rays(H=16, W=16, theta=30.0, phi=-30.0, focal=24.0):
 
 
 def measure_and_update(grid, sigma_fn, ids, decay, thresh):
+    grid.seen.fill_(1.0)  # every cell in sight of a training ray: these tests are of the density alone
     grid.update(ids, grid.measure(sigma_fn, ids), decay, thresh)
 
 
@@ -215,10 +216,15 @@ def test_grid_state_dict_round_trip_and_mismatch(tmp_path):
     torch.manual_seed(0)
     a = ns.OccupancyGrid(1.5, 8, "cpu")
     measure_and_update(a, lambda x: ball_sigma(x, 0.8), torch.arange(8**3), decay=0.95, thresh=0.01)
+    a.seen.uniform_()  # what training rays saw: random here
     torch.save(a.state_dict(), tmp_path / "g.pt")
     b = ns.OccupancyGrid(1.5, 8, "cpu")
+    b.seen.zero_()
     b.load_state_dict(torch.load(tmp_path / "g.pt", weights_only=True))
-    assert torch.equal(a.density, b.density) and torch.equal(a.occupied, b.occupied)
+    assert all(torch.equal(getattr(a, k), getattr(b, k)) for k in ("density", "occupied", "seen"))
+    older = {k: v for k, v in a.state_dict().items() if k != "seen"}  # saved before grids kept the record
+    b.load_state_dict(older)
+    assert torch.equal(b.seen, torch.ones(8**3)) and torch.equal(a.occupied, b.occupied)
     assert not b.occupied.all() and b.occupied.any()
     pts = torch.rand(1000, 3) * 4 - 2
     assert torch.equal(a.lookup(pts), b.lookup(pts))
@@ -247,6 +253,7 @@ def test_update_grid_measures_every_cell_first_then_random_and_occupied_ones():
     for it in range(cfg.occ_warmup + cfg.occ_every, cfg.occ_warmup + 70 * cfg.occ_every + 1, cfg.occ_every):
         measured.clear()
         occupied = grid.occupied.clone()
+        grid.seen.fill_(1.0)  # every cell in sight
         ns.update_grid(grid, ball, it, cfg)
         cells = grid.cell(torch.cat(measured))
         if len(cells) == n:
@@ -525,3 +532,63 @@ def test_a_cell_measured_twice_in_one_update_keeps_the_larger_measurement_in_any
         ids, sigma = torch.tensor([3, 3, 5, 5]), torch.tensor([7.0, 2.0, 1.0, 4.0])
         grid.update(ids[order], sigma[order], decay=0.5, thresh=0.01)
         assert grid.density[[3, 5]].tolist() == [7.0, 5.0], order  # 5: its decayed 10 beats 1 and 4
+
+
+def test_see_notes_the_transmittance_each_ray_enters_each_cell_with():
+    """A ray along x through 4 cells of 1 (entries at t = 1, 2, 3, 4) with samples at t = 1.5, 2.5, 3.5
+    weighing 0.2, 0.5, 0.1: it enters them with T = 1, 0.8, 0.3 and 1 - 0.8 = 0.2; a second ray, with no
+    samples, enters the cells of its row with T = 1; a cell keeps the largest T it was entered with."""
+    grid = ns.OccupancyGrid(2.0, 4, "cpu")
+    grid.seen.zero_()
+    rays_o, rays_d = torch.tensor([[-3.0, 0.5, 0.5], [-3.0, -0.5, 0.5]]), torch.tensor([[1.0, 0.0, 0.0]] * 2)
+    t, _ = grid.march(rays_o, rays_d, torch.full((2, 1), 1.0), torch.full((2, 1), 5.0))
+    grid.see(
+        rays_o[:1], rays_d[:1], t[:1], z_vals=torch.tensor([[1.5, 2.5, 3.5]]), weights=torch.tensor([[0.2, 0.5, 0.1]])
+    )
+    row = lambda j: grid.seen.view(4, 4, 4)[:, j, 2]  # noqa: E731
+    torch.testing.assert_close(row(2), torch.tensor([1.0, 0.8, 0.3, 0.2]))
+    assert grid.seen.count_nonzero() == 4
+    grid.see(rays_o[1:], rays_d[1:], t[1:])
+    assert row(1).tolist() == [1.0] * 4 and grid.seen.count_nonzero() == 8
+    grid.see(rays_o[:1], rays_d[:1], t[:1], z_vals=torch.tensor([[1.5, 2.5, 3.5]]), weights=torch.ones(1, 3))
+    torch.testing.assert_close(row(2), torch.tensor([1.0, 0.8, 0.3, 0.2]))  # the larger stays
+
+
+def half_space(z_front):
+    """Opaque (sigma 1000) below z = z_front, empty above."""
+    return lambda x: torch.where(x[..., 2] < z_front, 1000.0, 0.0)
+
+
+def test_cells_only_rays_past_an_opaque_surface_reach_leave_the_grid_and_come_back_in_sight():
+    """Rays straight down onto solid ground (6^3 cells of 0.5 over +-1.5, the ground z < 0): the grid keeps
+    only the layer of cells they enter with T near 1 (k = 2), not the cells beneath it, which no ray enters
+    with T >= thresh (before: the whole solid, 3 layers). When the top layer goes, the layer under it comes
+    back in sight (rays that cross no occupied cell see theirs, with T = 1); rendering sees nothing."""
+    xy = torch.linspace(-1.375, 1.375, 12)
+    rays_o = torch.stack([*torch.meshgrid(xy, xy, indexing="ij"), torch.full((12, 12), 4.0)], -1).reshape(-1, 3)
+    rays_d = torch.tensor([0.0, 0.0, -1.0]).expand_as(rays_o)
+    grid, ids = ns.OccupancyGrid(1.5, 6, "cpu"), torch.arange(6**3)
+
+    def layers():  # each layer of cells (k): wholly occupied, and partly
+        occ = grid.occupied.view(6, 6, 6)
+        return occ.all(1).all(0).tolist(), occ.any(1).any(0).tolist()
+
+    def train(sigma_fn, rounds):
+        for _ in range(rounds):
+            render(Field(sigma_fn), Field(sigma_fn), rays_o, rays_d, 16, 32, grid, training=True)
+            grid.update(ids, grid.measure(sigma_fn, ids), decay=0.5, thresh=0.05)
+
+    train(half_space(0.0), 1)
+    assert layers() == ([True] * 3 + [False] * 3, [True] * 3 + [False] * 3)  # every cell still in sight
+    train(half_space(0.0), 8)  # the first T = 1 of every cell fades: 0.5^8 < 0.05
+    assert layers() == ([False, False, True] + [False] * 3,) * 2
+    before = grid.seen.clone()
+    render(Field(half_space(0.0)), Field(half_space(0.0)), rays_o, rays_d, 16, 32, grid)
+    assert torch.equal(grid.seen, before)  # rendering records nothing
+    train(half_space(-0.5), 16)  # the top layer's density fades; rays cross it unstopped to the next one
+    assert layers() == ([False, True] + [False] * 4,) * 2
+    grid.density.view(6, 6, 6)[:, :, 1] = 0.0  # the next goes too: no ray crosses an occupied cell ...
+    grid.update(torch.zeros(0, dtype=torch.long), torch.zeros(0), decay=1.0, thresh=0.05)
+    assert not grid.occupied.any()
+    train(half_space(-1.0), 1)
+    assert layers() == ([True] + [False] * 5,) * 2  # ... and the last layer comes back in sight

@@ -106,8 +106,7 @@ def work(mode, out, scene):
                 ns.train_step(run, it)  # each process's rays see their own cells ...
                 run.grid.seen[rank::world] *= 0.5  # ... and, so that the records surely differ, half of each fades
                 ns.update_grid(run.grid, run.model["fine"].density, it, cfg)
-            state = {k: getattr(run.grid, k) for k in ("density", "occupied", "seen")}
-            torch.save(state, f"{out}/grid_rank{rank}.pt")
+            torch.save(run.grid.state_dict(), f"{out}/grid_rank{rank}.pt")
             continue
         if run.grid is not None:
             run.grid.occupied = fixed_grid(cfg)

@@ -102,7 +102,7 @@ def test_two_processes_with_half_a_batch_each_step_like_one_with_all_of_it(
 def test_the_grids_of_the_processes_are_identical_after_several_updates(scene, tmp_path):
     worker("grid", tmp_path, scene)
     a, b = (torch.load(tmp_path / f"grid_rank{r}.pt", weights_only=True) for r in range(2))
-    assert all(torch.equal(a[k], b[k]) for k in ("density", "occupied", "seen"))
+    assert all(torch.equal(a[k], b[k]) for k in ns.OccupancyGrid.STATE)  # density, mask and record
     assert (a["density"] > 0).any() and not a["occupied"].all()
 
 

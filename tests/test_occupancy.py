@@ -221,7 +221,7 @@ def test_grid_state_dict_round_trip_and_mismatch(tmp_path):
     b = ns.OccupancyGrid(1.5, 8, "cpu")
     b.seen.zero_()
     b.load_state_dict(torch.load(tmp_path / "g.pt", weights_only=True))
-    assert all(torch.equal(getattr(a, k), getattr(b, k)) for k in ("density", "occupied", "seen"))
+    assert all(torch.equal(getattr(a, k), getattr(b, k)) for k in ns.OccupancyGrid.STATE)
     older = {k: v for k, v in a.state_dict().items() if k != "seen"}  # saved before grids kept the record
     b.load_state_dict(older)
     assert torch.equal(b.seen, torch.ones(8**3)) and torch.equal(a.occupied, b.occupied)

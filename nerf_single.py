@@ -71,6 +71,7 @@ class Config:
     occ_warmup: int = 256  # occupancy: iterations before the grid's first measurement
     occ_every: int = 16  # occupancy: iterations between grid updates
     occ_decay: float = 0.95  # occupancy: running-max decay of a cell's density per update
+    occ_sight: float = 0.02  # occupancy: ... or when no training ray entered it with T_i above this lately
     T_min: float = 1e-4  # occupancy, rendering: stop a ray once T_i falls below this
     # optimisation
     batch_rays: int = 4096  # random rays per training step
@@ -121,7 +122,7 @@ PRESETS["capture-cpu"] = dict(PRESETS["cpu"], res=240, precrop_iters=0, sampler=
 LIMITS = {
     "res": (0, 16384), "factor": (0, 64), "testskip": (0, None), "L_pos": (0, 30), "L_dir": (0, 30), "D": (2, 64),
     "W": (2, 4096), "W_coarse": (0, 4096), "N_coarse": (3, 1024), "N_fine": (1, 2048), "occ_res": (1, 512),
-    "occ_thresh": (0, 1), "occ_warmup": (0, None), "occ_every": (1, None), "occ_decay": (0, 1),
+    "occ_thresh": (0, 1), "occ_warmup": (0, None), "occ_every": (1, None), "occ_decay": (0, 1), "occ_sight": (0, 1),
     "batch_rays": (1, 1 << 16), "warmup_iters": (0, None), "lr_decay": (1, None), "n_iters": (1, None),
     "time_budget": (0, math.inf), "precrop_iters": (0, None), "collapse_check": (0, None), "chunk": (1, 1 << 16),
     "i_print": (1, None), "i_test": (1, None), "i_video": (1, None), "i_save": (1, None),
@@ -442,7 +443,7 @@ def packed(net, pts, viewdirs, flat, N):
 class OccupancyGrid:
     """cells^3 cells over the scene box, each a decayed running maximum of the density measured at random points in it
     (as Instant-NGP, NerfAcc) and of the transmittance T training rays entered it with (`seen`). Occupied: alpha across
-    it, 1 - exp(-sigma size), and that T could both exceed the threshold (all, before the first update); elsewhere
+    it, 1 - exp(-sigma size), above thresh and that T above sight (all cells, before the first update); elsewhere
     sigma is 0. A cell is named by its flat index (i * cells + j) * cells + k. ball: over contracted space, which fills
     the ball of radius `bound`: no ray enters a cell wholly outside it, and it stays empty."""
 
@@ -519,16 +520,16 @@ class OccupancyGrid:
         sigma = [F.relu(density_fn(pts[k : k + chunk]).float()) for k in range(0, len(pts), chunk)]
         return torch.cat(sigma) if sigma else pts.new_zeros(0)
 
-    def update(self, ids, sigma, decay, thresh):
+    def update(self, ids, sigma, decay, thresh, sight):
         """Every cell's density decays (a cell the scene no longer holds fades, measured or not, as in Instant-NGP), as
         does the T rays entered it with; the cells of `ids` keep the larger of that and their new measurement `sigma`;
-        occupied: dense and in sight (docs/results.md §14: on val the seeds 0.94 dB apart at 9k, 2.39 without)."""
+        occupied: dense and in sight (the rule and `sight` chosen on lego's val views, docs/results.md §14, §15)."""
         self.density *= decay
-        self.seen *= decay  # in sight: a ray entered it with T >= thresh within the last 58 updates (at 0.95)
+        self.seen *= decay  # in sight: a ray entered it with T >= sight within the last 76 updates (0.02, 0.95)
         self.density.scatter_reduce_(0, ids, sigma, "amax")  # measured twice: the larger, whatever the writes' order
         alpha = -torch.expm1(-self.density * (2 * self.bound / self.cells))
         # below the mean too: while all density is low the densest stay, and a grid that measured nothing stays full
-        self.occupied = (alpha >= min(thresh, alpha.mean().item())) & (self.seen >= thresh)
+        self.occupied = (alpha >= min(thresh, alpha.mean().item())) & (self.seen >= sight)
 
     def state_dict(self):
         return {"bound": self.bound, "cells": self.cells, **{k: getattr(self, k) for k in self.STATE}}
@@ -729,7 +730,7 @@ def update_grid(grid, density_fn, it, cfg):
     if world > 1:
         dist.all_reduce(sigma)
         dist.all_reduce(grid.seen, dist.ReduceOp.MAX)  # what every process's rays saw
-    grid.update(ids, sigma, cfg.occ_decay, cfg.occ_thresh)
+    grid.update(ids, sigma, cfg.occ_decay, cfg.occ_thresh, cfg.occ_sight)
 
 
 # ----------------------------------------------------------------------------- EMA and LR schedule
@@ -1064,8 +1065,7 @@ def train_step(run, i):
         raise NonFiniteError(f"iteration {i + 1}: {why}", agreed=True)
     run.opt.zero_grad(set_to_none=True)
     run.scaler.scale(loss).backward()
-    # with fp16 the GradScaler skips steps with inf gradients and lowers its scale
-    if not run.scaler.is_enabled():
+    if not run.scaler.is_enabled():  # with fp16 the GradScaler skips steps with inf gradients and lowers its scale
         grads = [p.grad.norm() for p in run.model.parameters() if p.grad is not None]
         if grads and not torch.isfinite(torch.stack(grads).sum()):
             raise NonFiniteError(f"iteration {i + 1}: non-finite gradients with a finite loss ({OVERFLOW}); {FINITE}")

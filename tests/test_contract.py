@@ -122,7 +122,8 @@ def test_a_contracted_ray_finds_a_far_wall_at_its_world_depth(with_grid):
         n = grid.cells
         ijk = torch.stack(torch.meshgrid(*[torch.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3)
         centres = (ijk + 0.5) * (2 * grid.bound / n) - grid.bound
-        grid.update(torch.arange(n**3), torch.where(centres.norm(dim=-1) > dome.edge - 0.1, 100.0, 0.0), 1.0, 0.01)
+        sigma = torch.where(centres.norm(dim=-1) > dome.edge - 0.1, 100.0, 0.0)
+        grid.update(torch.arange(n**3), sigma, 1.0, 0.01, 0.05)
         outside = (centres.abs() - grid.bound / n).clamp(min=0).norm(dim=-1) >= grid.bound  # wholly outside the ball
         assert outside.any() and not grid.occupied[outside].any() and 0 < grid.occupied.float().mean() < 0.5
     idx, seg = ns.contracted_segments(o, d, d, 0.05, 1000.0, radius, 129, grid)

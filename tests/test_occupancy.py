@@ -112,7 +112,7 @@ def camera_rays(H=16, W=16, theta=30.0, phi=-30.0, focal=24.0):
 
 def measure_and_update(grid, sigma_fn, ids, decay, thresh):
     grid.seen.fill_(1.0)  # every cell in sight of a training ray: these tests are of the density alone
-    grid.update(ids, grid.measure(sigma_fn, ids), decay, thresh)
+    grid.update(ids, grid.measure(sigma_fn, ids), decay, thresh, sight=0.05)
 
 
 def ball_grid(sigma_fn, res=16, bound=1.5, updates=1):
@@ -480,8 +480,8 @@ def test_grid_schedule_and_checkpoints(builtin_root, tmp_path):
     assert (g4["density"] > 0).any() and not g4["occupied"].all() and g4["occupied"].any()
     for it in range(4, 9):  # each checkpoint's mask is the one its densities give, not an earlier update's
         grid = ns.OccupancyGrid(1.5, 16, "cpu")
-        grid.density.copy_(grids[it]["density"])
-        grid.update(torch.zeros(0, dtype=torch.long), torch.zeros(0), 1.0, cfg.occ_thresh)  # classify only
+        grid.density.copy_(grids[it]["density"]), grid.seen.copy_(grids[it]["seen"])
+        grid.update(torch.zeros(0, dtype=torch.long), torch.zeros(0), 1.0, cfg.occ_thresh, cfg.occ_sight)  # classify
         assert torch.equal(grid.occupied, grids[it]["occupied"]), it
     for a, b, changed in ((4, 5, False), (5, 6, True), (6, 7, False), (7, 8, True)):  # every occ_every
         assert torch.equal(grids[a]["density"], grids[b]["density"]) != changed, (a, b)
@@ -530,7 +530,7 @@ def test_a_cell_measured_twice_in_one_update_keeps_the_larger_measurement_in_any
         grid = ns.OccupancyGrid(1.0, 2, "cpu")
         grid.density[5] = 10.0
         ids, sigma = torch.tensor([3, 3, 5, 5]), torch.tensor([7.0, 2.0, 1.0, 4.0])
-        grid.update(ids[order], sigma[order], decay=0.5, thresh=0.01)
+        grid.update(ids[order], sigma[order], decay=0.5, thresh=0.01, sight=0.05)
         assert grid.density[[3, 5]].tolist() == [7.0, 5.0], order  # 5: its decayed 10 beats 1 and 4
 
 
@@ -552,6 +552,23 @@ def test_see_notes_the_transmittance_each_ray_enters_each_cell_with():
     assert row(1).tolist() == [1.0] * 4 and grid.seen.count_nonzero() == 8
     grid.see(rays_o[:1], rays_d[:1], t[:1], z_vals=torch.tensor([[1.5, 2.5, 3.5]]), weights=torch.ones(1, 3))
     torch.testing.assert_close(row(2), torch.tensor([1.0, 0.8, 0.3, 0.2]))  # the larger stays
+
+
+@pytest.mark.parametrize(
+    "sight, decay, kept",
+    [(0.05, 1.0, [True] * 4), (0.25, 1.0, [True, True, True, False]), (0.25, 0.5, [True, True, False, False])],
+)
+def test_a_dense_cell_is_occupied_only_if_a_ray_entered_it_lately_with_T_at_least_sight(sight, decay, kept):
+    """The row the rays above entered with T 1, 0.8, 0.3, 0.2, every cell dense: those entered with T >= sight stay,
+    after the record's decay (0.5: 0.5, 0.4, 0.15, 0.1); the cells no ray entered go."""
+    grid = ns.OccupancyGrid(2.0, 4, "cpu")
+    grid.seen.zero_()
+    rays_o, rays_d = torch.tensor([[-3.0, 0.5, 0.5]]), torch.tensor([[1.0, 0.0, 0.0]])
+    t, _ = grid.march(rays_o, rays_d, torch.full((1, 1), 1.0), torch.full((1, 1), 5.0))
+    grid.see(rays_o, rays_d, t, z_vals=torch.tensor([[1.5, 2.5, 3.5]]), weights=torch.tensor([[0.2, 0.5, 0.1]]))
+    grid.density.fill_(100.0)
+    grid.update(torch.zeros(0, dtype=torch.long), torch.zeros(0), decay=decay, thresh=0.05, sight=sight)
+    assert grid.occupied.view(4, 4, 4)[:, 2, 2].tolist() == kept and grid.occupied.count_nonzero() == sum(kept)
 
 
 def half_space(z_front):
@@ -576,7 +593,7 @@ def test_cells_only_rays_past_an_opaque_surface_reach_leave_the_grid_and_come_ba
     def train(sigma_fn, rounds):
         for _ in range(rounds):
             render(Field(sigma_fn), Field(sigma_fn), rays_o, rays_d, 16, 32, grid, training=True)
-            grid.update(ids, grid.measure(sigma_fn, ids), decay=0.5, thresh=0.05)
+            grid.update(ids, grid.measure(sigma_fn, ids), decay=0.5, thresh=0.05, sight=0.05)
 
     train(half_space(0.0), 1)
     assert layers() == ([True] * 3 + [False] * 3, [True] * 3 + [False] * 3)  # every cell still in sight
@@ -588,7 +605,7 @@ def test_cells_only_rays_past_an_opaque_surface_reach_leave_the_grid_and_come_ba
     train(half_space(-0.5), 16)  # the top layer's density fades; rays cross it unstopped to the next one
     assert layers() == ([False, True] + [False] * 4,) * 2
     grid.density.view(6, 6, 6)[:, :, 1] = 0.0  # the next goes too: no ray crosses an occupied cell ...
-    grid.update(torch.zeros(0, dtype=torch.long), torch.zeros(0), decay=1.0, thresh=0.05)
+    grid.update(torch.zeros(0, dtype=torch.long), torch.zeros(0), decay=1.0, thresh=0.05, sight=0.05)
     assert not grid.occupied.any()
     train(half_space(-1.0), 1)
     assert layers() == ([True] + [False] * 5,) * 2  # ... and the last layer comes back in sight

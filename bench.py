@@ -327,10 +327,11 @@ def report_row(name, r, base):
     o = {**ns.asdict(ns.Config()), **r["overrides"]}
     speed = f"{r['rays_per_s']:.0f} ({r['rays_per_s'] / base['rays_per_s']:.2f}x)"
     mem, base_mem = r["peak_step_mem_mib_4096"], base["peak_step_mem_mib_4096"]
-    tested = "test_psnr" in r
-    render = f"{r['render_s_per_image']:.2f} ({base['render_s_per_image'] / r['render_s_per_image']:.1f}x faster)"
-    score = f"{r['test_psnr']:.2f} dB | {r['test_ssim']:.3f}" if tested else "- | -"
-    cells = [name, f"{o['N_coarse']}+{o['N_fine']}", r["iters"], speed, render if tested else "-"]
+    render, score = "-", "- | -"  # --no_test: not rendered, not scored
+    if "test_psnr" in r:
+        render = f"{r['render_s_per_image']:.2f} ({base['render_s_per_image'] / r['render_s_per_image']:.1f}x faster)"
+        score = f"{r['test_psnr']:.2f} dB | {r['test_ssim']:.3f}"
+    cells = [name, f"{o['N_coarse']}+{o['N_fine']}", r["iters"], speed, render]
     return "| " + " | ".join(map(str, [*cells, f"{mem:.0f} MiB ({mem / base_mem:.2f}x)", score])) + " |"
 
 

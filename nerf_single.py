@@ -71,7 +71,7 @@ class Config:
     occ_warmup: int = 256  # occupancy: iterations before the grid's first measurement
     occ_every: int = 16  # occupancy: iterations between grid updates
     occ_decay: float = 0.95  # occupancy: running-max decay of a cell's density per update
-    occ_sight: float = 0.02  # occupancy: ... or when no training ray entered it with T_i above this lately
+    occ_sight: float = 0.02  # occupancy: empty too unless a training ray entered it lately with T_i above this
     T_min: float = 1e-4  # occupancy, rendering: stop a ray once T_i falls below this
     # optimisation
     batch_rays: int = 4096  # random rays per training step

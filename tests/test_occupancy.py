@@ -480,7 +480,8 @@ def test_grid_schedule_and_checkpoints(builtin_root, tmp_path):
     assert (g4["density"] > 0).any() and not g4["occupied"].all() and g4["occupied"].any()
     for it in range(4, 9):  # each checkpoint's mask is the one its densities give, not an earlier update's
         grid = ns.OccupancyGrid(1.5, 16, "cpu")
-        grid.density.copy_(grids[it]["density"]), grid.seen.copy_(grids[it]["seen"])
+        grid.density.copy_(grids[it]["density"])  # the mask is left as built: the update must make it
+        grid.seen.copy_(grids[it]["seen"])
         grid.update(torch.zeros(0, dtype=torch.long), torch.zeros(0), 1.0, cfg.occ_thresh, cfg.occ_sight)  # classify
         assert torch.equal(grid.occupied, grids[it]["occupied"]), it
     for a, b, changed in ((4, 5, False), (5, 6, True), (6, 7, False), (7, 8, True)):  # every occ_every

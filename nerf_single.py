@@ -71,7 +71,7 @@ class Config:
     occ_warmup: int = 256  # occupancy: iterations before the grid's first measurement
     occ_every: int = 16  # occupancy: iterations between grid updates
     occ_decay: float = 0.95  # occupancy: running-max decay of a cell's density per update
-    occ_sight: float = 0.02  # occupancy: empty too unless a training ray entered it lately with T_i above this
+    occ_sight: float = 0.02  # occupancy: empty too unless a training ray entered it lately with T_i >= this
     T_min: float = 1e-4  # occupancy, rendering: stop a ray once T_i falls below this
     # optimisation
     batch_rays: int = 4096  # random rays per training step
@@ -443,7 +443,7 @@ def packed(net, pts, viewdirs, flat, N):
 class OccupancyGrid:
     """cells^3 cells over the scene box, each a decayed running maximum of the density measured at random points in it
     (as Instant-NGP, NerfAcc) and of the transmittance T training rays entered it with (`seen`). Occupied: alpha across
-    it, 1 - exp(-sigma size), above thresh and that T above sight (all cells, before the first update); elsewhere
+    it, 1 - exp(-sigma size), above thresh and that T >= sight (all cells, before the first update); elsewhere
     sigma is 0. A cell is named by its flat index (i * cells + j) * cells + k. ball: over contracted space, which fills
     the ball of radius `bound`: no ray enters a cell wholly outside it, and it stays empty."""
 

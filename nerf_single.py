@@ -49,6 +49,7 @@ class Config:
     res: int = 0  # image width in pixels, area-downsampled from the images read (0: 400 for Blender, else theirs)
     factor: int = 0  # LLFF: read images_<factor>/ (0: the smallest there are); res then downsamples further
     white_bkgd: bool = True  # composite on white: Blender scenes are rendered on transparency (photographs never are)
+    random_bkgd: bool = True  # training rays put on a random colour where images have alpha (Instant-NGP): no white fog
     holdout: str = "val"  # the views scored during training: val (choose settings on them) | test
     testskip: int = 0  # score every testskip-th held-out view (0: every 8th of Blender's, all of LLFF's 1 in 8)
     scene_space: str = "auto"  # ndc: forward-facing (the paper's) | box: around the object | contract: all of space
@@ -102,10 +103,12 @@ class Config:
 # fmt: off
 PRESETS = {
     # the paper's training (section 5.3, Appendix A): the uniform sampler, 64 + 128 samples, 4,096 rays, Adam at 5e-4
-    # decaying to 5e-5 over 200k iterations, no warm-up, the raw weights (EMA decay 0), fp32, lego at 800x800; as in the
-    # original code the encoding omits pi; no centre crops (its lego config's 500: --precrop_iters 500 if it collapses)
+    # decaying to 5e-5 over 200k iterations, no warm-up, the raw weights (EMA decay 0), fp32, lego at 800x800 on white;
+    # as in the original code the encoding omits pi; no centre crops (its lego config's 500: --precrop_iters 500 if it
+    # collapses)
     "paper": dict(sampler="uniform", N_coarse=64, N_fine=128, batch_rays=4096, lr=5e-4, lr_decay=200, warmup_iters=0,
-                  n_iters=200_000, ema_decay=0.0, precision="fp32", res=800, precrop_iters=0, near=2.0, far=6.0),
+                  n_iters=200_000, ema_decay=0.0, precision="fp32", res=800, precrop_iters=0, near=2.0, far=6.0,
+                  random_bkgd=False),
     # lego at 100x100 for 10 minutes on a 2-core CPU: the benchmark's best, chosen on val (docs/results.md)
     "cpu": dict(res=100, W=128, W_coarse=64, N_coarse=12, N_fine=24, batch_rays=512, lr=4e-3, lr_decay=12,
                 warmup_iters=30, precrop_iters=100, time_budget=600.0, n_iters=10**7, i_print=250, i_test=10**7,
@@ -265,6 +268,12 @@ class NeRF(nn.Module):
         self.pts_layers = nn.ModuleList(nn.Linear(w_in, W) for w_in in widths_in)
         self.sigma_layer, self.feature_layer = nn.Linear(W, 1), nn.Linear(W, W)  # sigma, and the trunk's features
         self.dir_layer, self.rgb_layer = nn.Linear(W + dir_ch, W // 2), nn.Linear(W // 2, 3)  # with gamma(d): colour
+        # the original code's (Keras's) initialisation: PyTorch's shrinks the signal layer by layer until its biases
+        # set sigma's sign alone, and it was below 0 at every point, a ReLU dead from the start, in 12 of 40 networks
+        for layer in self.modules():
+            if isinstance(layer, nn.Linear):
+                nn.init.xavier_uniform_(layer.weight)
+                nn.init.zeros_(layer.bias)
 
     def trunk(self, x):
         g = h = positional_encoding(x, self.L_pos)
@@ -400,7 +409,8 @@ def render_rays(coarse, fine, seg, N_coarse, N_fine, perturb=True, white_bkgd=Tr
     s_mid = 0.5 * (s_c[:, 1:] + s_c[:, :-1])
     s_f = sample_pdf(s_mid, w_c[:, 1:-1].detach(), N_fine, det=not perturb)
     rgb, depth, w, t = shade(fine, torch.sort(torch.cat([s_c, s_f], -1), -1).values)
-    return {"rgb_c": rgb_c, "rgb": rgb, "depth": depth, "acc": w.sum(-1), "z_vals": t, "weights": w}
+    acc, acc_c = w.sum(-1), w_c.sum(-1)
+    return {"rgb_c": rgb_c, "rgb": rgb, "depth": depth, "acc": acc, "acc_c": acc_c, "z_vals": t, "weights": w}
 
 
 # ----------------------------------------------------------------------------- occupancy grid: model only what is there
@@ -608,7 +618,7 @@ def render_batch(model, rays_o, rays_d, cfg, grid=None, training=False, viewdirs
         grid.see(seg.rays_o, seg.rays_d, seg.t_knots, seg.radius, out.pop("z_vals"), out.pop("weights"))
     bg = 1.0 if cfg.white_bkgd else 0.0  # the colour of the rays not rendered; their depth and acc are 0
     unrendered = lambda v: v.new_full((len(rays_o), *v.shape[1:]), bg if v.ndim == 2 else 0.0)
-    return {k: unrendered(v).index_put((idx,), v) for k, v in out.items() if k in ("rgb_c", "rgb", "depth", "acc")}
+    return {k: unrendered(v).index_put((idx,), v) for k, v in out.items() if k not in ("z_vals", "weights")}
 
 
 @torch.no_grad()
@@ -638,7 +648,7 @@ def scene_rays(rays_o, rays_d, camera, cfg):
 
 
 def sample_batch(views, n, device, crop_frac=None):
-    """n random pixels of the training images (of their central crop_frac, if given), and their rays."""
+    """n random pixels of the training images (of their central crop_frac, if given): rays, colours, alphas."""
     n_images, height, width = views.images.shape[:3]
     img = torch.randint(n_images, (n,), device=device)
     if crop_frac is None:
@@ -649,7 +659,7 @@ def sample_batch(views, n, device, crop_frac=None):
         i = width // 2 - dw + torch.randint(2 * dw, (n,), device=device)
     cam, dist = views.camera, None if views.camera.dist is None else views.camera.dist[img]
     rays_o, rays_d = pixel_rays(i.float(), j.float(), cam.focal[img], cam.center[img], views.poses[img], dist)
-    return rays_o, rays_d, views.images[img, j, i].float()
+    return rays_o, rays_d, views.images[img, j, i].float(), views.alphas[img, j, i].float()
 
 
 # ----------------------------------------------------------------------------- processes (torchrun)
@@ -956,8 +966,8 @@ class Run:
         views = scenes.load_views(cfg, "train")
         self.cfg = cfg = replace(cfg, res=views.camera.width)  # what the scene decided goes into the checkpoints
         # the training images held once, in half precision; rays made per batch, not cached per pixel
-        images, poses = views.images.to(self.device, torch.float16), views.poses.to(self.device)
-        self.train_views = views._replace(images=images, poses=poses)
+        images, alphas = (x.to(self.device, torch.float16) for x in (views.images, views.alphas))
+        self.train_views = views._replace(images=images, alphas=alphas, poses=views.poses.to(self.device))
         self.holdout_views = scenes.load_views(cfg, cfg.holdout, skip=cfg.testskip)
         torch.manual_seed(cfg.seed)
         self.model = make_model(cfg).to(self.device)
@@ -1039,20 +1049,26 @@ FINITE, OVERFLOW = "the last checkpoint on disk is finite", "try --precision fp3
 
 
 def train_step(run, i):
-    """Iteration i: one step of Adam on L = |C_c - C|^2 + |C_f - C|^2 (Eq. 6, means over a batch
-    of random rays, each process its share). Returns (loss, fine loss, lr)."""
+    """Iteration i: one step of Adam on L = |C_c - C|^2 + |C_f - C|^2 (Eq. 6, means over a batch of random rays, each
+    process its share; with random_bkgd, truth and renders on one random colour a ray). Returns (loss, the fine error
+    on the images' own background, lr)."""
     cfg, lr = run.cfg, get_lr(i, run.cfg)
     for g in run.opt.param_groups:
         g["lr"] = lr
     crop = cfg.precrop_frac if i < cfg.precrop_iters and cfg.precrop_frac < 1 else None
-    rays_o, rays_d, target = sample_batch(run.train_views, cfg.batch_rays // distributed()[1], run.device, crop)
+    rays_o, rays_d, target, alpha = sample_batch(run.train_views, cfg.batch_rays // distributed()[1], run.device, crop)
     rays_o, rays_d, viewdirs = scene_rays(rays_o, rays_d, run.train_views.camera, cfg)
     error = loss = None
     try:  # an exception here is this process's alone until the agreement below, before any collective
         with autocast(run.device, run.dtype):
             out = render_batch(run.nets, rays_o, rays_d, cfg, run.grid, training=True, viewdirs=viewdirs)
-        loss_f = F.mse_loss(out["rgb"].float(), target)
-        loss = F.mse_loss(out["rgb_c"].float(), target) + loss_f
+        rgb, rgb_c = out["rgb"].float(), out["rgb_c"].float()
+        shown = F.mse_loss(rgb.detach(), target)  # on the images' own background, as the held-out views are scored
+        if cfg.random_bkgd:  # truth and renders put on one random colour a ray: density a white background hid costs
+            bg = torch.rand_like(target) - (1.0 if cfg.white_bkgd else 0.0)  # the colour, less the one composited
+            target = target + (1 - alpha[:, None]) * bg
+            rgb, rgb_c = rgb + (1 - out["acc"][:, None]) * bg, rgb_c + (1 - out["acc_c"][:, None]) * bg
+        loss = F.mse_loss(rgb_c, target) + F.mse_loss(rgb, target)
     except Exception as e:
         error = e
     # decided together, before the backward's all-reduce: every process stops at the same point
@@ -1071,7 +1087,7 @@ def train_step(run, i):
             raise NonFiniteError(f"iteration {i + 1}: non-finite gradients with a finite loss ({OVERFLOW}); {FINITE}")
     run.scaler.step(run.opt)
     run.scaler.update()
-    return loss, loss_f, lr
+    return loss, shown, lr
 
 
 def evaluate(model, views, cfg, dtype, grid=None, image_dir=None):

@@ -89,7 +89,7 @@ def load_blender(scene_dir, split, res, white_bkgd=True, skip=1):
 
 def tiny_config(scene_dir, out_dir, **kw):
     """A network and sampler small enough to train in seconds on a CPU: the paper's uniform
-    sampler, which these tests pin down (tests/test_occupancy.py has its own)."""
+    sampler on the paper's background, which these tests pin down (tests/test_occupancy.py has its own)."""
     base = dict(
         scene_dir=str(scene_dir),
         out_dir=str(out_dir),
@@ -115,6 +115,7 @@ def tiny_config(scene_dir, out_dir, **kw):
         device="cpu",
         chunk=256,
         sampler="uniform",
+        random_bkgd=False,
     )
     base.update(kw)
     return ns.Config(**base)

@@ -49,8 +49,8 @@ def broken(original, *a, **k):
 
 
 def nan_targets(original, *a, **k):
-    rays_o, rays_d, target = original(*a, **k)
-    return rays_o, rays_d, target * float("nan")
+    rays_o, rays_d, target, alpha = original(*a, **k)
+    return rays_o, rays_d, target * float("nan"), alpha
 
 
 def nan_density(original, nets, *a, **k):
@@ -111,11 +111,11 @@ def work(mode, out, scene):
         if run.grid is not None:
             run.grid.occupied = fixed_grid(cfg)
         torch.manual_seed(123)  # the same batch on every process ...
-        rays_o, rays_d, target = sample(run.train_views, cfg.batch_rays, run.device)
+        rays_o, rays_d, target, alpha = sample(run.train_views, cfg.batch_rays, run.device)
         if mode == "empty" and rank == 1:  # ... but here every ray points away from the box
             rays_o, rays_d = torch.full_like(rays_o, 5.0), torch.ones_like(rays_d)
         half = slice(rank * cfg.batch_rays // world, (rank + 1) * cfg.batch_rays // world)
-        batch, asked = (rays_o[half], rays_d[half], target[half]), []
+        batch, asked = (rays_o[half], rays_d[half], target[half], alpha[half]), []
         ns.sample_batch = lambda views, n, *a, batch=batch, asked=asked: asked.append(n) or batch
         loss, _, _ = ns.train_step(run, 0)
         torch.save(

@@ -154,7 +154,7 @@ def test_the_paper_preset_is_the_papers_training(monkeypatch):
     assert ns.main(["--preset", "paper"]) == 0
     paper = {"sampler": "uniform", "N_coarse": 64, "N_fine": 128, "batch_rays": 4096, "L_pos": 10, "L_dir": 4,
              "D": 8, "W": 256, "W_coarse": 0, "skip": 4, "lr": 5e-4, "warmup_iters": 0, "precision": "fp32",
-             "res": 800, "near": 2.0, "far": 6.0, "white_bkgd": True}  # fmt: skip
+             "res": 800, "near": 2.0, "far": 6.0, "white_bkgd": True, "random_bkgd": False}  # fmt: skip
     cfg = seen[0]
     assert {k: getattr(cfg, k) for k in paper} == paper
     assert ns.get_lr(0, cfg) == 5e-4 and ns.get_lr(cfg.n_iters, cfg) == pytest.approx(5e-5)  # decays to 5e-5

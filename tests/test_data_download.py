@@ -63,7 +63,7 @@ def server(monkeypatch):
     s = ThreadingHTTPServer(("127.0.0.1", 0), Archive)
     s.data, s.requests, s.ranges, s.drops, s.cut, s.skew, s.length, s.short = b"", [], True, 0, 0, 0, True, 0
     s.url = f"http://127.0.0.1:{s.server_address[1]}/nerf_example_data.zip"
-    t = threading.Thread(target=s.serve_forever, daemon=True)
+    t = threading.Thread(target=s.serve_forever, args=(0.01,), daemon=True)  # polled: shutdown waits one interval
     t.start()
     yield s
     s.shutdown()

@@ -67,12 +67,12 @@ def single_process_step(scene, out, sampler, monkeypatch, empty=False):
     if run.grid is not None:
         run.grid.occupied = fixed_grid(cfg)
     torch.manual_seed(123)
-    rays_o, rays_d, target = ns.sample_batch(run.train_views, cfg.batch_rays, run.device)
+    rays_o, rays_d, target, alpha = ns.sample_batch(run.train_views, cfg.batch_rays, run.device)
     if empty:
         half = cfg.batch_rays // 2
         rays_o, rays_d = rays_o.clone(), rays_d.clone()
         rays_o[half:], rays_d[half:] = 5.0, 1.0
-    monkeypatch.setattr(ns, "sample_batch", lambda *a, **k: (rays_o, rays_d, target))
+    monkeypatch.setattr(ns, "sample_batch", lambda *a, **k: (rays_o, rays_d, target, alpha))
     ns.train_step(run, 0)
     return run
 

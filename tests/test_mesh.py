@@ -363,7 +363,8 @@ def surface_distance(p):
 
 @pytest.fixture(scope="module")
 def trained_mesh(tmp_path_factory):
-    """The built-in scene at 32 px after 800 iterations with the occupancy sampler (about 30 s), and its mesh
+    """The built-in scene at 32 px after 800 iterations with the occupancy sampler, on white (about 30 s; on random
+    backgrounds its vertices came 0.899 within 1.5 cells, against 0.913: this short run's fog), and its mesh
     at MESH_RES: the scene, vertices, faces, colours and the mesh's cell."""
     import nerf_single as ns
     from data.builtin import prepare as builtin
@@ -373,7 +374,7 @@ def trained_mesh(tmp_path_factory):
     cfg = ns.Config(scene_dir=scene, out_dir=str(root), run_name="run", res=32, W=64, D=4, skip=1, N_coarse=16,
                     N_fine=32, batch_rays=512, lr=5e-3, warmup_iters=30, precrop_iters=0, occ_warmup=100,
                     occ_res=64, n_iters=800, i_print=800, i_test=10**6, i_video=10**6, i_save=800, device="cpu",
-                    precision="bf16", ema_decay=0.99)  # fmt: skip
+                    precision="bf16", ema_decay=0.99, random_bkgd=False)  # fmt: skip
     ns.train(cfg)
     r = ns.restore(str(root / "run" / "latest.pt"))
     verts, faces, colors, _ = mesh.checkpoint_mesh(r, MESH_RES, LEVEL, 1 << 15)

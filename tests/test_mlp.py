@@ -1,5 +1,6 @@
 """The NeRF MLP's wiring, each property checked where a plausible mistake would break it: the skip
-connection, the view-independent density, the W/2 view branch, the coarse network's own width."""
+connection, the view-independent density, the W/2 view branch, the coarse network's own width, and an
+initialisation from which sigma can learn."""
 
 import pytest
 import torch
@@ -70,3 +71,25 @@ def test_the_coarse_network_takes_its_own_width_and_the_fine_one_the_paper_s():
     assert widths(ns.make_model(ns.Config(W=32, D=3, skip=0))) == {"coarse": 32, "fine": 32}  # 0: the paper's W
     model = ns.make_model(ns.Config(W=32, W_coarse=8, D=3, skip=0))
     assert widths(model) == {"coarse": 8, "fine": 32} and model["coarse"].dir_layer.out_features == 4
+
+
+def test_far_fewer_new_networks_are_born_with_no_positive_density_than_with_pytorch_s_initialisation():
+    """sigma passes a ReLU: a network born with sigma <= 0 at every point of the scene gets no gradient through it
+    and never learns it. Of the CPU preset's 40 networks of seeds 0-19, PyTorch's own initialisation (each layer's
+    reset_parameters) leaves 12 so, the original code's (Glorot-uniform weights, zero biases) one."""
+    pts = (torch.rand(20000, 3, generator=torch.Generator().manual_seed(1)) * 2 - 1) * 1.5  # lego's box
+    cfg = ns.Config(**{k: v for k, v in ns.PRESETS["cpu"].items() if k in ("W", "W_coarse")})
+    dead = {"ours": 0, "pytorch": 0}
+    for seed in range(20):
+        torch.manual_seed(seed)
+        model = ns.make_model(cfg)
+        assert all(m.bias.abs().max() == 0 for m in model.modules() if isinstance(m, torch.nn.Linear))
+        for init in dead:
+            if init == "pytorch":
+                torch.manual_seed(seed)
+                for m in model.modules():
+                    if isinstance(m, torch.nn.Linear):
+                        m.reset_parameters()
+            with torch.no_grad():
+                dead[init] += sum(not (net.density(pts) > 0).any() for net in model.values())
+    assert dead["ours"] <= 1 and dead["pytorch"] >= 10, dead

@@ -19,20 +19,21 @@ from data.scenes import Camera, Views
 
 def test_sample_batch_reads_half_precision_images_as_float32():
     """Each pixel's colour names its (image, row, column), exactly in float16, beside a
-    random float16 value that the target must carry unchanged."""
+    random float16 value that the target must carry unchanged, as its alpha must its own."""
     N, H, W = 3, 8, 16
     torch.manual_seed(0)
     k, j, i = torch.meshgrid(torch.arange(N), torch.arange(H), torch.arange(W), indexing="ij")
     images = torch.stack([k / 4 + j / 32, i / W, torch.rand(N, H, W)], -1).half()
     poses = torch.stack([pose_spherical(120.0 * n, -30.0, 4.0) for n in range(N)])
     camera = Camera(H, W, torch.tensor([[9.0, 11.0]]).expand(N, 2), torch.tensor([[7.0, 4.5]]).expand(N, 2))
-    views = Views(images, torch.ones(N, H, W), poses, camera)
-    rays_o, rays_d, target = ns.sample_batch(views, 2000, torch.device("cpu"))
-    assert target.dtype == torch.float32 and rays_o.dtype == rays_d.dtype == torch.float32
+    alphas = torch.rand(N, H, W).half()
+    views = Views(images, alphas, poses, camera)
+    rays_o, rays_d, target, alpha = ns.sample_batch(views, 2000, torch.device("cpu"))
+    assert target.dtype == alpha.dtype == torch.float32 and rays_o.dtype == rays_d.dtype == torch.float32
     kk, jj = (target[:, 0] * 4).floor().long(), ((target[:, 0] * 32) % 8).round().long()
     ii = (target[:, 1] * W).round().long()
     assert len(set(zip(kk.tolist(), jj.tolist(), ii.tolist()))) > 350
-    assert torch.equal(target, images[kk, jj, ii].float())
+    assert torch.equal(target, images[kk, jj, ii].float()) and torch.equal(alpha, alphas[kk, jj, ii].float())
     for n in range(N):
         o, d = ns.get_rays(H, W, (9.0, 11.0), poses[n], (7.0, 4.5))
         m = kk == n
@@ -50,7 +51,7 @@ def test_precrop_samples_only_the_centre():
     views = Views(images, torch.ones(N, H, W), poses, camera)
     torch.manual_seed(0)
     for frac, rows, cols in [(0.5, range(2, 4), range(3, 7)), (None, range(H), range(W))]:
-        rays_o, rays_d, target = ns.sample_batch(views, 3000, torch.device("cpu"), frac)
+        rays_o, rays_d, target, _ = ns.sample_batch(views, 3000, torch.device("cpu"), frac)
         jj, ii, kk = ((target[:, c] * n).round().long() for c, n in enumerate((H, W, N)))
         assert set(zip(jj.tolist(), ii.tolist())) == {(a, b) for a in rows for b in cols}
         for k in range(N):  # and each ray is its pixel's ray
@@ -84,7 +85,7 @@ def test_the_loss_is_the_coarse_plus_the_fine_error_and_both_networks_learn(run)
     """The step's loss equals |C_c - C|^2 + |C_f - C|^2 recomputed from the same rays, and
     the coarse network's gradient is that of its own term alone."""
     state = torch.get_rng_state()
-    rays_o, rays_d, target = ns.sample_batch(run.train_views, run.cfg.batch_rays, run.device)
+    rays_o, rays_d, target, _ = ns.sample_batch(run.train_views, run.cfg.batch_rays, run.device)
     out = ns.render_batch(run.model, rays_o, rays_d, run.cfg, training=True)
     loss_c, loss_f = F.mse_loss(out["rgb_c"], target), F.mse_loss(out["rgb"], target)
     grads = torch.autograd.grad(loss_c, list(run.model["coarse"].parameters()))
@@ -95,6 +96,36 @@ def test_the_loss_is_the_coarse_plus_the_fine_error_and_both_networks_learn(run)
     for g, p in zip(grads, run.model["coarse"].parameters()):
         torch.testing.assert_close(p.grad, g)
     assert any(p.grad.abs().sum() > 0 for p in run.model["fine"].parameters())
+
+
+@pytest.mark.parametrize("random_bkgd", [False, True])
+def test_on_a_random_background_white_fog_over_a_transparent_pixel_costs_what_it_hides(run, monkeypatch, random_bkgd):
+    """Truth composited on white (alpha 0: white; alpha 1: 0.3) against renders of white fog (acc 0.5 fine, 0.25
+    coarse: white on white) and of an opaque surface (0.5 fine, 0.1 coarse). On white the fog costs nothing; on one
+    random colour b a ray each term is |C + (1 - acc)(b - 1) - (C* + (1 - alpha)(b - 1))|^2, so the fog costs
+    (acc - alpha)^2 (b - 1)^2, and the opaque pixels what they cost on white. The fine error the step returns for
+    the log is the one on white, as the held-out views are scored."""
+    n = half = run.cfg.batch_rays // 2
+    fog = torch.arange(2 * n) < half  # the first half; the second is opaque
+    target, alpha = torch.where(fog[:, None], 1.0, 0.3).expand(2 * n, 3), fog.logical_not().float()
+    batch = ns.sample_batch(run.train_views, 2 * n, run.device)[:2] + (target, alpha)
+    monkeypatch.setattr(ns, "sample_batch", lambda *a, **k: batch)
+    zero = sum(p.sum() for p in run.model.parameters()) * 0  # the renders depend on the weights: a backward runs
+    acc, acc_c = torch.where(fog, 0.5, 1.0), torch.where(fog, 0.25, 1.0)
+    out = {"rgb": torch.where(fog[:, None], 1.0, 0.5).expand(2 * n, 3) + zero, "acc": acc, "acc_c": acc_c}
+    out["rgb_c"] = torch.where(fog[:, None], 1.0, 0.1).expand(2 * n, 3) + zero
+    monkeypatch.setattr(ns, "render_batch", lambda *a, **k: out)
+    run.cfg.random_bkgd = random_bkgd
+    torch.manual_seed(7)
+    b = torch.rand(2 * n, 3)  # the step's one draw
+    torch.manual_seed(7)
+    loss, loss_f, _ = ns.train_step(run, 0)
+    hidden = (b[fog] - 1) ** 2 if random_bkgd else torch.zeros(half, 3)
+    expected_f = torch.cat([(0.5 - 0.0) ** 2 * hidden, torch.full((n, 3), 0.2**2)]).mean()
+    expected_c = torch.cat([(0.25 - 0.0) ** 2 * hidden, torch.full((n, 3), 0.2**2)]).mean()
+    assert loss.item() == pytest.approx((expected_c + expected_f).item(), rel=1e-5)
+    assert (loss.item() > 0.04 + 1e-3) == random_bkgd  # the fog's cost, above the opaque pixels' 2 x 0.04 / 2
+    assert loss_f.item() == pytest.approx(0.02, rel=1e-5)  # the log's: the fine error on white, where fog is white
 
 
 def test_the_optimiser_steps_with_the_scheduled_learning_rate(run):
@@ -145,9 +176,9 @@ def poison_batches(monkeypatch, at):
     sample = ns.sample_batch
 
     def poisoned(*a, **k):
-        rays_o, rays_d, target = sample(*a, **k)
+        rays_o, rays_d, target, alpha = sample(*a, **k)
         calls.append(1)
-        return rays_o, rays_d, target * float("nan") if len(calls) == at else target
+        return rays_o, rays_d, target * float("nan") if len(calls) == at else target, alpha
 
     monkeypatch.setattr(ns, "sample_batch", poisoned)
 

@@ -968,6 +968,7 @@ class Run:
         # the training images held once, in half precision; rays made per batch, not cached per pixel
         images, alphas = (x.to(self.device, torch.float16) for x in (views.images, views.alphas))
         self.train_views = views._replace(images=images, alphas=alphas, poses=views.poses.to(self.device))
+        self.random_bkgd = cfg.random_bkgd and bool((views.alphas < 1).any())  # a photograph's background is its own
         self.holdout_views = scenes.load_views(cfg, cfg.holdout, skip=cfg.testskip)
         torch.manual_seed(cfg.seed)
         self.model = make_model(cfg).to(self.device)
@@ -1050,8 +1051,8 @@ FINITE, OVERFLOW = "the last checkpoint on disk is finite", "try --precision fp3
 
 def train_step(run, i):
     """Iteration i: one step of Adam on L = |C_c - C|^2 + |C_f - C|^2 (Eq. 6, means over a batch of random rays, each
-    process its share; with random_bkgd, truth and renders on one random colour a ray). Returns (loss, the fine error
-    on the images' own background, lr)."""
+    process its share; with random_bkgd, truth and renders on one random colour a ray where the images have alpha).
+    Returns (loss, the fine error on the images' own background, lr)."""
     cfg, lr = run.cfg, get_lr(i, run.cfg)
     for g in run.opt.param_groups:
         g["lr"] = lr
@@ -1064,7 +1065,7 @@ def train_step(run, i):
             out = render_batch(run.nets, rays_o, rays_d, cfg, run.grid, training=True, viewdirs=viewdirs)
         rgb, rgb_c = out["rgb"].float(), out["rgb_c"].float()
         shown = F.mse_loss(rgb.detach(), target)  # on the images' own background, as the held-out views are scored
-        if cfg.random_bkgd:  # truth and renders put on one random colour a ray: density a white background hid costs
+        if run.random_bkgd:  # truth and renders put on one random colour a ray: density a white background hid costs
             bg = torch.rand_like(target) - (1.0 if cfg.white_bkgd else 0.0)  # the colour, less the one composited
             target = target + (1 - alpha[:, None]) * bg
             rgb, rgb_c = rgb + (1 - out["acc"][:, None]) * bg, rgb_c + (1 - out["acc_c"][:, None]) * bg

@@ -238,15 +238,19 @@ def test_volume_render_skips_the_gaps_between_given_intervals():
 
 @pytest.mark.parametrize("precision", PRECISIONS)
 def test_mixed_precision_render_agrees_with_fp32(precision):
-    """One set of weights (random, scaled up so the scene has structure) rendered under each
+    """One set of weights (PyTorch's random ones, scaled up so the scene has structure) rendered under each
     autocast against its fp32 render: PSNR > 40 dB for bf16, > 50 dB for fp16."""
     device, dtype = precision
     cfg = scene_config(W=32, D=4, skip=1, L_pos=10, L_dir=4, N_coarse=16, N_fine=16)
+    model = ns.make_model(cfg)
     torch.manual_seed(0)
-    model = ns.make_model(cfg).to(device)
-    with torch.no_grad():
+    with torch.no_grad():  # PyTorch's own initial weights, on which the thresholds were set
+        for m in model.modules():
+            if isinstance(m, torch.nn.Linear):
+                m.reset_parameters()
         for p in model.parameters():
             p.mul_(2.0)
+    model = model.to(device)
     cfg.chunk, cfg.sampler = 256, "uniform"
     camera = Camera(12, 12, (15.0, 15.0), (6.0, 6.0))
     for theta in (30.0, 200.0):

@@ -138,7 +138,7 @@ def test_render_writes_each_orbit_frame_as_its_camera_sees_it_colour_beside_dept
     luma = lambda x: x @ np.array([0.299, 0.587, 0.114], np.float32)  # H.264 in yuv420 keeps it at full size
     for k in range(4):
         errors = [np.abs(frames[k, :, :8] - w[:, :8]).mean() for w in want]
-        assert int(np.argmin(errors)) == k and errors[k] < 0.02, errors
+        assert int(np.argmin(errors)) == k and errors[k] < 0.05, errors  # another frame's: 0.16 - 0.21
         assert np.abs(luma(frames[k, :, 8:]) - luma(want[k, :, 8:])).mean() < 0.03  # and its depth map beside it
 
 

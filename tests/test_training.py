@@ -115,7 +115,8 @@ def test_on_a_random_background_white_fog_over_a_transparent_pixel_costs_what_it
     out = {"rgb": torch.where(fog[:, None], 1.0, 0.5).expand(2 * n, 3) + zero, "acc": acc, "acc_c": acc_c}
     out["rgb_c"] = torch.where(fog[:, None], 1.0, 0.1).expand(2 * n, 3) + zero
     monkeypatch.setattr(ns, "render_batch", lambda *a, **k: out)
-    run.cfg.random_bkgd = random_bkgd
+    assert run.random_bkgd is False  # tiny_config's: the paper's background
+    run.random_bkgd = random_bkgd
     torch.manual_seed(7)
     b = torch.rand(2 * n, 3)  # the step's one draw
     torch.manual_seed(7)
@@ -126,6 +127,20 @@ def test_on_a_random_background_white_fog_over_a_transparent_pixel_costs_what_it
     assert loss.item() == pytest.approx((expected_c + expected_f).item(), rel=1e-5)
     assert (loss.item() > 0.04 + 1e-3) == random_bkgd  # the fog's cost, above the opaque pixels' 2 x 0.04 / 2
     assert loss_f.item() == pytest.approx(0.02, rel=1e-5)  # the log's: the fine error on white, where fog is white
+
+
+@pytest.mark.parametrize("opaque", [False, True])
+def test_random_backgrounds_are_drawn_only_where_the_images_have_transparency(tmp_path, opaque):
+    """A photograph's pixels are all opaque (alpha 1): a random colour would only punish a render for what it does
+    not cover, so a scene without transparency trains on its own background."""
+    write_scene(tmp_path / "scene")
+    if opaque:
+        for png in (tmp_path / "scene").glob("*/*.png"):
+            img = imageio.imread(png)
+            img[..., 3] = 255
+            imageio.imwrite(png, img)
+    run = ns.Run(tiny_config(tmp_path / "scene", tmp_path / "out", random_bkgd=True))
+    assert run.random_bkgd is not opaque
 
 
 def test_the_optimiser_steps_with_the_scheduled_learning_rate(run):

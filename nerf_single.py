@@ -268,8 +268,9 @@ class NeRF(nn.Module):
         self.pts_layers = nn.ModuleList(nn.Linear(w_in, W) for w_in in widths_in)
         self.sigma_layer, self.feature_layer = nn.Linear(W, 1), nn.Linear(W, W)  # sigma, and the trunk's features
         self.dir_layer, self.rgb_layer = nn.Linear(W + dir_ch, W // 2), nn.Linear(W // 2, 3)  # with gamma(d): colour
-        # the original code's (Keras's) initialisation: PyTorch's shrinks the signal layer by layer until its biases
-        # set sigma's sign alone, and it was below 0 at every point, a ReLU dead from the start, in 12 of 40 networks
+        # the original code's (Keras's) initialisation: PyTorch's shrinks the signal layer by layer until the biases
+        # alone set sigma's sign, below 0 at every point (a ReLU dead from birth) in 12 of the cpu preset's 40 networks
+        # of seeds 0-19; this one in 1 (tests/test_mlp.py)
         for layer in self.modules():
             if isinstance(layer, nn.Linear):
                 nn.init.xavier_uniform_(layer.weight)

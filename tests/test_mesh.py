@@ -364,7 +364,7 @@ def surface_distance(p):
 @pytest.fixture(scope="module")
 def trained_mesh(tmp_path_factory):
     """The built-in scene at 32 px after 800 iterations with the occupancy sampler, on white (about 30 s; on random
-    backgrounds its vertices came 0.899 within 1.5 cells, against 0.913: this short run's fog), and its mesh
+    backgrounds 89.9% of its vertices lay within 1.5 cells of the shapes, against 91.3%: below the test's 90%), its mesh
     at MESH_RES: the scene, vertices, faces, colours and the mesh's cell."""
     import nerf_single as ns
     from data.builtin import prepare as builtin

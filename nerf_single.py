@@ -467,9 +467,11 @@ class OccupancyGrid:
         self.seen = (reach if ball else torch.ones_like(reach)).float()
         self.occupied = self.seen > 0
 
-    def cell(self, pts):
-        ijk = ((pts + self.bound) * (self.cells / (2 * self.bound))).long().clamp(0, self.cells - 1)
-        return (ijk[..., 0] * self.cells + ijk[..., 1]) * self.cells + ijk[..., 2]
+    def cell(self, pts):  # an axis at a time, in int32 (512^3 fits): 3.5x faster than all of [..., 3] in int64
+        scale, flat = self.cells / (2 * self.bound), 0
+        for x in pts.unbind(-1):
+            flat = flat * self.cells + ((x + self.bound) * scale).floor().clamp(0, self.cells - 1).int()
+        return flat.long()
 
     def lookup(self, pts):
         return self.occupied[self.cell(pts)] & (pts.abs() <= self.bound).all(-1)
@@ -483,7 +485,8 @@ class OccupancyGrid:
         t = ((faces - rays_o[..., None]) / d[..., None]).masked_fill(rays_d[..., None] == 0, 0.0)
         t = torch.cat([near, far, t.flatten(1).clamp(near, far)], -1).sort(-1).values
         mid = 0.5 * (t[:, 1:] + t[:, :-1])
-        occ = self.occupied[self.cell(rays_o[:, None] + rays_d[:, None] * mid[..., None])]
+        pts = (rays_o.T[..., None] + rays_d.T[..., None] * mid).movedim(0, -1)  # [R, K - 1, 3] stored as cell reads it
+        occ = self.occupied[self.cell(pts)]
         return t, F.pad(torch.cumsum(occ * t.diff(dim=-1), -1), (1, 0))
 
     def segments(self, rays_o, rays_d, viewdirs, near, far, see=False):

@@ -131,6 +131,18 @@ def test_cell_indices_of_known_points():
     assert g.cell(pts).tolist() == [0, 63, 42, 11, 50, 12]
 
 
+def test_cell_indices_at_the_largest_grid_match_the_formula_on_all_three_axes_at_once():
+    """cell works an axis at a time in int32: the same indices as the formula on [..., 3] in int64, for points
+    inside and outside the box, in march's layout (an axis a block), up to 512^3 - 1 (occ_res's largest)."""
+    g = ns.OccupancyGrid.__new__(ns.OccupancyGrid)  # cell reads bound and cells only: no 512^3 arrays
+    g.bound, g.cells = 1.5, 512
+    pts = (torch.rand(3, 60, 50, generator=torch.Generator().manual_seed(0)) * 4 - 2).movedim(0, -1)
+    pts[0, :3] = torch.tensor([[1.5, 1.5, 1.5], [9.0, 9.0, 9.0], [-9.0, -1.5, 1.4999]])
+    ijk = ((pts + 1.5) * (512 / 3.0)).long().clamp(0, 511)
+    assert torch.equal(g.cell(pts), (ijk[..., 0] * 512 + ijk[..., 1]) * 512 + ijk[..., 2])
+    assert g.cell(pts)[0, :3].tolist() == [512**3 - 1, 512**3 - 1, 511]
+
+
 def test_lookup_is_false_outside_the_box_and_reads_the_cell():
     g = ns.OccupancyGrid(1.0, 4, "cpu")
     pts = torch.tensor([[0.99, 0, 0], [1.01, 0, 0], [0, -1.2, 0], [0, 0, 5], [0.1, 0.1, 0.1], [-0.1, 0.1, 0.1]])

@@ -11,15 +11,21 @@ budget on the same scene and resolution, then measured and compared.
 Each configuration is a plain `nerf_single.py train` in its own process, scoring the views
 of --holdout during training (val, where settings are chosen; test for a run that only
 reports); after training, `eval` scores the test views once, for the final table
-(--no_test leaves that out, for choosing). A second process measures the peak memory of a
-training step at 4096 rays from the final checkpoint. Writes bench.json, bench.md and
+(--no_test leaves that out, for choosing), and the final checkpoints render test views in turn,
+view by view, for the render speed. --turns S trains the configurations in turns of S seconds
+each (a run stops and resumes where it stopped), so that a drift in the machine's speed falls on
+all of them alike. A second process measures the peak memory of a training step at 4096 rays
+from the final checkpoint. Writes bench.json, bench.md and
 psnr_vs_time.png (the plot needs matplotlib, an optional dependency of this script alone)
 into --out. On CUDA and MPS the training clock is read after synchronising the device.
 """
 
 import argparse
+import functools
 import json
+import math
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -50,11 +56,42 @@ CONFIGS = {  # name: Config overrides; every run also gets the scene, resolution
 # a capture in each of its spaces: capture-cpu leaves it to the scene (contracted, unless it faces forward)
 CONFIGS.update({f"capture-cpu-{space}": dict(CONFIGS["capture-cpu"], scene_space=space) for space in ("box", "ndc")})
 DEFAULT = ["uniform-fp32", "uniform-bf16", "occupancy-bf16", "cpu"]
+TURN_VIEWS = 2  # the render speed is taken on one test view in 2, the configurations in turn
 RUN = dict(i_print=50, i_save=10**9, i_video=10**9, testskip=0, n_iters=10**7)  # testskip 0: the scene's
 
 
-def run_config(name, overrides, args):
-    """Train one configuration, then score its final checkpoint on the test views."""
+def run_configs(configs, args):
+    """Train the configurations (name: Config overrides) for the same budget, then score each final checkpoint on the
+    test views. With --turns they train turns of that many seconds each, in order, until each has had the budget: a
+    drift in the machine's speed (another program, the heat) then falls on all alike, not on whichever ran last."""
+    runs = {name: run_settings(name, overrides, args) for name, overrides in configs.items()}
+    marks = {name: [] for name in runs}
+    for k, until in enumerate(stops(args.budget, args.marks, args.turns)):
+        for name, settings in runs.items():
+            # a stop: the run ends there and resumes where it stopped (with its random states: the run after the stop
+            # is the one an unbroken run would have been); at a time mark its test views are scored
+            ckpt = os.path.join(args.out, name, "latest.pt")
+            resume = ["--resume", ckpt] if k else []
+            cmd = [sys.executable, os.path.join(HERE, "nerf_single.py"), "train", *resume]
+            cmd += flags({**settings, "time_budget": until})
+            print(f"== {name}: {' '.join(cmd[2:])}", flush=True)
+            with open(os.path.join(args.out, name, "train.log"), "a") as log:
+                subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=True)
+            if until in args.marks and until < args.budget:
+                test = ns.run_eval(ckpt)
+                mark = {"seconds": until, "iter": test["iter"], "test_psnr": test["psnr"], "test_ssim": test["ssim"]}
+                marks[name].append(mark)
+    return {name: run_result(name, configs[name], marks[name], args) for name in runs}
+
+
+def stops(budget, marks, turns):
+    """The training seconds at which every run stops and resumes: its time marks, the ends of its turns, its budget."""
+    ends = [turns * k for k in range(1, math.ceil(budget / turns))] if turns else []
+    return sorted({*(m for m in [*marks, *ends] if m < budget), budget})
+
+
+def run_settings(name, overrides, args):
+    """A configuration's settings for `nerf_single.py train`, in its new run folder."""
     settings = {  # --set may change RUN's (n_iters: a run to an iteration count)
         **RUN,
         **overrides,
@@ -71,20 +108,13 @@ def run_config(name, overrides, args):
     if os.path.exists(os.path.join(run, "latest.pt")):
         raise SystemExit(f"{run} holds a run already: give another --out")
     os.makedirs(run, exist_ok=True)
-    ckpt, marks = os.path.join(run, "latest.pt"), []
-    for k, until in enumerate([m for m in args.marks if m < args.budget] + [args.budget]):
-        # a time mark: the run stops there, its test views are scored, and it resumes where it stopped (with its
-        # random states: the run after the mark is the one an unbroken run would have been)
-        resume = ["--resume", ckpt] if k else []
-        cmd = [sys.executable, os.path.join(HERE, "nerf_single.py"), "train", *resume, *flags(settings)]
-        cmd[cmd.index("--time_budget") + 1] = str(until)
-        print(f"== {name}: {' '.join(cmd[2:])}", flush=True)
-        with open(os.path.join(run, "train.log"), "a") as log:
-            subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=True)
-        if until < args.budget:
-            test = ns.run_eval(ckpt)
-            marks.append({"seconds": until, "iter": test["iter"], "test_psnr": test["psnr"], "test_ssim": test["ssim"]})
-    records = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
+    return settings
+
+
+def run_result(name, overrides, marks, args):
+    """A trained configuration's figures: speed and curve from its metrics, step memory, test scores."""
+    ckpt = os.path.join(args.out, name, "latest.pt")
+    records = [json.loads(line) for line in open(os.path.join(args.out, name, "metrics.jsonl"))]
     train = [r for r in records if "loss" in r]
     curve = [r for r in records if f"{args.holdout}_psnr" in r]
     result = {
@@ -92,7 +122,7 @@ def run_config(name, overrides, args):
         "device": args.device,
         "iters": train[-1]["iter"],
         "train_seconds": train[-1]["time"],
-        "rays_per_s": train[-1]["iter"] * settings.get("batch_rays", 4096) / train[-1]["time"],
+        "rays_per_s": train[-1]["iter"] * overrides.get("batch_rays", 4096) / train[-1]["time"],
         "holdout": args.holdout,
         "curve": [[r["time"], r[f"{args.holdout}_psnr"]] for r in curve],
         "curve_iters": [[r["iter"], r[f"{args.holdout}_psnr"]] for r in curve],
@@ -114,6 +144,44 @@ def run_config(name, overrides, args):
         flush=True,
     )
     return result
+
+
+def render_in_turn(results, args, every=TURN_VIEWS):
+    """Render speed with the configurations in turn: each final checkpoint renders every `every`-th test view, view
+    by view one configuration after another (the test scores' renders ran a configuration at a time), so that a drift
+    in the machine's speed falls on all alike: the median seconds an image, the median of the views' speed-ups."""
+    from data import scenes
+
+    runs = {name: ns.restore(os.path.join(args.out, name, "latest.pt")) for name in results}
+    first = next(iter(runs.values()))
+    views = scenes.load_views(first.cfg, "test", skip=first.cfg.testskip)
+
+    def render(r, k):
+        ns.render_image(r.model, ns.view_camera(views.camera, k), views.poses[k].to(r.device), r.cfg, r.dtype, r.grid)
+        ns.sync(r.device)
+
+    renders = {name: functools.partial(render, r) for name, r in runs.items()}
+    for name, (seconds, speedup) in paired(in_turn(renders, range(0, len(views.poses), every))).items():
+        results[name].update(render_s_in_turn=seconds, render_speedup_in_turn=speedup)
+
+
+def in_turn(renders, views, clock=time.perf_counter):
+    """The seconds each of `renders` (name: function of a view) takes on each of `views`, in turn view by view."""
+    seconds = {name: [] for name in renders}
+    for k in views:
+        for name, render in renders.items():
+            t0 = clock()
+            render(k)
+            seconds[name].append(clock() - t0)
+    return seconds
+
+
+def paired(seconds):
+    """name: (median seconds, median over the views of the first one's seconds / these), from in_turn's seconds."""
+    base = next(iter(seconds.values()))
+    return {
+        name: (statistics.median(s), statistics.median(b / t for b, t in zip(base, s))) for name, s in seconds.items()
+    }
 
 
 def flags(settings):
@@ -219,7 +287,7 @@ def growth(args):
     """Cost against resolution (100, 200, 400) and width (128, 256), both samplers."""
     grid_from = os.path.join(args.out, "grid_run", "latest.pt")
     if not os.path.exists(grid_from):  # a trained grid for the occupancy sampler's measurements
-        run_config("grid_run", CONFIGS["occupancy-bf16"], argparse.Namespace(**{**vars(args), "no_test": True}))
+        run_configs({"grid_run": CONFIGS["occupancy-bf16"]}, argparse.Namespace(**{**vars(args), "no_test": True}))
     rows = []
     for sampler in ("uniform", "occupancy"):
         for W in (128, 256):
@@ -329,7 +397,10 @@ def report_row(name, r, base):
     mem, base_mem = r["peak_step_mem_mib_4096"], base["peak_step_mem_mib_4096"]
     render, score = "-", "- | -"  # --no_test: not rendered, not scored
     if "test_psnr" in r:
-        render = f"{r['render_s_per_image']:.2f} ({base['render_s_per_image'] / r['render_s_per_image']:.1f}x faster)"
+        seconds, speedup = r["render_s_per_image"], base["render_s_per_image"] / r["render_s_per_image"]
+        if "render_s_in_turn" in r:  # measured with the configurations in turn
+            seconds, speedup = r["render_s_in_turn"], r["render_speedup_in_turn"]
+        render = f"{seconds:.2f} ({speedup:.1f}x faster)"
         score = f"{r['test_psnr']:.2f} dB | {r['test_ssim']:.3f}"
     cells = [name, f"{o['N_coarse']}+{o['N_fine']}", r["iters"], speed, render]
     return "| " + " | ".join(map(str, [*cells, f"{mem:.0f} MiB ({mem / base_mem:.2f}x)", score])) + " |"
@@ -348,11 +419,15 @@ def write_report(results, args):
     rows += [report_row(name, r, base) for name, r in results.items()]
     lines = [
         f"{os.path.basename(os.path.normpath(args.scene_dir))} at {args.res}px, {args.budget:.0f} s of training "
-        f"each, device {args.device}; ratios are to {next(iter(results))}; the curve is {args.holdout} PSNR.",
+        f"each{f' in turns of {args.turns:.0f} s' if args.turns else ''}, device {args.device}; ratios are to "
+        f"{next(iter(results))}; the curve is {args.holdout} PSNR.",
         "",
         *rows,
         "",
     ]
+    if "render_s_in_turn" in base:
+        lines += [f"render s/image: the median over one test view in {TURN_VIEWS}, the configurations rendering in "
+                  "turn view by view; the speed-up: the median of the views' ratios.", ""]  # fmt: skip
     for name, r in results.items():
         lines.append(
             f"- {name}: {args.holdout} PSNR by training seconds: "
@@ -420,6 +495,9 @@ def main():
         metavar="FIELD=VALUE",
         help="Config overrides on top of each config; the run's name says them",
     )
+    p.add_argument(
+        "--turns", type=float, default=0, help="seconds a configuration trains before the next one's turn (0: all)"
+    )
     p.add_argument("--growth", action="store_true", help="cost against resolution and width instead")
     p.add_argument("--processes", action="store_true", help="1 process x 2 threads against 2 x 1 instead")
     p.add_argument("--iters", type=int, default=300, help="--processes: iterations of each run")
@@ -450,7 +528,10 @@ def main():
     except (KeyError, ValueError) as e:
         p.error(f"--set takes FIELD=VALUE with a Config field: {e}")
     suffix = "".join(f"+{k}={v}" for k, v in extra.items())
-    write_report({name + suffix: run_config(name + suffix, {**CONFIGS[name], **extra}, args) for name in names}, args)
+    results = run_configs({name + suffix: {**CONFIGS[name], **extra} for name in names}, args)
+    if not args.no_test and len(results) > 1:
+        render_in_turn(results, args)
+    write_report(results, args)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,9 @@
-"""bench.py's report: each configuration's row, its ratios to the first's."""
+"""bench.py: each configuration's row, its ratios to the first's; the configurations in turn."""
+
+import argparse
+import json
+import os
+import subprocess
 
 import bench
 
@@ -21,3 +26,70 @@ def test_a_row_without_test_scores_leaves_render_and_scores_blank():
     """--no_test: no render time or test score to report, and no error for their absence (there was one)."""
     row = bench.report_row("variant", result(500.0, 400.0, tested=False), result(1000.0, 800.0, tested=False))
     assert row == "| variant | 12+24 | 900 | 500 (0.50x) | - | 400 MiB (0.50x) | - | - |"
+
+
+def test_a_row_takes_the_render_speed_measured_in_turn_where_there_is_one():
+    base = result(1000.0, 800.0) | {"render_s_per_image": 4.0, "render_s_in_turn": 3.0, "render_speedup_in_turn": 1.0}
+    r = result(3000.0, 200.0) | {"render_s_in_turn": 0.25, "render_speedup_in_turn": 11.5}
+    assert "| 0.25 (11.5x faster) |" in bench.report_row("occupancy", r, base)
+
+
+def test_stops_are_the_marks_and_the_ends_of_the_turns_below_the_budget_then_the_budget():
+    assert bench.stops(600.0, [], 0) == [600.0]
+    assert bench.stops(600.0, [60.0, 600.0, 900.0], 0) == [60.0, 600.0]
+    assert bench.stops(600.0, [60.0], 250.0) == [60.0, 250.0, 500.0, 600.0]
+    assert bench.stops(600.0, [200.0], 200.0) == [200.0, 400.0, 600.0]
+
+
+def test_configurations_render_in_turn_view_by_view_and_speed_ups_are_the_median_of_the_views_ratios():
+    """The machine slows down 4x from the third view on: a configuration at a time, the second (4x faster) would
+    have rendered all its views in the slow stretch and been timed 1x as fast; in turn each view's ratio is 4."""
+    calls, now = [], [0.0]
+
+    def renderer(name, cost):
+        def render(k):
+            calls.append((name, k))
+            now[0] += cost * (4.0 if k >= 2 else 1.0)
+
+        return render
+
+    seconds = bench.in_turn({"slow": renderer("slow", 1.0), "fast": renderer("fast", 0.25)}, range(5), lambda: now[0])
+    assert calls == [(name, k) for k in range(5) for name in ("slow", "fast")]
+    assert seconds == {"slow": [1.0, 1.0, 4.0, 4.0, 4.0], "fast": [0.25, 0.25, 1.0, 1.0, 1.0]}
+    assert bench.paired(seconds) == {"slow": (4.0, 1.0), "fast": (1.0, 4.0)}
+
+
+def test_configurations_train_their_turns_in_order_each_resuming_where_it_stopped(tmp_path, monkeypatch):
+    """Two configurations, 500 s in turns of 200 with a time mark at 100 (no final test): each stop runs both before
+    the next, each run after its first resumes its own checkpoint, is given the stop as its budget, and is scored at
+    the mark."""
+    ran = []
+
+    def run(cmd, **kw):
+        if "--probe" in cmd:
+            return subprocess.CompletedProcess(cmd, 0, stdout="12.5\n")
+        name, until = cmd[cmd.index("--run_name") + 1], float(cmd[cmd.index("--time_budget") + 1])
+        resume = cmd[cmd.index("--resume") + 1] if "--resume" in cmd else None
+        ran.append((name, until, resume))
+        with open(os.path.join(tmp_path, name, "metrics.jsonl"), "a") as f:
+            f.write(json.dumps({"iter": int(until), "time": until, "loss": 0.1, "val_psnr": 20.0}) + "\n")
+        return subprocess.CompletedProcess(cmd, 0)
+
+    monkeypatch.setattr(bench.subprocess, "run", run)
+    scored = []
+    monkeypatch.setattr(
+        bench.ns, "run_eval", lambda ckpt: scored.append(ckpt) or {"iter": 7, "psnr": 21.0, "ssim": 0.8}
+    )
+    args = argparse.Namespace(
+        every=100, scene_dir="s", res=8, budget=500.0, out=str(tmp_path), device="cpu", holdout="val",
+        marks=[100.0], turns=200.0, no_test=True,
+    )  # fmt: skip
+    results = bench.run_configs({"a": {"batch_rays": 10}, "b": {}}, args)
+    latest = {n: os.path.join(tmp_path, n, "latest.pt") for n in "ab"}
+    assert ran == [
+        (n, until, None if until == 100.0 else latest[n]) for until in (100.0, 200.0, 400.0, 500.0) for n in "ab"
+    ]
+    assert results["a"]["rays_per_s"] == 500 * 10 / 500.0 and results["b"]["rays_per_s"] == 4096.0
+    assert results["a"]["peak_step_mem_mib_4096"] == 12.5
+    assert scored == [latest["a"], latest["b"]]  # at the mark only: no final test with no_test
+    assert results["b"]["marks"] == [{"seconds": 100.0, "iter": 7, "test_psnr": 21.0, "test_ssim": 0.8}]

@@ -19,6 +19,10 @@ from data.builtin import prepare as builtin
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # pyproject.toml puts it on sys.path
 
+if os.environ.get("PYTEST_XDIST_WORKER"):  # a worker a core (-n auto): one thread each, in the runs they start too
+    torch.set_num_threads(1)
+    os.environ["OMP_NUM_THREADS"] = "1"
+
 
 def scene_dir(variable, *where):
     """A real scene: in $variable if set, else the first of `where` (relative to the project) that exists."""

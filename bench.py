@@ -25,10 +25,12 @@ import functools
 import json
 import math
 import os
+import signal
 import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -65,23 +67,41 @@ def run_configs(configs, args):
     test views. With --turns they train turns of that many seconds each, in order, until each has had the budget: a
     drift in the machine's speed (another program, the heat) then falls on all alike, not on whichever ran last."""
     runs = {name: run_settings(name, overrides, args) for name, overrides in configs.items()}
-    marks = {name: [] for name in runs}
-    for k, until in enumerate(stops(args.budget, args.marks, args.turns)):
+    marks, times = {name: [] for name in runs}, stops(args.budget, args.marks, args.turns)
+    for k, until in enumerate(times):
         for name, settings in runs.items():
-            # a stop: the run ends there and resumes where it stopped (with its random states: the run after the stop
-            # is the one an unbroken run would have been); at a time mark its test views are scored
-            ckpt = os.path.join(args.out, name, "latest.pt")
+            # a run stops at a time mark, where its test views are scored, and at its budget by the time budget; at a
+            # turn's end as Ctrl-C stops it (the time budget would also score and film it). It resumes where it
+            # stopped, with its random states: the run after a stop is the one an unbroken run would have been
+            ckpt, exact = os.path.join(args.out, name, "latest.pt"), until in args.marks or until == args.budget
             resume = ["--resume", ckpt] if k else []
             cmd = [sys.executable, os.path.join(HERE, "nerf_single.py"), "train", *resume]
-            cmd += flags({**settings, "time_budget": until})
+            cmd += flags({**settings, "time_budget": until if exact else args.budget})
             print(f"== {name}: {' '.join(cmd[2:])}", flush=True)
             with open(os.path.join(args.out, name, "train.log"), "a") as log:
-                subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=True)
+                if exact:
+                    subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=True)
+                else:
+                    train_turn(cmd, log, until - (times[k - 1] if k else 0.0))
             if until in args.marks and until < args.budget:
                 test = ns.run_eval(ckpt)
                 mark = {"seconds": until, "iter": test["iter"], "test_psnr": test["psnr"], "test_ssim": test["ssim"]}
                 marks[name].append(mark)
     return {name: run_result(name, configs[name], marks[name], args) for name in runs}
+
+
+def train_turn(cmd, log, seconds):
+    """Run `cmd`, a training run, for about `seconds` of training (its start-up not counted), then stop it as Ctrl-C
+    would: it ends its step, saves and exits (130). Its output goes to the file `log`."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    timer = threading.Timer(seconds, proc.send_signal, [signal.SIGINT])
+    for line in proc.stdout:
+        log.write(line)
+        if line.startswith("mini-NeRF |"):  # the run's first line: it is built and starts training
+            timer.start()
+    timer.cancel()
+    if proc.wait() not in (0, 128 + signal.SIGINT):  # 0: it reached its n_iters first
+        raise subprocess.CalledProcessError(proc.returncode, cmd)
 
 
 def stops(budget, marks, turns):

@@ -4,6 +4,9 @@ import argparse
 import json
 import os
 import subprocess
+import sys
+
+import pytest
 
 import bench
 
@@ -61,22 +64,25 @@ def test_configurations_render_in_turn_view_by_view_and_speed_ups_are_the_median
 
 def test_configurations_train_their_turns_in_order_each_resuming_where_it_stopped(tmp_path, monkeypatch):
     """Two configurations, 500 s in turns of 200 with a time mark at 100 (no final test): each stop runs both before
-    the next, each run after its first resumes its own checkpoint, is given the stop as its budget, and is scored at
-    the mark."""
+    the next; each run after its first resumes its own checkpoint; the mark and the end are the time budget's, scored
+    at the mark; a turn's end is a stop after the turn's seconds, the time budget left at the whole budget."""
     ran = []
+
+    def fake_run(cmd, seconds=None):
+        name, budget = cmd[cmd.index("--run_name") + 1], float(cmd[cmd.index("--time_budget") + 1])
+        resume = cmd[cmd.index("--resume") + 1] if "--resume" in cmd else None
+        ran.append((name, budget, seconds, resume))
+        with open(os.path.join(tmp_path, name, "metrics.jsonl"), "a") as f:
+            f.write(json.dumps({"iter": len(ran), "time": 100.0 * len(ran), "loss": 0.1, "val_psnr": 20.0}) + "\n")
 
     def run(cmd, **kw):
         if "--probe" in cmd:
             return subprocess.CompletedProcess(cmd, 0, stdout="12.5\n")
-        name, until = cmd[cmd.index("--run_name") + 1], float(cmd[cmd.index("--time_budget") + 1])
-        resume = cmd[cmd.index("--resume") + 1] if "--resume" in cmd else None
-        ran.append((name, until, resume))
-        with open(os.path.join(tmp_path, name, "metrics.jsonl"), "a") as f:
-            f.write(json.dumps({"iter": int(until), "time": until, "loss": 0.1, "val_psnr": 20.0}) + "\n")
-        return subprocess.CompletedProcess(cmd, 0)
+        return fake_run(cmd)
 
-    monkeypatch.setattr(bench.subprocess, "run", run)
     scored = []
+    monkeypatch.setattr(bench.subprocess, "run", run)
+    monkeypatch.setattr(bench, "train_turn", lambda cmd, log, seconds: fake_run(cmd, seconds))
     monkeypatch.setattr(
         bench.ns, "run_eval", lambda ckpt: scored.append(ckpt) or {"iter": 7, "psnr": 21.0, "ssim": 0.8}
     )
@@ -86,10 +92,29 @@ def test_configurations_train_their_turns_in_order_each_resuming_where_it_stoppe
     )  # fmt: skip
     results = bench.run_configs({"a": {"batch_rays": 10}, "b": {}}, args)
     latest = {n: os.path.join(tmp_path, n, "latest.pt") for n in "ab"}
-    assert ran == [
-        (n, until, None if until == 100.0 else latest[n]) for until in (100.0, 200.0, 400.0, 500.0) for n in "ab"
-    ]
-    assert results["a"]["rays_per_s"] == 500 * 10 / 500.0 and results["b"]["rays_per_s"] == 4096.0
+    stops = [(100.0, None), (500.0, 100.0), (500.0, 200.0), (500.0, None)]  # (time budget, turn seconds)
+    assert ran == [(n, b, t, latest[n] if k else None) for k, (b, t) in enumerate(stops) for n in "ab"]
+    assert results["a"]["rays_per_s"] == 7 * 10 / 700.0 and results["b"]["rays_per_s"] == 8 * 4096 / 800.0
     assert results["a"]["peak_step_mem_mib_4096"] == 12.5
     assert scored == [latest["a"], latest["b"]]  # at the mark only: no final test with no_test
     assert results["b"]["marks"] == [{"seconds": 100.0, "iter": 7, "test_psnr": 21.0, "test_ssim": 0.8}]
+
+
+PRETEND = """
+import signal, sys, time
+signal.signal(signal.SIGINT, lambda *a: sys.exit(130))  # as nerf_single.py's runs end on Ctrl-C
+print("starting"); time.sleep(0.3); print("mini-NeRF | built", flush=True)
+time.sleep(float(sys.argv[1])); print("too late"); sys.exit(int(sys.argv[2]))
+"""
+
+
+def test_a_turn_is_stopped_as_ctrl_c_would_its_seconds_after_the_run_is_built(tmp_path):
+    log = tmp_path / "log"
+    with open(log, "w") as f:
+        bench.train_turn([sys.executable, "-c", PRETEND, "60", "0"], f, 0.2)
+    assert log.read_text() == "starting\nmini-NeRF | built\n"  # stopped 0.2 s after it was built, not 60
+    with open(log, "w") as f:  # a run that ends by itself before the turn's end (its n_iters) is no failure
+        bench.train_turn([sys.executable, "-c", PRETEND, "0", "0"], f, 30.0)
+    assert log.read_text().endswith("too late\n")
+    with open(log, "w") as f, pytest.raises(subprocess.CalledProcessError):  # one that fails is one
+        bench.train_turn([sys.executable, "-c", PRETEND, "0", "2"], f, 30.0)

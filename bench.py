@@ -516,7 +516,10 @@ def main():
         help="Config overrides on top of each config; the run's name says them",
     )
     p.add_argument(
-        "--turns", type=float, default=0, help="seconds a configuration trains before the next one's turn (0: all)"
+        "--turns",
+        type=float,
+        default=0,
+        help="seconds a configuration trains before the next one's turn (0: its whole budget at once)",
     )
     p.add_argument("--growth", action="store_true", help="cost against resolution and width instead")
     p.add_argument("--processes", action="store_true", help="1 process x 2 threads against 2 x 1 instead")

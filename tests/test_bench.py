@@ -45,8 +45,8 @@ def test_stops_are_the_marks_and_the_ends_of_the_turns_below_the_budget_then_the
 
 
 def test_configurations_render_in_turn_view_by_view_and_speed_ups_are_the_median_of_the_views_ratios():
-    """The machine slows down 4x from the third view on: a configuration at a time, the second (4x faster) would
-    have rendered all its views in the slow stretch and been timed 1x as fast; in turn each view's ratio is 4."""
+    """From the third view on every render takes 4x as long (the machine slowed): the renders alternate, and each
+    view's ratio, so the median speed-up, stays 4 while the seconds change 4x."""
     calls, now = [], [0.0]
 
     def renderer(name, cost):

@@ -12,6 +12,7 @@ lost:     the whole program, the second process running out of memory in a backw
           first waits in the gradients' all-reduce: no agreement can reach it
 """
 
+import gc
 import json
 import os
 import sys
@@ -134,4 +135,5 @@ if mode == "lost":  # the whole program: it joins the process group itself
     lost(out, scene)
 dist.init_process_group("gloo")
 failures(out, scene) if mode == "failures" else work(mode, out, scene)
+gc.collect()  # runs held in reference cycles go now, with the process group alive: at exit gloo's threads abort
 dist.destroy_process_group()

@@ -620,7 +620,7 @@ def render_batch(model, rays_o, rays_d, cfg, grid=None, training=False, viewdirs
     out = render_rays(model["coarse"], model["fine"], seg, query=query, **kw)
     if training and grid is not None:
         grid.see(seg.rays_o, seg.rays_d, seg.t_knots, seg.radius, out.pop("z_vals"), out.pop("weights"))
-    bg = 1.0 if cfg.white_bkgd else 0.0  # the colour of the rays not rendered; their depth and acc are 0
+    bg = scenes.background(cfg)  # the colour of the rays not rendered; their depth and acc are 0
     unrendered = lambda v: v.new_full((len(rays_o), *v.shape[1:]), bg if v.ndim == 2 else 0.0)
     return {k: unrendered(v).index_put((idx,), v) for k, v in out.items() if k not in ("z_vals", "weights")}
 
@@ -1070,7 +1070,7 @@ def train_step(run, i):
         rgb, rgb_c = out["rgb"].float(), out["rgb_c"].float()
         shown = F.mse_loss(rgb.detach(), target)  # on the images' own background, as the held-out views are scored
         if run.random_bkgd:  # truth and renders put on one random colour a ray: density a white background hid costs
-            bg = torch.rand_like(target) - (1.0 if cfg.white_bkgd else 0.0)  # the colour, less the one composited
+            bg = torch.rand_like(target) - scenes.background(cfg)  # the colour, less the one composited
             target = target + (1 - alpha[:, None]) * bg
             rgb, rgb_c = rgb + (1 - out["acc"][:, None]) * bg, rgb_c + (1 - out["acc_c"][:, None]) * bg
         loss = F.mse_loss(rgb_c, target) + F.mse_loss(rgb, target)
@@ -1260,7 +1260,7 @@ def train(cfg, resume=None):
     """Train, log, save, test and film; whatever stops it, what was not saved is saved first."""
     run = Run(cfg, resume)
     cfg = run.cfg  # with what the scene decided
-    background = psnr(torch.full_like(run.train_views.images, 1.0 if cfg.white_bkgd else 0.0), run.train_views.images)
+    background = psnr(torch.full_like(run.train_views.images, scenes.background(cfg)), run.train_views.images)
     views, camera = run.train_views, run.train_views.camera
     start, start_time, losses, stop = run.it, run.train_time, [], []
     quiet = not sys.stderr.isatty() or distributed()[0] > 0  # in a log file, the log lines carry the progress

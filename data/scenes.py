@@ -163,10 +163,14 @@ def video_path(cfg, n_frames, path="auto"):
     return camera_path(scene_folder(cfg), n_frames, cfg.factor, cfg.scene_space, cfg.near, cfg.far, path)
 
 
+def background(cfg):
+    """The colour (grey level) transparent images are composited on: white (white_bkgd) or black."""
+    return 1.0 if cfg.white_bkgd else 0.0
+
+
 def load_views(cfg, split, skip=1):
     """Every skip-th view of a split of cfg's scene at width cfg.res: Views, with each view's Camera."""
-    background = 1.0 if cfg.white_bkgd else 0.0
-    return load(scene_folder(cfg), split, cfg.res, skip, background, cfg.factor, cfg.scene_space)
+    return load(scene_folder(cfg), split, cfg.res, skip, background(cfg), cfg.factor, cfg.scene_space)
 
 
 def view_camera(camera, k):

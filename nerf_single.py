@@ -442,6 +442,7 @@ def occupied_segments(rays_o, rays_d, viewdirs, t, s, w, grid=None, see=False, r
     return idx, seg
 
 
+CULL = 8  # rendering marches the occupancy grid this many times coarser first (a 16^3 grid at 128^3)
 PAD = 1024  # CPU kernels are built per shape: a batch of a new size each step made training 1.5x slower
 
 
@@ -479,23 +480,51 @@ class OccupancyGrid:
     def march(self, rays_o, rays_d, near, far):
         """Each ray's [near, far] ([R, 1]) cut where it crosses a face of the cells, so that every piece
         lies in one cell, occupied or not (by its midpoint's cell: exact, no occupied length skipped): the
-        knots t [R, K] and s [R, K], the occupied length up to each (a clock); K = 3 (cells + 1) + 2."""
+        knots t [R, K] and s [R, K], the occupied length up to each (a clock). Along each axis, the faces from
+        the one at or before near to the one at or after far, as many on each ray as the most any ray needs (the
+        others are clamped to near or far: pieces of length 0): rendering's rays cross a few cells of a view's grid."""
         faces = torch.linspace(-self.bound, self.bound, self.cells + 1, device=rays_o.device)
-        d = torch.where(rays_d == 0, torch.ones_like(rays_d), rays_d)  # along a face's plane: it crosses none
-        t = ((faces - rays_o[..., None]) / d[..., None]).masked_fill(rays_d[..., None] == 0, 0.0)
+        ends = rays_o[..., None] + rays_d[..., None] * torch.cat([near, far], -1)[:, None]  # [R, 3, 2]
+        u = (ends + self.bound) * (self.cells / (2 * self.bound))  # in cells: face j at u = j
+        first, last = u.amin(-1).floor(), u.amax(-1).ceil()
+        width = min(int((last - first).max()) + 1 if len(u) else 1, self.cells + 1)
+        window = faces.unfold(0, width, 1)[first.clamp(0, self.cells + 1 - width).long()]  # [R, 3, width]
+        d = torch.where(rays_d == 0, torch.ones_like(rays_d), rays_d)[..., None]  # along a face's plane: crosses none
+        t = ((window - rays_o[..., None]) / d).masked_fill(rays_d[..., None] == 0, 0.0)
         t = torch.cat([near, far, t.flatten(1).clamp(near, far)], -1).sort(-1).values
         mid = 0.5 * (t[:, 1:] + t[:, :-1])
         pts = (rays_o.T[..., None] + rays_d.T[..., None] * mid).movedim(0, -1)  # [R, K - 1, 3] stored as cell reads it
         occ = self.occupied[self.cell(pts)]
         return t, F.pad(torch.cumsum(occ * t.diff(dim=-1), -1), (1, 0))
 
+    def coarse(self, factor):
+        """The grid `factor` times coarser (cells divisible by it), a cell occupied where any of its own is."""
+        n = self.cells // factor
+        grid = OccupancyGrid(self.bound, n, self.occupied.device)
+        grid.occupied = self.occupied.view(n, factor, n, factor, n, factor).any(5).any(3).any(1).flatten()
+        return grid
+
     def segments(self, rays_o, rays_d, viewdirs, near, far, see=False):
         """occupied_segments of rays [R] on march's clock s: samples land in occupied space only, and intervals on s
-        leave out the empty stretches."""
+        leave out the empty stretches. Rendering (not see) marches the grid CULL times coarser first: only rays that
+        cross its occupied cells march this one, and only from the first of them to the end of the last, where the
+        clock changes (on lego's test views 59% of the rays that enter the box, over a third of its chord: rendering
+        1.4x faster, the same images to the bit). Training marches every ray through the box: `see` needs each cell."""
         t_in, t_out = ray_box(rays_o, rays_d, self.bound)
         t_in, t_out = t_in.clamp(min=near), t_out.clamp(max=far)
         idx = (t_in < t_out).nonzero()[:, 0]
-        t, s = self.march(rays_o[idx], rays_d[idx], t_in[idx, None], t_out[idx, None])
+        t_in, t_out = t_in[idx, None], t_out[idx, None]
+        if not see and self.cells % CULL == 0:
+            t, s = self.coarse(CULL).march(rays_o[idx], rays_d[idx], t_in, t_out)
+            occupied = s.diff(dim=-1) > 0
+            hit = occupied.any(-1)
+            first = torch.where(occupied, t[:, :-1], math.inf).amin(-1, keepdim=True)[hit]
+            last = torch.where(occupied, t[:, 1:], -math.inf).amax(-1, keepdim=True)[hit]
+            idx, t_out = idx[hit], t_out[hit]
+            t, s = self.march(rays_o[idx], rays_d[idx], first, last)
+            t, s = torch.cat([t, t_out], -1), torch.cat([s, s[:, -1:]], -1)  # empty on to the exit, as training's clock
+        else:
+            t, s = self.march(rays_o[idx], rays_d[idx], t_in, t_out)
         kept, seg = occupied_segments(rays_o[idx], rays_d[idx], viewdirs[idx], t, s, s, self, see)
         return idx[kept], seg
 

@@ -328,7 +328,7 @@ def test_march_measures_the_occupied_length_of_each_ray():
     rays_o = torch.tensor([[-3.0, 0.5, 0.5], [-3.0, -0.5, 0.5]])
     rays_d = torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     z, s = grid.march(rays_o, rays_d, torch.full((2, 1), 2.0), torch.full((2, 1), 4.0))
-    assert z.shape == s.shape == (2, 3 * (grid.cells + 1) + 2)  # the ends and where the faces' planes cut it
+    assert z.shape == s.shape == (2, 2 + 3 * 3)  # the ends, 3 faces an axis: x = -1, 0, 1 (y, z: at near, uncrossed)
     torch.testing.assert_close(z[:, [0, -1]], torch.tensor([[2.0, 4.0], [2.0, 4.0]]))
     assert (torch.diff(z) >= 0).all() and torch.isin(torch.tensor(3.0), z[0])  # it is cut at the face x = 0
     torch.testing.assert_close(s[:, -1], torch.tensor([1.0, 0.0]))
@@ -500,39 +500,105 @@ def test_grid_schedule_and_checkpoints(builtin_root, tmp_path):
         assert torch.equal(grids[a]["density"], grids[b]["density"]) != changed, (a, b)
 
 
+def exact_occupied_length(grid, rays_o, rays_d, near, far, chunk=50):
+    """Each ray's length through the grid's occupied cells within [near, far] ([R, 1]): the sum of its exact chords
+    through every occupied cell (slab method, in float64: max(0, min of the exits - max of the entries))."""
+    n, size = grid.cells, 2 * grid.bound / grid.cells
+    ijk = torch.stack(torch.meshgrid(*[torch.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3)[grid.occupied]
+    lo, hi = (ijk * size - grid.bound).double(), ((ijk + 1) * size - grid.bound).double()
+    exact = torch.zeros(len(rays_o), dtype=torch.float64)
+    for k in range(0, len(rays_o), chunk):
+        o, d = rays_o[k : k + chunk, None].double(), rays_d[k : k + chunk, None].double()
+        t1, t2 = (lo - o) / d, (hi - o) / d
+        enter = torch.maximum(torch.minimum(t1, t2).amax(-1), near[k : k + chunk].double())
+        leave = torch.minimum(torch.maximum(t1, t2).amin(-1), far[k : k + chunk].double())
+        exact[k : k + chunk] = ((leave - enter).clamp(min=0) * d.norm(dim=-1)).sum(-1)
+    return exact
+
+
+def lego_rays(n, seed=0):
+    """n rays through the middle of 100x100 images from lego's cameras (radius 4, above the ground)."""
+    g = torch.Generator().manual_seed(seed)
+    theta, phi = torch.rand(n, generator=g) * 360, -torch.rand(n, generator=g) * 80
+    c2w = torch.stack([pose_spherical(float(a), float(b), 4.0) for a, b in zip(theta, phi)])
+    i, j = 20 + torch.rand(n, generator=g) * 60, 20 + torch.rand(n, generator=g) * 60
+    return ns.pixel_rays(i, j, (138.9, 138.9), (50.0, 50.0), c2w)
+
+
 def test_the_march_skips_no_occupied_length_of_a_one_cell_shell():
     """A shell one cell thick (the cells whose centre lies within half a cell of radius 1.1) at 128^3,
     and 1,000 rays of lego's cameras: the clock's occupied length of each ray is the sum of its exact
-    chords through the shell's cells (slab method, in float64, written here); no ray that crosses the
-    shell misses it. Steps a cell and more long, classified by their midpoints, skip 12% of the length."""
+    chords through the shell's cells; no ray that crosses the shell misses it. Steps a cell and more
+    long, classified by their midpoints, skip 12% of the length."""
     cells, bound = 128, 1.5
     grid = ns.OccupancyGrid(bound, cells, "cpu")
     size = 2 * bound / cells
     ijk = torch.stack(torch.meshgrid(*[torch.arange(cells)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    centre = (ijk + 0.5) * size - bound
-    shell = (centre.norm(dim=-1) - 1.1).abs() < size / 2
-    grid.occupied = shell
-    g = torch.Generator().manual_seed(0)
-    theta, phi = torch.rand(1000, generator=g) * 360, -torch.rand(1000, generator=g) * 80
-    c2w = torch.stack([pose_spherical(float(a), float(b), 4.0) for a, b in zip(theta, phi)])
-    i, j = 20 + torch.rand(1000, generator=g) * 60, 20 + torch.rand(1000, generator=g) * 60  # the image's middle
-    rays_o, rays_d = ns.pixel_rays(i, j, (138.9, 138.9), (50.0, 50.0), c2w)
+    grid.occupied = (((ijk + 0.5) * size - bound).norm(dim=-1) - 1.1).abs() < size / 2
+    rays_o, rays_d = lego_rays(1000)
     t_in, t_out = ns.ray_box(rays_o, rays_d, bound)
     near, far = t_in.clamp(min=2.0)[:, None], t_out.clamp(max=6.0)[:, None]
     _, s = grid.march(rays_o, rays_d, near, far)
-    lo, hi = (centre[shell] - size / 2).double(), (centre[shell] + size / 2).double()
-    exact = torch.zeros(1000, dtype=torch.float64)
-    for k in range(0, 1000, 50):  # chords through every shell cell: max(0, min of the exits - max of the entries)
-        o, d = rays_o[k : k + 50, None].double(), rays_d[k : k + 50, None].double()
-        t1, t2 = (lo - o) / d, (hi - o) / d
-        enter = torch.maximum(torch.minimum(t1, t2).amax(-1), near[k : k + 50].double())
-        leave = torch.minimum(torch.maximum(t1, t2).amin(-1), far[k : k + 50].double())
-        exact[k : k + 50] = ((leave - enter).clamp(min=0) * rays_d[k : k + 50, None].double().norm(dim=-1)).sum(-1)
+    exact = exact_occupied_length(grid, rays_o, rays_d, near, far)
     marched = s[:, -1].double() * rays_d.double().norm(dim=-1)
     crossing = exact > 0
     assert crossing.sum() > 500
     torch.testing.assert_close(marched, exact, atol=1e-4, rtol=1e-4)
     assert (marched[crossing] > 0).all()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_march_over_any_stretch_of_a_ray_measures_its_occupied_length(seed):
+    """The march cuts each ray only at the faces between its own near and far (as many on each as on the
+    longest): on stretches of every length inside the box, starting and ending anywhere (in a cell, on a
+    face), in all directions, through 10% of 32^3 cells at random, the clock's length is the exact one."""
+    g = torch.Generator().manual_seed(seed)
+    grid = ns.OccupancyGrid(1.5, 32, "cpu")
+    grid.occupied = torch.rand(32**3, generator=g) < 0.1
+    rays_o = torch.rand(600, 3, generator=g) * 2.4 - 1.2  # inside the box
+    rays_d = F.normalize(torch.randn(600, 3, generator=g), dim=-1)
+    rays_d[:100, 0] = 0.0  # along the faces' planes of an axis
+    t_in, t_out = ns.ray_box(rays_o, rays_d, 1.5)
+    a, b = torch.rand(2, 600, generator=g).sort(0).values * (t_out - t_in) + t_in
+    face = ((rays_o[:, 0] + a * rays_d[:, 0] + 1.5) * (32 / 3)).ceil().clamp(0, 32)  # an x face near a
+    on_face = (torch.linspace(-1.5, 1.5, 33)[face.long()] - rays_o[:, 0]) / rays_d[:, 0]
+    a[200:300] = torch.where((a <= on_face) & (on_face < b), on_face, a)[200:300]  # some start on a face
+    assert ((a == on_face)[200:300]).sum() > 30
+    near, far = a[:, None], torch.where(torch.arange(600) % 7 == 0, a + 1e-3, b)[:, None]  # some very short
+    t, s = grid.march(rays_o, rays_d, near, far)
+    assert (t.diff(dim=-1) >= 0).all()
+    torch.testing.assert_close(t[:, [0, -1]], torch.cat([near, far], -1))
+    marched = s[:, -1].double() * rays_d.double().norm(dim=-1)
+    torch.testing.assert_close(marched, exact_occupied_length(grid, rays_o, rays_d, near, far), atol=1e-5, rtol=1e-4)
+
+
+def test_the_coarse_grid_is_occupied_where_any_of_its_cells_is():
+    grid = ns.OccupancyGrid(1.5, 16, "cpu")
+    grid.occupied = torch.zeros(16**3, dtype=torch.bool)
+    grid.occupied[[0, (3 * 16 + 12) * 16 + 5, (15 * 16 + 15) * 16 + 15]] = True
+    coarse = grid.coarse(4)
+    assert (coarse.bound, coarse.cells) == (1.5, 4)
+    assert coarse.occupied.nonzero()[:, 0].tolist() == [0, (0 * 4 + 3) * 4 + 1, 63]
+
+
+@pytest.mark.parametrize("cells", [128, 60])  # 60: not divisible by CULL, nothing culled
+def test_rendering_culls_rays_by_the_coarse_grid_and_keeps_the_clock(cells):
+    """Rendering's segments (the coarse grid first) against training's (every ray through the box), on lego's rays
+    and a shell: the same rays, and at each of their samples (evenly on the clock) the same t."""
+    grid = ns.OccupancyGrid(1.5, cells, "cpu")
+    ijk = torch.stack(torch.meshgrid(*[torch.arange(cells)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    grid.occupied = (((ijk + 0.5) * (3 / cells) - 1.5).norm(dim=-1) - 0.8).abs() < 0.1
+    rays_o, rays_d = lego_rays(2000, seed=1)
+    rays_d = rays_d * torch.linspace(0.5, 1.5, 2000)[:, None]  # t in units of d
+    viewdirs = F.normalize(rays_d, dim=-1)
+    idx_train, train = grid.segments(rays_o, rays_d, viewdirs, 2.0, 6.0, see=True)
+    idx_render, render = grid.segments(rays_o, rays_d, viewdirs, 2.0, 6.0)
+    assert torch.equal(idx_train, idx_render) and 200 < len(idx_render) < 2000
+    s = render.s_far * torch.linspace(0, 1, 65)  # rendering's samples from the first to the last
+    assert torch.equal(render.s_far, train.s_far)
+    torch.testing.assert_close(ns.interp(s, render.s_knots, render.t_knots), ns.interp(s, train.s_knots, train.t_knots))
+    if cells % ns.CULL == 0:  # cut at the faces between the first and last occupied cells of the coarse grid only
+        assert render.t_knots.shape[1] < 0.7 * train.t_knots.shape[1]
 
 
 def test_a_cell_measured_twice_in_one_update_keeps_the_larger_measurement_in_any_order():

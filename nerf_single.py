@@ -371,9 +371,10 @@ def interp(x, xp, fp):
 # t itself for the paper's sampler; the occupancy sampler's s runs only through occupied cells, mapped to t through
 # the knots (s_knots, t_knots) [R, K]; deltas are measured on the length clock w_knots [R, K] (None: s itself), whose
 # last interval ends at s_end [R, 1] (None: at infinity, the paper's). viewdirs [R, 3]: the unit directions the rays
-# are seen along (None: rays_d's; NDC rays keep their world ones); radius: the network sees contract(x, radius).
-SEGMENT_FIELDS = "rays_o rays_d s_near s_far s_knots t_knots s_end viewdirs w_knots radius"
-Segments = collections.namedtuple("Segments", SEGMENT_FIELDS, defaults=(None,) * 6)
+# are seen along (None: rays_d's; NDC rays keep their world ones); radius: the network sees contract(x, radius);
+# cells [R, K - 1]: the grid's cell of each interval between knots, where training notes what its rays saw.
+SEGMENT_FIELDS = "rays_o rays_d s_near s_far s_knots t_knots s_end viewdirs w_knots radius cells"
+Segments = collections.namedtuple("Segments", SEGMENT_FIELDS, defaults=(None,) * 7)
 
 
 def stratified(near, far, R, N, perturb, device):
@@ -427,18 +428,20 @@ def ray_box(rays_o, rays_d, bound):
     return t_lo.amax(-1), t_hi.amin(-1)
 
 
-def occupied_segments(rays_o, rays_d, viewdirs, t, s, w, grid=None, see=False, radius=None):
+def occupied_segments(rays_o, rays_d, viewdirs, t, s, w, grid=None, cells=None, see=False, radius=None):
     """The rays [R] that cross occupied space (indices [R']) and their Segments, from their knots [R, K] in t, on the
-    sampling clock s and the length clock w (both still over empty intervals); see (training): the others see each cell
-    they cross with T = 1. The last interval is infinite while the grid is full (so a ray's last sample may take the
-    colour it lacks while the geometry forms: +0.8 dB at iteration 1250, docs/results.md), then ends past the last."""
+    sampling clock s and the length clock w (both still over empty intervals), and the grid's cells of the intervals
+    between them; see (training): the others see each cell they cross with T = 1. The last interval is infinite
+    while the grid is full (so a ray's last sample may take the colour it lacks while the geometry forms: +0.8 dB at
+    iteration 1250, docs/results.md), then ends past the last."""
     kept = s[:, -1] > 0
     if see and grid is not None:
-        grid.see(rays_o[~kept], rays_d[~kept], t[~kept], radius)
+        grid.see(cells[~kept])
     idx = kept.nonzero()[:, 0]
     end = None if grid is None or grid.occupied.all() else w[idx, -1:]
     lengths = None if radius is None else w[idx]  # in a box the sampling clock is the length clock
     seg = Segments(rays_o[idx], rays_d[idx], 0.0, s[idx, -1:], s[idx], t[idx], end, viewdirs[idx], lengths, radius)
+    seg = seg if cells is None else seg._replace(cells=cells[idx])
     return idx, seg
 
 
@@ -480,7 +483,8 @@ class OccupancyGrid:
     def march(self, rays_o, rays_d, near, far):
         """Each ray's [near, far] ([R, 1]) cut where it crosses a face of the cells, so that every piece
         lies in one cell, occupied or not (by its midpoint's cell: exact, no occupied length skipped): the
-        knots t [R, K] and s [R, K], the occupied length up to each (a clock). Along each axis, the faces from
+        knots t [R, K], s [R, K], the occupied length up to each (a clock), and the cells of the pieces
+        [R, K - 1]. Along each axis, the faces from
         the one at or before near to the one at or after far, as many on each ray as the most any ray needs (the
         others are clamped to near or far: pieces of length 0): rendering's rays cross a few cells of a view's grid."""
         faces = torch.linspace(-self.bound, self.bound, self.cells + 1, device=rays_o.device)
@@ -494,8 +498,8 @@ class OccupancyGrid:
         t = torch.cat([near, far, t.flatten(1).clamp(near, far)], -1).sort(-1).values
         mid = 0.5 * (t[:, 1:] + t[:, :-1])
         pts = (rays_o.T[..., None] + rays_d.T[..., None] * mid).movedim(0, -1)  # [R, K - 1, 3] stored as cell reads it
-        occ = self.occupied[self.cell(pts)]
-        return t, F.pad(torch.cumsum(occ * t.diff(dim=-1), -1), (1, 0))
+        cells = self.cell(pts)
+        return t, F.pad(torch.cumsum(self.occupied[cells] * t.diff(dim=-1), -1), (1, 0)), cells
 
     def coarse(self, factor):
         """The grid `factor` times coarser (cells divisible by it), a cell occupied where any of its own is."""
@@ -515,17 +519,17 @@ class OccupancyGrid:
         idx = (t_in < t_out).nonzero()[:, 0]
         t_in, t_out = t_in[idx, None], t_out[idx, None]
         if not see and self.cells % CULL == 0:
-            t, s = self.coarse(CULL).march(rays_o[idx], rays_d[idx], t_in, t_out)
+            t, s, _ = self.coarse(CULL).march(rays_o[idx], rays_d[idx], t_in, t_out)
             occupied = s.diff(dim=-1) > 0
             hit = occupied.any(-1)
             first = torch.where(occupied, t[:, :-1], math.inf).amin(-1, keepdim=True)[hit]
             last = torch.where(occupied, t[:, 1:], -math.inf).amax(-1, keepdim=True)[hit]
             idx, t_out = idx[hit], t_out[hit]
-            t, s = self.march(rays_o[idx], rays_d[idx], first, last)
-            t, s = torch.cat([t, t_out], -1), torch.cat([s, s[:, -1:]], -1)  # empty on to the exit, as training's clock
+            t, s, _ = self.march(rays_o[idx], rays_d[idx], first, last)
+            t, s, cells = torch.cat([t, t_out], -1), torch.cat([s, s[:, -1:]], -1), None  # empty on to the exit
         else:
-            t, s = self.march(rays_o[idx], rays_d[idx], t_in, t_out)
-        kept, seg = occupied_segments(rays_o[idx], rays_d[idx], viewdirs[idx], t, s, s, self, see)
+            t, s, cells = self.march(rays_o[idx], rays_d[idx], t_in, t_out)
+        kept, seg = occupied_segments(rays_o[idx], rays_d[idx], viewdirs[idx], t, s, s, self, cells, see)
         return idx[kept], seg
 
     def query(self, net, pts, viewdirs, delta, T_min=0.0, step=None):
@@ -544,14 +548,13 @@ class OccupancyGrid:
         return raw
 
     @torch.no_grad()
-    def see(self, rays_o, rays_d, t_knots, radius=None, z_vals=None, weights=None):
-        """Note in each cell that rays [R] cross (t_knots [R, K]: a cell an interval) the T they enter it with: at the
-        first of their samples z_vals [R, N] past the entry T_i = 1 - sum_{j<i} weights_j (past all 1 - acc; else 1)."""
-        pts = rays_o[:, None] + rays_d[:, None] * (0.5 * (t_knots[:, 1:] + t_knots[:, :-1]))[..., None]
-        T = torch.ones_like(t_knots[:, 1:])
+    def see(self, cells, t_knots=None, z_vals=None, weights=None):
+        """Note in the cells [R, K - 1] that rays cross (between their knots t_knots [R, K]) the T they enter them with:
+        at the first of their samples z_vals [R, N] past the entry T_i = 1 - sum_{j<i} weights_j (past all 1 - acc;
+        without samples 1)."""
+        T = torch.ones_like(cells, dtype=self.seen.dtype)
         if z_vals is not None:
             T = (1 - F.pad(torch.cumsum(weights, -1), (1, 0))).gather(-1, torch.searchsorted(z_vals, t_knots)[:, :-1])
-        cells = self.cell(pts if radius is None else contract(pts, radius))
         self.seen.scatter_reduce_(0, cells.flatten(), T.flatten(), "amax")
 
     @torch.no_grad()
@@ -616,9 +619,10 @@ def contracted_segments(rays_o, rays_d, viewdirs, near, far, radius, knots, grid
     s = s_near + (s_far - s_near) * torch.linspace(0.0, 1.0, knots, device=rays_o.device)
     t = ray_clock(s, t_r, inverse=True)
     mid = rays_o[:, None] + rays_d[:, None] * (0.5 * (t[:, 1:] + t[:, :-1]))[..., None]
-    occ = 1.0 if grid is None else grid.lookup(contract(mid, radius))
+    cells = None if grid is None else grid.cell(contract(mid, radius))  # contracted: within 2 radii, the grid's bound
+    occ = 1.0 if grid is None else grid.occupied[cells]
     s, w = (F.pad(torch.cumsum(occ * x.diff(dim=-1), -1), (1, 0)) for x in (s, t))
-    return occupied_segments(rays_o, rays_d, viewdirs, t, s, w, grid, see, radius)
+    return occupied_segments(rays_o, rays_d, viewdirs, t, s, w, grid, cells, see, radius)
 
 
 def make_grid(cfg, device):  # the occupancy sampler's grid, over the contracted cube in a contracted scene
@@ -648,7 +652,7 @@ def render_batch(model, rays_o, rays_d, cfg, grid=None, training=False, viewdirs
     query = query_all if grid is None else lambda *args: grid.query(*args, **stops)
     out = render_rays(model["coarse"], model["fine"], seg, query=query, **kw)
     if training and grid is not None:
-        grid.see(seg.rays_o, seg.rays_d, seg.t_knots, seg.radius, out.pop("z_vals"), out.pop("weights"))
+        grid.see(seg.cells, seg.t_knots, out.pop("z_vals"), out.pop("weights"))
     bg = scenes.background(cfg)  # the colour of the rays not rendered; their depth and acc are 0
     unrendered = lambda v: v.new_full((len(rays_o), *v.shape[1:]), bg if v.ndim == 2 else 0.0)
     return {k: unrendered(v).index_put((idx,), v) for k, v in out.items() if k not in ("z_vals", "weights")}

@@ -327,8 +327,9 @@ def test_march_measures_the_occupied_length_of_each_ray():
     grid.occupied = grid.cell(torch.tensor([[0.5, 0.5, 0.5]])) == torch.arange(8)
     rays_o = torch.tensor([[-3.0, 0.5, 0.5], [-3.0, -0.5, 0.5]])
     rays_d = torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
-    z, s = grid.march(rays_o, rays_d, torch.full((2, 1), 2.0), torch.full((2, 1), 4.0))
+    z, s, cells = grid.march(rays_o, rays_d, torch.full((2, 1), 2.0), torch.full((2, 1), 4.0))
     assert z.shape == s.shape == (2, 2 + 3 * 3)  # the ends, 3 faces an axis: x = -1, 0, 1 (y, z: at near, uncrossed)
+    assert torch.equal(cells, grid.cell(rays_o[:, None] + rays_d[:, None] * (z[:, 1:] + z[:, :-1])[..., None] / 2))
     torch.testing.assert_close(z[:, [0, -1]], torch.tensor([[2.0, 4.0], [2.0, 4.0]]))
     assert (torch.diff(z) >= 0).all() and torch.isin(torch.tensor(3.0), z[0])  # it is cut at the face x = 0
     torch.testing.assert_close(s[:, -1], torch.tensor([1.0, 0.0]))
@@ -538,7 +539,7 @@ def test_the_march_skips_no_occupied_length_of_a_one_cell_shell():
     rays_o, rays_d = lego_rays(1000)
     t_in, t_out = ns.ray_box(rays_o, rays_d, bound)
     near, far = t_in.clamp(min=2.0)[:, None], t_out.clamp(max=6.0)[:, None]
-    _, s = grid.march(rays_o, rays_d, near, far)
+    _, s, _ = grid.march(rays_o, rays_d, near, far)
     exact = exact_occupied_length(grid, rays_o, rays_d, near, far)
     marched = s[:, -1].double() * rays_d.double().norm(dim=-1)
     crossing = exact > 0
@@ -565,7 +566,7 @@ def test_the_march_over_any_stretch_of_a_ray_measures_its_occupied_length(seed):
     a[200:300] = torch.where((a <= on_face) & (on_face < b), on_face, a)[200:300]  # some start on a face
     assert ((a == on_face)[200:300]).sum() > 30
     near, far = a[:, None], torch.where(torch.arange(600) % 7 == 0, a + 1e-3, b)[:, None]  # some very short
-    t, s = grid.march(rays_o, rays_d, near, far)
+    t, s, _ = grid.march(rays_o, rays_d, near, far)
     assert (t.diff(dim=-1) >= 0).all()
     torch.testing.assert_close(t[:, [0, -1]], torch.cat([near, far], -1))
     marched = s[:, -1].double() * rays_d.double().norm(dim=-1)
@@ -620,16 +621,14 @@ def test_see_notes_the_transmittance_each_ray_enters_each_cell_with():
     grid = ns.OccupancyGrid(2.0, 4, "cpu")
     grid.seen.zero_()
     rays_o, rays_d = torch.tensor([[-3.0, 0.5, 0.5], [-3.0, -0.5, 0.5]]), torch.tensor([[1.0, 0.0, 0.0]] * 2)
-    t, _ = grid.march(rays_o, rays_d, torch.full((2, 1), 1.0), torch.full((2, 1), 5.0))
-    grid.see(
-        rays_o[:1], rays_d[:1], t[:1], z_vals=torch.tensor([[1.5, 2.5, 3.5]]), weights=torch.tensor([[0.2, 0.5, 0.1]])
-    )
+    t, _, cells = grid.march(rays_o, rays_d, torch.full((2, 1), 1.0), torch.full((2, 1), 5.0))
+    grid.see(cells[:1], t[:1], z_vals=torch.tensor([[1.5, 2.5, 3.5]]), weights=torch.tensor([[0.2, 0.5, 0.1]]))
     row = lambda j: grid.seen.view(4, 4, 4)[:, j, 2]  # noqa: E731
     torch.testing.assert_close(row(2), torch.tensor([1.0, 0.8, 0.3, 0.2]))
     assert grid.seen.count_nonzero() == 4
-    grid.see(rays_o[1:], rays_d[1:], t[1:])
+    grid.see(cells[1:])
     assert row(1).tolist() == [1.0] * 4 and grid.seen.count_nonzero() == 8
-    grid.see(rays_o[:1], rays_d[:1], t[:1], z_vals=torch.tensor([[1.5, 2.5, 3.5]]), weights=torch.ones(1, 3))
+    grid.see(cells[:1], t[:1], z_vals=torch.tensor([[1.5, 2.5, 3.5]]), weights=torch.ones(1, 3))
     torch.testing.assert_close(row(2), torch.tensor([1.0, 0.8, 0.3, 0.2]))  # the larger stays
 
 
@@ -643,8 +642,8 @@ def test_a_dense_cell_is_occupied_only_if_a_ray_entered_it_lately_with_T_at_leas
     grid = ns.OccupancyGrid(2.0, 4, "cpu")
     grid.seen.zero_()
     rays_o, rays_d = torch.tensor([[-3.0, 0.5, 0.5]]), torch.tensor([[1.0, 0.0, 0.0]])
-    t, _ = grid.march(rays_o, rays_d, torch.full((1, 1), 1.0), torch.full((1, 1), 5.0))
-    grid.see(rays_o, rays_d, t, z_vals=torch.tensor([[1.5, 2.5, 3.5]]), weights=torch.tensor([[0.2, 0.5, 0.1]]))
+    t, _, cells = grid.march(rays_o, rays_d, torch.full((1, 1), 1.0), torch.full((1, 1), 5.0))
+    grid.see(cells, t, z_vals=torch.tensor([[1.5, 2.5, 3.5]]), weights=torch.tensor([[0.2, 0.5, 0.1]]))
     grid.density.fill_(100.0)
     grid.update(torch.zeros(0, dtype=torch.long), torch.zeros(0), decay=decay, thresh=0.05, sight=sight)
     assert grid.occupied.view(4, 4, 4)[:, 2, 2].tolist() == kept and grid.occupied.count_nonzero() == sum(kept)

@@ -484,9 +484,8 @@ class OccupancyGrid:
         """Each ray's [near, far] ([R, 1]) cut where it crosses a face of the cells, so that every piece
         lies in one cell, occupied or not (by its midpoint's cell: exact, no occupied length skipped): the
         knots t [R, K], s [R, K], the occupied length up to each (a clock), and the cells of the pieces
-        [R, K - 1]. Along each axis, the faces from
-        the one at or before near to the one at or after far, as many on each ray as the most any ray needs (the
-        others are clamped to near or far: pieces of length 0): rendering's rays cross a few cells of a view's grid."""
+        [R, K - 1]. Along each axis, the faces from the one at or before near to the one at or after far, as many
+        on each ray as the most any ray needs (the others clamped to near or far: pieces of length 0)."""
         faces = torch.linspace(-self.bound, self.bound, self.cells + 1, device=rays_o.device)
         ends = rays_o[..., None] + rays_d[..., None] * torch.cat([near, far], -1)[:, None]  # [R, 3, 2]
         u = (ends + self.bound) * (self.cells / (2 * self.bound))  # in cells: face j at u = j
@@ -510,10 +509,11 @@ class OccupancyGrid:
 
     def segments(self, rays_o, rays_d, viewdirs, near, far, see=False):
         """occupied_segments of rays [R] on march's clock s: samples land in occupied space only, and intervals on s
-        leave out the empty stretches. Rendering (not see) marches the grid CULL times coarser first: only rays that
-        cross its occupied cells march this one, and only from the first of them to the end of the last, where the
-        clock changes (on lego's test views 59% of the rays that enter the box, over a third of its chord: rendering
-        1.4x faster, the same images to the bit). Training marches every ray through the box: `see` needs each cell."""
+        leave out the empty stretches. Rendering (not see) marches the grid CULL times coarser first (if CULL divides
+        its cells): only rays that cross its occupied cells march this one, and only from the first of them to the end
+        of the last, where the clock changes (on lego's test views 59% of the rays that enter the box, over about a
+        third of its chord: rendering 1.4x faster, the same images to the bit, docs/results.md §18). Training marches
+        every ray through the whole box: `see` needs each cell it crosses."""
         t_in, t_out = ray_box(rays_o, rays_d, self.bound)
         t_in, t_out = t_in.clamp(min=near), t_out.clamp(max=far)
         idx = (t_in < t_out).nonzero()[:, 0]

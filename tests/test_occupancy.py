@@ -614,6 +614,35 @@ def test_a_cell_measured_twice_in_one_update_keeps_the_larger_measurement_in_any
         assert grid.density[[3, 5]].tolist() == [7.0, 5.0], order  # 5: its decayed 10 beats 1 and 4
 
 
+@pytest.mark.parametrize("cells", [1, 3, 16])
+def test_the_grid_is_full_only_while_every_cell_is_occupied(cells):
+    grid = ns.OccupancyGrid(1.5, cells, "cpu")
+    assert grid.full()
+    for k in (0, cells**3 // 2, cells**3 - 1):  # the first, the middle and the last cell empty
+        grid.occupied = torch.ones(cells**3, dtype=torch.bool)
+        grid.occupied[k] = False
+        assert not grid.full()
+    grid.occupied = torch.zeros(cells**3, dtype=torch.bool)
+    assert not grid.full()
+    assert not ns.OccupancyGrid(1.5, 16, "cpu", ball=True).full()  # its corners lie outside the ball
+
+
+def test_measurements_do_not_depend_on_the_chunk():
+    """The same points measured 16,384, 100 or 7 at a pass (the last pass short): the same sigma, each at a point
+    in its own cell and in the order of the cells asked for."""
+    torch.manual_seed(0)
+    net, grid = ns.NeRF(ns.Config(D=3, skip=0, L_pos=2, L_dir=1), 16), ns.OccupancyGrid(1.5, 8, "cpu")
+    ids = torch.randint(8**3, (1000,))
+    sigma = {}
+    for chunk in (16384, 100, 7):
+        torch.manual_seed(1)  # the same random points in the cells
+        sigma[chunk] = grid.measure(net.density, ids, chunk)
+    torch.testing.assert_close(sigma[100], sigma[16384])
+    torch.testing.assert_close(sigma[7], sigma[16384])
+    assert (sigma[16384] > 0).any() and (sigma[16384] == 0).any()  # ReLU'd
+    assert torch.equal(grid.measure(lambda x: grid.cell(x).float(), ids, 7), ids.float())
+
+
 def test_see_notes_the_transmittance_each_ray_enters_each_cell_with():
     """A ray along x through 4 cells of 1 (entries at t = 1, 2, 3, 4) with samples at t = 1.5, 2.5, 3.5
     weighing 0.2, 0.5, 0.1: it enters them with T = 1, 0.8, 0.3 and 1 - 0.8 = 0.2; a second ray, with no
@@ -626,6 +655,7 @@ def test_see_notes_the_transmittance_each_ray_enters_each_cell_with():
     row = lambda j: grid.seen.view(4, 4, 4)[:, j, 2]  # noqa: E731
     torch.testing.assert_close(row(2), torch.tensor([1.0, 0.8, 0.3, 0.2]))
     assert grid.seen.count_nonzero() == 4
+    grid.seen.view(4, 4, 4)[1, 1, 2] = 0.4  # a record decayed: the ray with T = 1 renews it
     grid.see(cells[1:])
     assert row(1).tolist() == [1.0] * 4 and grid.seen.count_nonzero() == 8
     grid.see(cells[:1], t[:1], z_vals=torch.tensor([[1.5, 2.5, 3.5]]), weights=torch.ones(1, 3))

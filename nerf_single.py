@@ -13,6 +13,7 @@ import argparse
 import collections
 import contextlib
 import copy
+import gc
 import inspect
 import json
 import math
@@ -1451,7 +1452,8 @@ def main(argv=None):
         traceback.print_exc()  # a bug: its traceback, and a code of its own
         return BUG
     finally:
-        if joins:
+        if joins:  # runs held in reference cycles go now, while the group lives: gloo's threads abort at exit
+            gc.collect()
             dist.destroy_process_group()
 
 

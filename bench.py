@@ -7,6 +7,7 @@ budget on the same scene and resolution, then measured and compared.
     python bench.py --processes --out bench/processes                           # 1 process against 2
     python bench.py --device cuda --res 400 --configs paper-uniform,paper-occupancy --budget 600
     python bench.py --configs occupancy-bf16 --set lr=2e-3 --no_test --out bench/choose   # a variant
+    python bench.py --gpu_check --out bench/gpu     # on an NVIDIA GPU: the whole program, in under 10 minutes
 
 Each configuration is a plain `nerf_single.py train` in its own process, scoring the views
 of --holdout during training (val, where settings are chosen; test for a run that only
@@ -18,6 +19,11 @@ all of them alike. A second process measures the peak memory of a training step 
 from the final checkpoint. Writes bench.json, bench.md and
 psnr_vs_time.png (the plot needs matplotlib, an optional dependency of this script alone)
 into --out. On CUDA and MPS the training clock is read after synchronising the device.
+
+--gpu_check runs the whole program on a GPU (gpu_check): lego at 400x400, both samplers with the
+paper's network for --budget seconds each (150 unless given), eval, render and mesh.py on the
+occupancy run, and 2 processes under torchrun where there are 2 GPUs; one gpu_check.json of rays/s,
+s/image, test PSNR and peak memory.
 """
 
 import argparse
@@ -52,8 +58,8 @@ CONFIGS = {  # name: Config overrides; every run also gets the scene, resolution
         }  # fmt: skip
         for name in ("cpu", "capture-cpu")
     },
-    "paper-uniform": dict(sampler="uniform", precision="bf16"),  # python nerf_single.py, with the paper's sampler
-    "paper-occupancy": dict(sampler="occupancy", precision="bf16"),  # python nerf_single.py
+    "paper-uniform": dict(sampler="uniform"),  # python nerf_single.py, with the paper's sampler
+    "paper-occupancy": dict(sampler="occupancy"),  # python nerf_single.py
 }
 # a capture in each of its spaces: capture-cpu leaves it to the scene (contracted, unless it faces forward)
 CONFIGS.update({f"capture-cpu-{space}": dict(CONFIGS["capture-cpu"], scene_space=space) for space in ("box", "ndc")})
@@ -410,6 +416,46 @@ def processes(args):
     print("\n".join(lines))
 
 
+def gpu_check(args):
+    """The whole program on a GPU, each step timed: both samplers' runs (run_configs: rays/s, test PSNR, s/image,
+    a step's peak memory), a video and a mesh of the occupancy run, a 2-process run under torchrun (2 GPUs or
+    more); gpu_check.json in --out."""
+    import torch
+
+    device = torch.device(args.device)
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else device.type
+    report = {"device": name, "torch": torch.__version__, "scene_dir": args.scene_dir, "res": args.res}
+    report["budget_s"] = args.budget
+    configs = {name: {**CONFIGS[name], **args.extra} for name in ("paper-uniform", "paper-occupancy")}
+    report["configs"] = run_configs(configs, args)
+    ckpt = os.path.join(args.out, "paper-occupancy", "latest.pt")
+    t0 = time.perf_counter()
+    ns.run_render(ckpt, n_frames=GPU_FRAMES)
+    report["render_s_per_frame"] = (time.perf_counter() - t0) / GPU_FRAMES
+    mesh = [sys.executable, os.path.join(HERE, "mesh.py"), "--checkpoint", ckpt, "--res", "256"]
+    t0 = time.perf_counter()
+    done = subprocess.run(mesh, capture_output=True, text=True)
+    report["mesh"] = {"seconds": time.perf_counter() - t0, "exit": done.returncode, "said": done.stdout.strip()}
+    if device.type == "cuda" and torch.cuda.device_count() >= 2:
+        settings = {**run_settings("torchrun-2", configs["paper-occupancy"], args), "time_budget": args.budget / 2}
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
+        subprocess.run([*cmd, os.path.join(HERE, "nerf_single.py"), "train", *flags(settings)], check=True)
+        last = [json.loads(line) for line in open(os.path.join(args.out, "torchrun-2", "metrics.jsonl"))]
+        train = [r for r in last if "loss" in r][-1]
+        report["torchrun_2_rays_per_s"] = train["iter"] * settings.get("batch_rays", 4096) / train["time"]
+    with open(os.path.join(args.out, "gpu_check.json"), "w") as f:
+        json.dump(report, f, indent=1)
+    for name, r in report["configs"].items():
+        print(f"{name}: {r['rays_per_s']:.0f} rays/s, test {r['test_psnr']:.2f} dB, {r['render_s_per_image']:.2f} "
+              f"s/image, step memory {r['peak_step_mem_mib_4096']:.0f} MiB")  # fmt: skip
+    print(f"render {report['render_s_per_frame']:.2f} s/frame; mesh {report['mesh']['seconds']:.1f} s "
+          f"(exit {report['mesh']['exit']}); {os.path.join(args.out, 'gpu_check.json')}")  # fmt: skip
+    return report
+
+
+GPU_FRAMES = 8  # --gpu_check: the video's frames
+
+
 def report_row(name, r, base):
     """One configuration's row of bench.md, its ratios to the first configuration's."""
     o = {**ns.asdict(ns.Config()), **r["overrides"]}
@@ -497,13 +543,15 @@ def plot(path, title, series, xlabel, ylabel, log=False):
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scene_dir", default="data/nerf_synthetic/lego")
-    p.add_argument("--res", type=int, default=100)
-    p.add_argument("--budget", type=float, default=600.0, help="seconds of training per configuration")
+    p.add_argument("--res", type=int, help="image width (100; --gpu_check: 400)")
+    p.add_argument("--budget", type=float, help="seconds of training per configuration (600; --gpu_check: 150)")
     p.add_argument("--every", type=int, default=250, help="iterations between held-out scores during training")
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--device", help="cpu unless given (--gpu_check: cuda)")
     p.add_argument("--out", default="bench")
     p.add_argument("--configs", default=",".join(DEFAULT), help="comma-separated, from " + ",".join(CONFIGS))
-    p.add_argument("--holdout", default="val", choices=("val", "test"), help="the views scored during training")
+    p.add_argument(
+        "--holdout", choices=("val", "test"), help="the views scored during training (val; --gpu_check: test)"
+    )
     p.add_argument("--no_test", action="store_true", help="leave out the final test scores (while choosing)")
     p.add_argument(
         "--marks", type=float, nargs="*", default=[], help="training seconds at which to score the test views"
@@ -523,10 +571,16 @@ def main():
     )
     p.add_argument("--growth", action="store_true", help="cost against resolution and width instead")
     p.add_argument("--processes", action="store_true", help="1 process x 2 threads against 2 x 1 instead")
+    p.add_argument("--gpu_check", action="store_true", help="the whole program on a GPU, lego at 400x400 (gpu_check)")
     p.add_argument("--iters", type=int, default=300, help="--processes: iterations of each run")
     p.add_argument("--probe", help=argparse.SUPPRESS)
     p.add_argument("--probe_cost", nargs=4, help=argparse.SUPPRESS)
     args = p.parse_args()
+    check = args.gpu_check  # its own defaults: lego at 400x400 on CUDA, a few minutes a sampler, reported on test
+    args.budget = args.budget or (150.0 if check else 600.0)
+    args.res = args.res or (400 if check else 100)
+    args.device = args.device or ("cuda" if check else "cpu")
+    args.holdout = args.holdout or ("test" if check else "val")
     if args.probe:
         print(probe_memory(args.probe))
         return
@@ -535,23 +589,25 @@ def main():
         print(json.dumps(probe_cost(int(res), int(W), sampler, grid_from, args.scene_dir, args.device)))
         return
     os.makedirs(args.out, exist_ok=True)
-    if args.growth:
-        return growth(args)
-    if args.processes:
-        return processes(args)
-    names = args.configs.split(",")
-    unknown = [n for n in names if n not in CONFIGS]
-    if unknown:
-        p.error(f"unknown configs {unknown}: choose from {list(CONFIGS)}")
     types = {f.name: f.type for f in ns.fields(ns.Config)}
     try:
-        extra = {
+        args.extra = {
             k: ns.bool_value(v) if types[k] is bool else types[k](v) for k, v in (s.split("=", 1) for s in args.set)
         }
     except (KeyError, ValueError) as e:
         p.error(f"--set takes FIELD=VALUE with a Config field: {e}")
-    suffix = "".join(f"+{k}={v}" for k, v in extra.items())
-    results = run_configs({name + suffix: {**CONFIGS[name], **extra} for name in names}, args)
+    if args.growth:
+        return growth(args)
+    if args.processes:
+        return processes(args)
+    if args.gpu_check:
+        return gpu_check(args)
+    names = args.configs.split(",")
+    unknown = [n for n in names if n not in CONFIGS]
+    if unknown:
+        p.error(f"unknown configs {unknown}: choose from {list(CONFIGS)}")
+    suffix = "".join(f"+{k}={v}" for k, v in args.extra.items())
+    results = run_configs({name + suffix: {**CONFIGS[name], **args.extra} for name in names}, args)
     if not args.no_test and len(results) > 1:
         render_in_turn(results, args)
     write_report(results, args)

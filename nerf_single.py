@@ -13,6 +13,7 @@ import argparse
 import collections
 import contextlib
 import copy
+import functools
 import gc
 import inspect
 import json
@@ -88,7 +89,7 @@ class Config:
     collapse_check: int = 2000  # warn if the train PSNR is still at the background-only level here
     # device and precision
     device: str = "auto"  # auto (cuda, then mps, then cpu) | cuda | mps | cpu
-    precision: str = "auto"  # the MLP's autocast: auto (fp16 on cuda, else bf16) | fp32 | bf16 | fp16
+    precision: str = "auto"  # the MLP's autocast: auto (fp16 on cuda, bf16 on mps or a native-bf16 CPU) | fp32 | bf16
     seed: int = 0  # seed of the initialisation and of the ray sampling
     chunk: int = 8192  # rays per forward pass when rendering whole images
     # run: files go to out_dir/run_name
@@ -113,11 +114,11 @@ PRESETS = {
     # lego at 100x100 for 10 minutes on a 2-core CPU: the benchmark's best, chosen on val (docs/results.md)
     "cpu": dict(res=100, W=128, W_coarse=64, N_coarse=12, N_fine=24, batch_rays=512, lr=4e-3, lr_decay=12,
                 warmup_iters=30, precrop_iters=100, time_budget=600.0, n_iters=10**7, i_print=250, i_test=10**7,
-                i_save=2000, i_video=10**7, device="cpu", precision="bf16"),
+                i_save=2000, i_video=10**7, device="cpu", precision="auto"),
     # the built-in scene at 64x64 on a CPU in about a minute: the whole loop, from nothing to a test score
     "demo": dict(scene_dir="builtin", holdout="test", res=64, W=64, D=4, skip=1, N_coarse=16, N_fine=32,
                  batch_rays=1024, lr=2e-3, warmup_iters=50, precrop_iters=0, occ_warmup=100, occ_res=64, n_iters=1500,
-                 i_print=250, i_test=10**7, i_save=500, i_video=10**7, device="cpu", precision="bf16"),
+                 i_print=250, i_test=10**7, i_save=500, i_video=10**7, device="cpu", precision="auto"),
 }
 # a capture (--scene_dir) 240 px wide for 10 CPU minutes: cpu's network, the uniform sampler, no crops (chosen on val)
 PRESETS["capture-cpu"] = dict(PRESETS["cpu"], res=240, precrop_iters=0, sampler="uniform")
@@ -186,11 +187,44 @@ def pick_device(name):
 
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 PRECISION_NAMES = {dtype: name for name, dtype in PRECISIONS.items()}
+BF16_GAIN = 1.25  # auto trains a CPU in bf16 only where its products run at least this much faster than in fp32
 
 
-def pick_precision(name, device):
-    """The MLP's autocast dtype (None: fp32); encoding, rendering, sampling and the loss stay fp32."""
-    return PRECISIONS[("fp16" if device.type == "cuda" else "bf16") if name == "auto" else name]
+def pick_precision(name, device, width=256):
+    """The MLP's autocast dtype (None: fp32), and why; encoding, rendering, sampling and the loss stay fp32.
+    auto: fp16 on CUDA (with the GradScaler), bf16 on MPS, and on a CPU bf16 only where it is native (AVX-512
+    BF16, AMX, Arm's BF16): elsewhere it is emulated, several times slower than fp32. Native where PyTorch reads
+    it in the CPU's flags (x86) or where bf16 measures faster (bf16_speedup: any CPU, whatever it reports)."""
+    if name != "auto":
+        return PRECISIONS[name], "as asked"
+    if device.type in ("cuda", "mps"):
+        return (torch.float16 if device.type == "cuda" else torch.bfloat16), f"auto on {device.type}"
+    native, gain = native_bf16(), bf16_speedup(width)
+    faster = f"{gain:.1f}x faster" if gain >= 1 else f"{1 / gain:.1f}x slower"
+    why = f"auto: bf16 measured {faster} than fp32 on this CPU{', which has native bf16' if native else ''}"
+    return (torch.bfloat16 if native or gain >= BF16_GAIN else None), why
+
+
+def native_bf16():  # AVX-512 BF16 or AMX, as PyTorch reads an x86 CPU's flags (its private helpers, where it has them)
+    return any(getattr(torch.cpu, f, lambda: False)() for f in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"))
+
+
+@functools.lru_cache
+def bf16_speedup(width, points=1024, clock=time.perf_counter):
+    """fp32's time over bf16 autocast's for one of the MLP's layers (width x width, forward and backward) on
+    `points` points, this CPU's threads, best of 2 after a warm-up: tens of milliseconds, once a process."""
+    g = torch.Generator().manual_seed(0)  # the run's own random state is not touched
+    x, w = torch.randn(points, width, generator=g), torch.randn(width, width, generator=g).requires_grad_()
+    best = {}
+    for dtype in (None, torch.bfloat16):
+        times = []
+        for _ in range(3):
+            t0 = clock()
+            with torch.autocast("cpu", dtype=dtype or torch.float32, enabled=dtype is not None):
+                F.linear(x, w).float().sum().backward()
+            times.append(clock() - t0)
+        best[dtype] = min(times[1:])
+    return best[None] / best[torch.bfloat16]
 
 
 def autocast(device, dtype):
@@ -822,8 +856,9 @@ def psnr(img, gt):
 
 def ssim(img, gt):
     """SSIM (Wang et al., 2004): 11x11 Gaussian window, sigma 1.5 (smaller if the image is), K1 =
-    0.01, K2 = 0.03. In float64: the variances are differences of nearly equal moments."""
-    x, y = (t.double().permute(2, 0, 1)[:, None] for t in (img, gt))  # [3, 1, H, W]
+    0.01, K2 = 0.03. In float64 on the CPU (MPS has no float64): the variances are differences of nearly
+    equal moments."""
+    x, y = (t.detach().to("cpu", torch.float64).permute(2, 0, 1)[:, None] for t in (img, gt))  # [3, 1, H, W]
     size = min(11, *(n - 1 + n % 2 for n in x.shape[-2:]))
     g = torch.exp(-((torch.arange(size, dtype=torch.float64) - size // 2) ** 2) / (2 * 1.5**2))
     win = (g[:, None] * g[None, :] / g.sum() ** 2)[None, None]
@@ -929,7 +964,8 @@ def restore(path, overrides=None):
             grid.load_state_dict(ckpt["grid"])
     except (KeyError, TypeError, ValueError) as e:
         raise UserError(f"{path} holds no occupancy grid that fits its config ({e})") from None
-    return Restored(cfg, model.to(device), grid, ckpt["iter"], device, pick_precision(cfg.precision, device))
+    dtype = pick_precision(cfg.precision, device, cfg.W)[0]
+    return Restored(cfg, model.to(device), grid, ckpt["iter"], device, dtype)
 
 
 def to_uint8(img):
@@ -1004,13 +1040,18 @@ class Run:
         if cfg.batch_rays % world:  # the batch of all processes together
             raise UserError(f"batch_rays must divide by the {world} processes, got {cfg.batch_rays}")
         self.device = pick_device(cfg.device)
-        self.dtype = pick_precision(cfg.precision, self.device)
+        self.dtype, self.precision = pick_precision(cfg.precision, self.device, cfg.W)
+        if world > 1 and agree([self.dtype is None], self.device)[0] and self.dtype is not None:  # one for all
+            self.dtype, self.precision = None, "auto: another process measured bf16 slower"
         cfg, self.scene = scenes.resolve(cfg)
         views = scenes.load_views(cfg, "train")
         self.cfg = cfg = replace(cfg, res=views.camera.width)  # what the scene decided goes into the checkpoints
         # the training images held once, in half precision; rays made per batch, not cached per pixel
         images, alphas = (x.to(self.device, torch.float16) for x in (views.images, views.alphas))
-        self.train_views = views._replace(images=images, alphas=alphas, poses=views.poses.to(self.device))
+        cam = views.camera  # each view's intrinsics and lens, indexed by the batch's views on the device
+        per_view = {k: getattr(cam, k) for k in ("focal", "center", "dist") if getattr(cam, k) is not None}
+        poses, camera = views.poses.to(self.device), cam._replace(**{k: v.to(self.device) for k, v in per_view.items()})
+        self.train_views = views._replace(images=images, alphas=alphas, poses=poses, camera=camera, depths=None)
         self.random_bkgd = cfg.random_bkgd and bool((views.alphas < 1).any())  # a photograph's background is its own
         self.holdout_views = scenes.load_views(cfg, cfg.holdout, skip=cfg.testskip)
         torch.manual_seed(cfg.seed)
@@ -1307,7 +1348,8 @@ def train(cfg, resume=None):
     with stop_signals(stop), bar:
         with phase(run, "writing the log"):
             held = f"{len(views.poses)} train views {camera.width}x{camera.height} | {len(run.holdout_views.poses)}"
-            log(f"mini-NeRF | {run.device.type} {PRECISION_NAMES[run.dtype]} | {cfg.sampler} sampler | {held} "
+            precision = f"{PRECISION_NAMES[run.dtype]} ({run.precision})"
+            log(f"mini-NeRF | {run.device.type} {precision} | {cfg.sampler} sampler | {held} "
                 f"{cfg.holdout} views | run dir {run.dir}")  # fmt: skip
             log(f"scene: {run.scene}; near {cfg.near:g}, far {cfg.far:g}")
         for i in bar:

@@ -363,18 +363,19 @@ def surface_distance(p):
 
 @pytest.fixture(scope="module")
 def trained_mesh(tmp_path_factory):
-    """The built-in scene at 32 px after 800 iterations with the occupancy sampler, on white (about 30 s; on random
-    backgrounds 89.9% of its vertices lay within 1.5 cells of the shapes, against 91.3%: below the test's 90%), its mesh
-    at MESH_RES: the scene, vertices, faces, colours and the mesh's cell."""
+    """The built-in scene at 32 px after 800 iterations with the occupancy sampler, 16 + 16 samples, in fp32, on white
+    (94.4% of its vertices within 1.5 cells of the shapes; on random backgrounds, in bf16 and at 16 + 32 samples,
+    89.9% against 91.3%: below the test's 90%), its mesh at MESH_RES: the scene, vertices, faces, colours and the
+    mesh's cell."""
     import nerf_single as ns
     from data.builtin import prepare as builtin
 
     root = tmp_path_factory.mktemp("mesh")
     scene = builtin.write_scene(str(root / "scene"), 32, splits={"train": 40, "val": 1, "test": 1})
     cfg = ns.Config(scene_dir=scene, out_dir=str(root), run_name="run", res=32, W=64, D=4, skip=1, N_coarse=16,
-                    N_fine=32, batch_rays=512, lr=5e-3, warmup_iters=30, precrop_iters=0, occ_warmup=100,
+                    N_fine=16, batch_rays=512, lr=5e-3, warmup_iters=30, precrop_iters=0, occ_warmup=100,
                     occ_res=64, n_iters=800, i_print=800, i_test=10**6, i_video=10**6, i_save=800, device="cpu",
-                    precision="bf16", ema_decay=0.99, random_bkgd=False)  # fmt: skip
+                    precision="fp32", ema_decay=0.99, random_bkgd=False)  # fmt: skip
     ns.train(cfg)
     r = ns.restore(str(root / "run" / "latest.pt"))
     verts, faces, colors, _ = mesh.checkpoint_mesh(r, MESH_RES, LEVEL, 1 << 15)

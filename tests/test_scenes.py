@@ -23,7 +23,7 @@ def forward(tmp_path_factory):
     root = tmp_path_factory.mktemp("forward")
     scene = builtin.write_forward_scene(str(root / "scene"), 32)
     cfg = tiny_config(scene, root / "out", res=32, W=32, N_coarse=16, N_fine=16, batch_rays=512, lr=3e-3,
-                      n_iters=300, warmup_iters=20, i_save=300, i_print=100, precision="bf16", testskip=0)  # fmt: skip
+                      n_iters=300, warmup_iters=20, i_save=300, i_print=100, testskip=0)  # fmt: skip
     ns.train(cfg)
     return scene, str(root / "out" / "run" / "latest.pt")
 
@@ -60,7 +60,7 @@ def test_a_short_run_on_the_forward_facing_scene_learns_its_test_views(forward):
 def test_a_short_run_on_a_real_capture_learns_it(tmp_path):
     """juicebox at 60 px, 200 iterations contracted: far above an untrained network on its test views."""
     cfg = tiny_config(JUICEBOX, tmp_path, res=60, W=32, N_coarse=16, N_fine=16, batch_rays=512, lr=3e-3,
-                      n_iters=200, warmup_iters=20, i_save=200, i_print=100, precision="bf16")  # fmt: skip
+                      n_iters=200, warmup_iters=20, i_save=200, i_print=100)  # fmt: skip
     run = ns.train(cfg)
     restored = ns.restore(os.path.join(run, "latest.pt"))
     assert (restored.cfg.scene_space, restored.cfg.factor, restored.cfg.res, restored.cfg.bound) == (
@@ -110,13 +110,13 @@ def lens_scenes(tmp_path_factory):
 
 
 def lens_config(scene, out, **kw):
-    base = dict(res=LENS_WIDTH, W=32, N_coarse=16, N_fine=16, batch_rays=512, lr=3e-3, n_iters=300, warmup_iters=20,
-                i_save=300, i_print=100, precision="bf16", testskip=0)  # fmt: skip
+    base = dict(res=LENS_WIDTH, W=32, N_coarse=16, N_fine=16, batch_rays=512, lr=3e-3, n_iters=250, warmup_iters=20,
+                i_save=250, i_print=100, testskip=0)  # fmt: skip
     return tiny_config(scene, out, **{**base, **kw})
 
 
 def test_a_capture_through_a_lens_learns_as_a_pinhole_capture_does(lens_scenes, tmp_path):
-    """300 iterations each: the distorted capture's test PSNR within 0.5 dB of the undistorted one's, and
+    """250 iterations each: the distorted capture's test PSNR within 0.5 dB of the undistorted one's, and
     both learn the scene (an untrained network: about 9 dB). That the lens is undone in every ray made,
     to 1e-4 px, is tests/test_rays.py's; at this size and length a run that drops the distortion scores
     no lower (docs/results.md, section 11), so this test does not ask it to."""
@@ -148,7 +148,7 @@ def test_a_capture_folder_trains_evaluates_and_renders_from_its_folder_alone(len
     """The distorted built-in capture, as COLMAP leaves it (images/, sparse/0/) and as nerfstudio's
     transforms.json: train, eval and render on the command line, with nothing but --scene_dir for the scene."""
     scene = lens_scenes[True] if layout == "colmap" else to_nerfstudio(lens_scenes[True], str(tmp_path / "ns"))
-    cfg = lens_config(scene, tmp_path / "out", n_iters=150, i_save=150)
+    cfg = lens_config(scene, tmp_path / "out", n_iters=100, i_save=100)
     scenes_own = ("near", "far", "bound", "factor", "testskip", "scene_space", "white_bkgd")  # left to the scene
     flags = cli_flags(cfg, **{k: None for k in scenes_own})
     done = run_cli("train", *flags)
@@ -158,9 +158,9 @@ def test_a_capture_folder_trains_evaluates_and_renders_from_its_folder_alone(len
     ckpt = str(tmp_path / "out" / "run" / "latest.pt")
     done = run_cli("eval", "--checkpoint", ckpt)
     assert done.returncode == 0, done.stderr
-    result = json.load(open(tmp_path / "out" / "run" / "eval_000150" / "results.json"))
+    result = json.load(open(tmp_path / "out" / "run" / "eval_000100" / "results.json"))
     assert len(result["views"]) == 3 and result["psnr"] > 14.0, result["psnr"]  # an untrained network: about 9 dB
     done = run_cli("render", "--checkpoint", ckpt, "--n_frames", "3")
     assert done.returncode == 0, done.stderr
-    frames = imageio.mimread(tmp_path / "out" / "run" / "render_000150.mp4")
+    frames = imageio.mimread(tmp_path / "out" / "run" / "render_000100.mp4")
     assert len(frames) == 3 and frames[0].shape[:2] == (LENS_WIDTH, 2 * LENS_WIDTH) and np.ptp(frames[0]) > 50

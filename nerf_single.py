@@ -115,7 +115,7 @@ PRESETS = {
     "cpu": dict(res=100, W=128, W_coarse=64, N_coarse=12, N_fine=24, batch_rays=512, lr=4e-3, lr_decay=12,
                 warmup_iters=30, precrop_iters=100, time_budget=600.0, n_iters=10**7, i_print=250, i_test=10**7,
                 i_save=2000, i_video=10**7, device="cpu", precision="auto"),
-    # the built-in scene at 64x64 on a CPU in about a minute: the whole loop, from nothing to a test score
+    # the built-in scene at 64x64 on a CPU in a few minutes: the whole loop, from nothing to a test score
     "demo": dict(scene_dir="builtin", holdout="test", res=64, W=64, D=4, skip=1, N_coarse=16, N_fine=32,
                  batch_rays=1024, lr=2e-3, warmup_iters=50, precrop_iters=0, occ_warmup=100, occ_res=64, n_iters=1500,
                  i_print=250, i_test=10**7, i_save=500, i_video=10**7, device="cpu", precision="auto"),

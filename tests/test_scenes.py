@@ -19,11 +19,11 @@ from data.builtin import prepare as builtin
 
 @pytest.fixture(scope="module")
 def forward(tmp_path_factory):
-    """The built-in forward-facing scene in the LLFF layout, 32 px wide, and a run of 300 iterations on it."""
+    """The built-in forward-facing scene in the LLFF layout, 32 px wide, and a run of 200 iterations on it."""
     root = tmp_path_factory.mktemp("forward")
     scene = builtin.write_forward_scene(str(root / "scene"), 32)
     cfg = tiny_config(scene, root / "out", res=32, W=32, N_coarse=16, N_fine=16, batch_rays=512, lr=3e-3,
-                      n_iters=300, warmup_iters=20, i_save=300, i_print=100, testskip=0)  # fmt: skip
+                      n_iters=200, warmup_iters=20, i_save=200, i_print=100, testskip=0)  # fmt: skip
     ns.train(cfg)
     return scene, str(root / "out" / "run" / "latest.pt")
 
@@ -45,7 +45,7 @@ def test_a_forward_facing_capture_takes_ndc_and_one_that_walks_around_a_box(forw
 
 
 def test_a_short_run_on_the_forward_facing_scene_learns_its_test_views(forward):
-    """300 iterations in NDC reach 18 dB on the 3 test views (an untrained network: about 9 dB)."""
+    """200 iterations in NDC reach 18 dB on the 3 test views (19.1 measured; an untrained network: 11.3 dB)."""
     _, ckpt = forward
     r = ns.run_eval(ckpt)
     restored = ns.restore(ckpt)

@@ -297,8 +297,10 @@ def checkpoint_mesh(r, res, threshold, chunk):
     else:
         lo, hi = torch.full((3,), -bound, device=device), torch.full((3,), bound, device=device)
         inside = lambda p: (p.abs() <= bound).all(-1)
-    if r.cfg.scene_space == "contract":
-        lo, hi = lo.clamp(min=-bound / 2), hi.clamp(max=bound / 2)
+    if r.cfg.scene_space == "contract":  # the ball of radius bound / 2, whose cube the box is clamped to
+        lo, hi = lo.clamp(-bound / 2, bound / 2), hi.clamp(-bound / 2, bound / 2)
+        if not (lo < hi).all():
+            raise MeshError(f"no occupied cell lies within radius {bound / 2:g}, the world as it is: nothing to mesh")
     if r.cfg.scene_space == "ndc":  # up to the scene's farthest depth bound: z' = 1 there would be infinitely far
         _, bounds = scenes.cameras(scenes.scene_folder(r.cfg), r.cfg.factor)
         hi[2] = min(hi[2].item(), 1.0 - 2.0 / float(bounds.max()))

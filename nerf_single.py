@@ -341,8 +341,10 @@ SIGMA_MAX = 1e10  # sigma beyond this is opaque anyway; the cap keeps sigma*delt
 
 
 def intervals(z_vals, rays_d, end=None):
-    """delta_i = (t_{i+1} - t_i) |d|; the last reaches `end` [R, 1], or infinity (the sentinel is not scaled)."""
-    norm = rays_d.to(torch.promote_types(rays_d.dtype, z_vals.dtype)).norm(dim=-1, keepdim=True)
+    """delta_i = (t_{i+1} - t_i) |d|; the last reaches `end` [R, 1], or infinity (the sentinel is not scaled).
+    At least fp32: the sentinel overflows fp16."""
+    dtype = torch.promote_types(torch.promote_types(rays_d.dtype, z_vals.dtype), torch.float32)
+    norm, z_vals = rays_d.to(dtype).norm(dim=-1, keepdim=True), z_vals.to(dtype)
     delta = (z_vals[..., 1:] - z_vals[..., :-1]).clamp(min=0.0) * norm
     last = torch.full_like(delta[..., :1], DELTA_INF) if end is None else (end - z_vals[..., -1:]).clamp(min=0.0) * norm
     return torch.cat([delta, last], -1)

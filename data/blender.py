@@ -241,16 +241,9 @@ def spherify_capture(poses, path):
     at, as llff.spherify puts an LLFF capture (which also scales its depth bounds: a capture in
     transforms.json has none, so ones stand in for them)."""
     try:
-        with np.errstate(all="ignore"):
-            out = llff.spherify(poses, np.ones((len(poses), 2)))[0]
-    except np.linalg.LinAlgError:
-        out = None
-    if out is None or not np.isfinite(out).all():
-        raise DataError(
-            f"{path}: the {len(poses)} cameras' optical axes are parallel or the cameras coincide: "
-            f"there is no point they look around to centre the capture on"
-        )
-    return out
+        return llff.spherify(poses, np.ones((len(poses), 2)))[0]
+    except DataError as e:
+        raise DataError(f"{path}: {e}") from None
 
 
 def capture_poses(scene_dir):

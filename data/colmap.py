@@ -688,10 +688,9 @@ def cameras(scene_dir, spherical=False):
     scene = read(scene_dir)
     try:
         poses, bounds, scale, c2w_avg = llff.normalise(scene["poses"], scene["bounds"])
+        poses, bounds = llff.spherify(poses, bounds) if spherical else (poses, bounds)
     except DataError as e:
         raise DataError(f"{model_files(scene['model'])[1]}: {e}") from None
-    if spherical:
-        poses, bounds = llff.spherify(poses, bounds)
     k, sizes = scene["intrinsics"], scene["sizes"]
     ndc = np.median(2.0 * k[:, :2] / sizes[:, ::-1], axis=0)
     return {

@@ -109,8 +109,15 @@ def spherify(poses, bounds):
     poses, bounds = np.array(poses, dtype=np.float64), np.array(bounds, dtype=np.float64)
     d, o = poses[:, :3, 2], poses[:, :3, 3]
     A = np.eye(3) - d[:, :, None] * d[:, None, :]  # projects onto the plane across each axis
-    centre = np.linalg.solve(A.mean(0), (A @ o[:, :, None]).mean(0))[:, 0]
-    z = _unit((o - centre).mean(0))
+    parallel = np.linalg.cond(A.mean(0)) > 1e10  # A's mean singular: no point lies nearest every axis
+    with np.errstate(all="ignore"):  # cameras that coincide: no direction from the centre to them
+        centre = None if parallel else np.linalg.solve(A.mean(0), (A @ o[:, :, None]).mean(0))[:, 0]
+        z = None if parallel else _unit((o - centre).mean(0))
+    if parallel or not np.isfinite(z).all():
+        raise DataError(
+            f"the {len(poses)} cameras' optical axes are parallel or the cameras coincide: there is no point they "
+            f"look around to centre the capture on (a capture that faces one way: --scene_space ndc or auto)"
+        )
     x = _unit(np.cross([0.1, 0.2, 0.3], z))
     frame = np.eye(4)
     frame[:3, :3], frame[:3, 3] = np.stack([x, np.cross(z, x), z], 1), centre
@@ -293,8 +300,10 @@ def cameras(scene_dir, factor=0, spherical=False):
         poses, bounds, scale, c2w_avg = normalise(to_opengl(arr), arr[:, 15:])
     except DataError as e:
         raise DataError(f"{path}: {e}") from None
-    if spherical:
-        poses, bounds = spherify(poses, bounds)
+    try:
+        poses, bounds = spherify(poses, bounds) if spherical else (poses, bounds)
+    except DataError as e:
+        raise DataError(f"{path}: {e}") from None
     h, w, f = arr[0, 4:15:5]
     return {
         "poses": poses,

@@ -154,6 +154,12 @@ def resolve(cfg):
     decides), and the line that says so."""
     found = settings(scene_folder(cfg), cfg.factor, cfg.scene_space, cfg.res)
     mine = {k: getattr(cfg, k) or v for k, v in found.items() if k in ("factor", "near", "far", "bound", "testskip")}
+    if not mine["near"] < mine["far"]:  # one of them given, the other the scene's
+        whose = {k: "given" if getattr(cfg, k) else "the scene's" for k in ("near", "far")}
+        raise DataError(
+            f"near {mine['near']:g} ({whose['near']}) is not below far {mine['far']:g} ({whose['far']}): every sample "
+            f"would lie on an empty interval; give both, or neither"
+        )
     white_bkgd = cfg.white_bkgd if found["white_bkgd"] is None else found["white_bkgd"]
     return dataclasses.replace(cfg, **mine, scene_space=found["scene_space"], white_bkgd=white_bkgd), found["says"]
 

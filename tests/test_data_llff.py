@@ -14,6 +14,7 @@ import pytest
 
 from conftest import JUICEBOX, needs_juicebox
 from data import DataError, llff
+from data import scenes as scene_settings
 from data.builtin import prepare
 
 W, H, N, SEED = 32, 24, 24, 3  # non-square, so that fx and fy scale each by its own axis
@@ -291,6 +292,18 @@ BAD_ROWS = {  # what is wrong: how to make it so
     "sheared rotation": lambda r: rows_with(r, lambda m, r: m.__setitem__((0, 0, 1), m[0, 0, 1] + 0.01)),
     "mirrored camera": lambda r: rows_with(r, lambda m, r: m.__setitem__((2, slice(None), 0), -m[2, :, 0])),
 }
+
+
+def test_cameras_with_parallel_axes_forced_into_a_box_are_an_error_naming_the_file(tmp_path):
+    """A capture whose cameras all look one way has no point they look around: put in a box or contracted (its own
+    choice is NDC), it is one DataError naming poses_bounds.npy, not numpy's LinAlgError or a centre far away."""
+    rows = write_llff(str(tmp_path), n=4)
+    same = rows_with(rows, lambda m, r: m.__setitem__((slice(None), slice(None), slice(0, 3)), m[0, :, :3]))
+    np.save(tmp_path / "poses_bounds.npy", same)
+    assert scene_settings.settings(str(tmp_path))["scene_space"] == "ndc"
+    for space in ("box", "contract"):
+        with pytest.raises(DataError, match=r"poses_bounds.npy: the 4 cameras' optical axes are parallel"):
+            scene_settings.settings(str(tmp_path), space=space)
 
 
 @pytest.mark.parametrize("what", list(BAD_ROWS))

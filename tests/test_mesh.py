@@ -345,6 +345,21 @@ def test_a_contracted_scene_is_meshed_in_the_world_within_the_ball():
     assert (colors - (1 - n) / 2).abs().max() < 0.05
 
 
+def test_a_contracted_scene_occupied_only_beyond_the_ball_is_an_error_not_an_inverted_box():
+    """A grid whose occupied cells all lie beyond radius bound / 2 (in the shell: the world contracted): the box,
+    clamped to the ball, would be empty (its low corner above its high one); one MeshError says so."""
+    import nerf_single as ns
+
+    cfg = ns.Config(scene_space="contract", bound=2.0, near=0.05, far=100.0, sampler="occupancy", occ_res=16)
+    grid = ns.OccupancyGrid(cfg.bound, cfg.occ_res, "cpu", ball=True)
+    centres = (torch.cartesian_prod(*[torch.arange(16.0)] * 3) + 0.5) * (2 * cfg.bound / 16) - cfg.bound
+    grid.occupied = (centres > cfg.bound / 2).all(-1)  # the shell's corner beyond x, y, z = 1
+    net = ContractedBalls([(5.0, 5.0, 5.0)], 0.4, cfg.bound / 2)
+    restored = ns.Restored(cfg, {"fine": net}, grid, 1, torch.device("cpu"), None)
+    with pytest.raises(mesh.MeshError, match="no occupied cell lies within radius 1"):
+        mesh.checkpoint_mesh(restored, 16, 50.0, 1 << 14)
+
+
 # ----------------------------------------------------------------------------- a trained scene
 MESH_RES, LEVEL = 48, 5.0  # samples a side over the occupied box; the density of the surface after a short run
 

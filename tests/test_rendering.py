@@ -217,6 +217,14 @@ def test_intervals_end_at_a_given_point_instead_of_infinity():
     assert ns.intervals(z, d)[0, -1] == ns.DELTA_INF
 
 
+def test_intervals_of_half_precision_samples_keep_the_infinite_last_one():
+    """fp16 samples and directions (a caller's autocast): the deltas in fp32, the sentinel 1e10 beyond fp16's 65504."""
+    z, d = torch.tensor([[0.0, 0.5, 1.5]]), torch.tensor([[0.0, 2.0, 0.0]])
+    delta = ns.intervals(z.half(), d.half())
+    assert delta.dtype == torch.float32 and delta[0, -1] == ns.DELTA_INF
+    torch.testing.assert_close(delta[:, :2], torch.tensor([[1.0, 2.0]]))
+
+
 def test_volume_render_skips_the_gaps_between_given_intervals():
     """Two dense samples with empty space between them: rendering them with the intervals
     the occupancy clock gives (the gap left out) equals rendering them side by side."""

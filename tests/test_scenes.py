@@ -44,6 +44,15 @@ def test_a_forward_facing_capture_takes_ndc_and_one_that_walks_around_a_box(forw
         scenes.resolve(ns.Config(scene_dir=blender, scene_space="ndc"))
 
 
+def test_a_near_or_far_that_leaves_no_interval_with_the_scenes_own_is_one_error_line(tmp_path, capsys):
+    """--near 7 on a Blender scene (its far is 6): refused once the scene has said its far, naming whose is whose."""
+    blender = builtin.write_scene(str(tmp_path / "b"), 8, splits={"train": 1, "val": 1, "test": 1})
+    with pytest.raises(DataError, match=r"near 7 \(given\) is not below far 6 \(the scene's\)"):
+        scenes.resolve(ns.Config(scene_dir=blender, near=7.0))
+    assert scenes.resolve(ns.Config(scene_dir=blender, near=5.0))[0].far == 6.0
+    user_error(capsys, ["--scene_dir", blender, "--far", "1.5", "--out_dir", str(tmp_path / "o")], ["far 1.5 (given)"])
+
+
 def test_a_short_run_on_the_forward_facing_scene_learns_its_test_views(forward):
     """200 iterations in NDC reach 18 dB on the 3 test views (19.1 measured; an untrained network: 11.3 dB)."""
     _, ckpt = forward

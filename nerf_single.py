@@ -726,6 +726,19 @@ def scene_rays(rays_o, rays_d, camera, cfg):
     return rays_o, rays_d, viewdirs
 
 
+def ndc_reach(views):
+    """The largest |x'| or |y'| of the views' rays in NDC between the near plane and infinity (t' in [0, 1]): NDC
+    rays are straight, so their ends reach farthest. The mean camera's reach 1 (its image edges); a view turned
+    from it, or moved, sees beyond: the NDC box must hold what the views see, not only the mean camera's cube."""
+    cam, reach = views.camera, 1.0
+    for k in range(len(views.poses)):
+        view = view_camera(cam, k)
+        rays_o, rays_d = get_rays(cam.height, cam.width, view.focal, views.poses[k], view.center, view.dist)
+        o, d = ndc_rays(rays_o.reshape(-1, 3), rays_d.reshape(-1, 3), cam.ndc)
+        reach = max(reach, torch.cat([o, o + d])[:, :2].abs().max().item())
+    return reach
+
+
 def sample_batch(views, n, device, crop_frac=None):
     """n random pixels of the training images (of their central crop_frac, if given): rays, colours, alphas."""
     n_images, height, width = views.images.shape[:3]
@@ -1045,8 +1058,10 @@ class Run:
         self.dtype, self.precision = pick_precision(cfg.precision, self.device, cfg.W)
         if world > 1 and agree([self.dtype is None], self.device)[0] and self.dtype is not None:  # one for all
             self.dtype, self.precision = None, "auto: another process measured bf16 slower"
-        cfg, self.scene = scenes.resolve(cfg)
+        box, (cfg, self.scene) = cfg.bound, scenes.resolve(cfg)
         views = scenes.load_views(cfg, "train")
+        if cfg.scene_space == "ndc" and not box:  # the NDC box out to what the training rays see (ndc_reach)
+            cfg = replace(cfg, bound=ndc_reach(views))
         self.cfg = cfg = replace(cfg, res=views.camera.width)  # what the scene decided goes into the checkpoints
         # the training images held once, in half precision; rays made per batch, not cached per pixel
         images, alphas = (x.to(self.device, torch.float16) for x in (views.images, views.alphas))

@@ -13,9 +13,10 @@ The settings a scene decides (settings), where the user leaves them to it:
   - captures keep their own background (no white), and their held-out views are already 1 in 8. A
     capture faces forward when every view direction lies within FORWARD_ANGLE of their mean; with
     depth bounds (llff, colmap) it then takes NDC (Appendix C): t' in [0, 1] and the grid over the
-    NDC cube [-1, 1]^3. Any other capture is centred on what its cameras look at: the reader's
-    spherify puts the point nearest every optical axis at the origin and the cameras at an RMS
-    radius of 1. Where its depth bounds end within reach of a box +-CAPTURE_BOX (the farthest
+    NDC box that holds every training ray (nerf_single.ndc_reach; the mean camera's cube [-1, 1]^3
+    here, widened where views turned from it see beyond). Any other capture is centred on what its
+    cameras look at: the reader's spherify puts the point nearest every optical axis at the origin
+    and the cameras at an RMS radius of 1. Where its depth bounds end within reach of a box +-CAPTURE_BOX (the farthest
     camera's distance plus the box's half-diagonal), nothing lies beyond it: the box, from 0.9 of
     the nearest bound to the farthest. Otherwise (farther bounds, or none: a photograph always has
     a background) all of space, contracted (nerf_single.contract) beyond radius 1, the cameras'

@@ -44,6 +44,24 @@ def test_a_forward_facing_capture_takes_ndc_and_one_that_walks_around_a_box(forw
         scenes.resolve(ns.Config(scene_dir=blender, scene_space="ndc"))
 
 
+def test_the_ndc_box_holds_every_training_ray_of_the_forward_facing_scene_from_near_to_infinity(forward):
+    """Views turned from the mean camera see beyond the NDC cube +-1 (the built-in scene's reach 1.49 in x', y'):
+    the occupancy sampler's box holds every training ray whole, t' from 0 to 1, so that every pixel's surface lies
+    where it samples (a grid of every cell occupied marches each ray from its near to its far)."""
+    _, ckpt = forward
+    cfg = ns.restore(ckpt).cfg
+    views = scenes.load_views(cfg, "train")
+    grid = ns.OccupancyGrid(cfg.bound, 16, "cpu")
+    for k in range(len(views.poses)):
+        camera = scenes.view_camera(views.camera, k)
+        rays = ns.get_rays(camera.height, camera.width, camera.focal, views.poses[k], camera.center, camera.dist)
+        rays_o, rays_d, viewdirs = ns.scene_rays(*(r.reshape(-1, 3) for r in rays), views.camera, cfg)
+        idx, seg = grid.segments(rays_o, rays_d, viewdirs, cfg.near, cfg.far, see=True)
+        assert torch.equal(idx, torch.arange(len(rays_o)))  # every ray enters the box ...
+        assert (seg.t_knots[:, 0] == 0).all() and (seg.t_knots[:, -1] >= 1 - 1e-6).all()  # ... and leaves it at t' 1
+    assert cfg.scene_space == "ndc" and 1.4 < cfg.bound < 1.6
+
+
 def test_a_near_or_far_that_leaves_no_interval_with_the_scenes_own_is_one_error_line(tmp_path, capsys):
     """--near 7 on a Blender scene (its far is 6): refused once the scene has said its far, naming whose is whose."""
     blender = builtin.write_scene(str(tmp_path / "b"), 8, splits={"train": 1, "val": 1, "test": 1})

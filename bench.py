@@ -423,8 +423,8 @@ def gpu_check(args):
     import torch
 
     device = torch.device(args.device)
-    name = torch.cuda.get_device_name(device) if device.type == "cuda" else device.type
-    report = {"device": name, "torch": torch.__version__, "scene_dir": args.scene_dir, "res": args.res}
+    card = torch.cuda.get_device_name(device) if device.type == "cuda" else device.type
+    report = {"device": card, "torch": torch.__version__, "scene_dir": args.scene_dir, "res": args.res}
     report["budget_s"] = args.budget
     configs = {name: {**CONFIGS[name], **args.extra} for name in ("paper-uniform", "paper-occupancy")}
     report["configs"] = run_configs(configs, args)

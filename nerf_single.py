@@ -1368,7 +1368,7 @@ def train(cfg, resume=None):
             precision = f"{PRECISION_NAMES[run.dtype]} ({run.precision})"
             log(f"mini-NeRF | {run.device.type} {precision} | {cfg.sampler} sampler | {held} "
                 f"{cfg.holdout} views | run dir {run.dir}")  # fmt: skip
-            log(f"scene: {run.scene}; near {cfg.near:g}, far {cfg.far:g}")
+            log(f"scene: {run.scene}; near {cfg.near:g}, far {cfg.far:g}, box +-{cfg.bound:.3g}")
         for i in bar:
             with phase(run, "a training step", f"--batch_rays (now {cfg.batch_rays})", step=True):
                 loss, loss_f, lr = timed_step(run, i)

@@ -1059,7 +1059,7 @@ class Run:
         if world > 1 and agree([self.dtype is None], self.device)[0] and self.dtype is not None:  # one for all
             self.dtype, self.precision = None, "auto: another process measured bf16 slower"
         box, (cfg, self.scene) = cfg.bound, scenes.resolve(cfg)
-        views = scenes.load_views(cfg, "train")
+        views = scenes.load_views(cfg, scenes.train_split(cfg))
         if cfg.scene_space == "ndc" and not box:  # the NDC box out to what the training rays see (ndc_reach)
             cfg = replace(cfg, bound=ndc_reach(views))
         self.cfg = cfg = replace(cfg, res=views.camera.width)  # what the scene decided goes into the checkpoints
@@ -1364,7 +1364,8 @@ def train(cfg, resume=None):
     bar = tqdm(range(run.it, cfg.n_iters), initial=run.it, total=cfg.n_iters, dynamic_ncols=True, disable=quiet)
     with stop_signals(stop), bar:
         with phase(run, "writing the log"):
-            held = f"{len(views.poses)} train views {camera.width}x{camera.height} | {len(run.holdout_views.poses)}"
+            trained = f"{len(views.poses)} {scenes.train_split(cfg)} views {camera.width}x{camera.height}"
+            held = f"{trained} | {len(run.holdout_views.poses)}"
             precision = f"{PRECISION_NAMES[run.dtype]} ({run.precision})"
             log(f"mini-NeRF | {run.device.type} {precision} | {cfg.sampler} sampler | {held} "
                 f"{cfg.holdout} views | run dir {run.dir}")  # fmt: skip

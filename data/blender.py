@@ -266,9 +266,9 @@ def read_split(scene_dir, split, skip=1):
     dist float64 [N, 5] (k1, k2, p1, p2, k3), depths [N, H, W] where every frame of a Blender
     scene's split names a depth_file_path (.npy z-depth), else None; capture (bool), and ngp:
     instant-ngp's scale, offset and aabb_scale as the file gives them (ngp_box; not applied)."""
-    if split not in SPLITS:
-        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
     capture = is_capture(scene_dir)
+    if split not in (llff.SPLITS if capture else SPLITS):
+        raise ValueError(f"split must be one of {llff.SPLITS if capture else SPLITS}, got {split!r}")
     if capture:
         path = os.path.join(scene_dir, CAPTURE)
         meta = read_json(path)

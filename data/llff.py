@@ -53,7 +53,7 @@ from data import DataError, read_rgba, resize, script  # noqa: E402
 BD_FACTOR = 0.75
 LLFF_HOLD = 8
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
-SPLITS = ("train", "val", "test")
+SPLITS = ("train", "val", "test", "train+val")  # train+val: every view but the test views
 
 
 def _unit(v):
@@ -130,9 +130,10 @@ def spherify(poses, bounds):
 
 
 def splits(n):
-    """{"train", "val", "test": view indices} of n views: test i % 8 == 0, val i % 8 == 4,
-    train the rest. Fewer than 8 views: test is view 0, val view 4 where n > 4 (empty for
-    n <= 4); n < 2 leaves nothing to train on, a DataError."""
+    """{"train", "val", "test", "train+val": view indices} of n views: test i % 8 == 0, val i % 8 == 4,
+    train the rest; train+val every view but the test views, what the paper (and the original code)
+    trains on when it reports on test. Fewer than 8 views: test is view 0, val view 4 where n > 4
+    (empty for n <= 4); n < 2 leaves nothing to train on, a DataError."""
     i = np.arange(n)
     test, val = i[i % LLFF_HOLD == 0], i[i % LLFF_HOLD == LLFF_HOLD // 2]
     train = i[(i % LLFF_HOLD != 0) & (i % LLFF_HOLD != LLFF_HOLD // 2)]
@@ -141,7 +142,7 @@ def splits(n):
             f"{n} view{'' if n == 1 else 's'} cannot be split: every 8th view from view 0 is held out "
             f"for testing, which leaves none to train on (at least 2 views are needed)"
         )
-    return {"train": train, "val": val, "test": test}
+    return {"train": train, "val": val, "test": test, "train+val": np.sort(np.concatenate([train, val]))}
 
 
 def spiral(poses, bounds, n_frames=120, rots=2, zrate=0.5):
@@ -425,7 +426,7 @@ def main(argv=None):
         f"{len(cams['names'])} views, originals {w:g}x{h:g} with focal {f:.2f} px; reading "
         f"{os.path.basename(folder)}/" + (f" downscaled to factor {want}" if want != have else "")
     )
-    for split in SPLITS:
+    for split in SPLITS[:3]:
         if split == "val" and len(splits(len(cams["names"]))["val"]) == 0:
             print("val: no views (fewer than 5)")
             continue

@@ -10,19 +10,20 @@ The settings a scene decides (settings), where the user leaves them to it:
 
   - synthetic scenes: the box [-1.5, 1.5]^3 of the Blender scenes, t in [2, 6], every 8th held-out
     view (their test split has 200), composited on the background.
-  - captures keep their own background (no white), and their held-out views are already 1 in 8. A
-    capture faces forward when every view direction lies within FORWARD_ANGLE of their mean; with
-    depth bounds (llff, colmap) it then takes NDC (Appendix C): t' in [0, 1] and the grid over the
-    NDC box that holds every training ray (nerf_single.ndc_reach; the mean camera's cube [-1, 1]^3
-    here, widened where views turned from it see beyond). Any other capture is centred on what its
-    cameras look at: the reader's spherify puts the point nearest every optical axis at the origin
-    and the cameras at an RMS radius of 1. Where its depth bounds end within reach of a box +-CAPTURE_BOX (the farthest
-    camera's distance plus the box's half-diagonal), nothing lies beyond it: the box, from 0.9 of
-    the nearest bound to the farthest. Otherwise (farther bounds, or none: a photograph always has
-    a background) all of space, contracted (nerf_single.contract) beyond radius 1, the cameras'
-    RMS distance: the ball holds the object and the cameras, the shell the world behind them, and
-    the grid covers the contracted cube +-2; t runs from 0.9 of the nearest bound (NEAR without
-    bounds) to the farthest (FAR without).
+  - captures keep their own background (no white), and hold out 1 view in 8 for test and 1 for val;
+    a run that reports on test trains on the rest and the val views (train_split: the paper's
+    protocol), one that chooses on val on the rest alone. A capture faces forward when every view
+    direction lies within FORWARD_ANGLE of their mean; with depth bounds (llff, colmap) it then takes
+    NDC (Appendix C): t' in [0, 1] and the grid over the NDC box that holds every training ray
+    (nerf_single.ndc_reach; the mean camera's cube [-1, 1]^3 here, widened where views turned from it
+    see beyond). Any other capture is centred on what its cameras look at: the reader's spherify puts
+    the point nearest every optical axis at the origin and the cameras at an RMS radius of 1. Where
+    everything each view sees between its depth bounds lies in the box +-CAPTURE_BOX (in_box), the
+    box, from 0.9 of the nearest bound to the farthest. Otherwise (farther bounds, or none: a
+    photograph always has a background) all of space, contracted (nerf_single.contract) beyond radius
+    1, the cameras' RMS distance: the ball holds the object and the cameras, the shell the world
+    behind them, and the grid covers the contracted cube +-2; t runs from 0.9 of the nearest bound
+    (NEAR without bounds) to the farthest (FAR without).
 
 A video's path (camera_path) comes from the scene's own cameras: the spiral for a forward-facing
 capture, an orbit at their centre, up, height and radius where they go around (circle), an arc
@@ -74,16 +75,37 @@ def kind(scene_dir):
 def cameras(scene_dir, factor=0, spherical=False):
     """A capture's camera-to-world poses [N, 4, 4] and depth bounds [N, 2] (None without them) as its
     reader normalises them, or (None, None) for a synthetic scene."""
+    return views_of(scene_dir, factor, spherical)[:2]
+
+
+def views_of(scene_dir, factor=0, spherical=False):
+    """cameras' poses and bounds, and how far each view sees sideways: tan [N, 2], its image's half-width and
+    half-height at depth 1 (from the principal point to the farther edge, the pinhole's) or None."""
     scene = kind(scene_dir)
     if scene == "llff":
         found = llff.cameras(scene_dir, factor, spherical)
+        h, w, f = found["hwf"]
+        tan = np.tile([w / 2 / f, h / 2 / f], (len(found["poses"]), 1))
     elif scene == "colmap":
         found = colmap.cameras(scene_dir, spherical)
+        (fx, fy, cx, cy), (h, w) = found["intrinsics"].T, found["sizes"].T
+        tan = np.stack([np.maximum(cx, w - cx) / fx, np.maximum(cy, h - cy) / fy], -1)
     elif scene == "nerfstudio":
-        return blender.capture_poses(scene_dir)[0], None
+        return blender.capture_poses(scene_dir)[0], None, None
     else:
-        return None, None
-    return found["poses"], found["bounds"]
+        return None, None, None
+    return found["poses"], found["bounds"], tan
+
+
+def in_box(poses, bounds, tan, half):
+    """Whether every point a view sees between its depth bounds lies in the box +-half: a view's frustum cut at
+    its bounds is convex and so is the box, so it lies inside where its 8 corners do (the rays through the
+    image's corners, 1 deep along -z, at t = near and far)."""
+    signs = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]])
+    d = np.concatenate([signs * tan[:, None], -np.ones((len(tan), 4, 1))], -1)  # [N, 4, 3] in the camera
+    d = np.einsum("nij,nkj->nki", poses[:, :3, :3], d)
+    ends = poses[:, None, None, :3, 3] + bounds[:, :, None, None] * d[:, None]  # [N, near | far, 4, 3]
+    return bool(np.abs(ends).max() <= half)
 
 
 def settings(scene_dir, factor=0, space="auto", res=0):
@@ -112,12 +134,12 @@ def settings(scene_dir, factor=0, space="auto", res=0):
     if space == "ndc":
         found = dict(near=0.0, far=1.0, bound=1.0, says=f"{why}: forward-facing, in NDC")
     else:
-        poses, bounds = cameras(scene_dir, factor, spherical=True)
+        poses, bounds, tan = views_of(scene_dir, factor, spherical=True)
         reach = np.linalg.norm(poses[:, :3, 3], axis=-1).max() + CAPTURE_BOX * 3**0.5
         if space == "auto":
-            space = "box" if bounds is not None and bounds.max() <= reach else "contract"
+            space = "box" if bounds is not None and in_box(poses, bounds, tan, CAPTURE_BOX) else "contract"
         near = NEAR if bounds is None else 0.9 * bounds.min()
-        if space == "box":
+        if space == "box":  # a ray leaves the box by t = reach
             far, says = reach if bounds is None else min(bounds.max(), reach), f"in the box +-{CAPTURE_BOX:g}"
         else:
             far = FAR if bounds is None else max(bounds.max(), reach)
@@ -173,6 +195,13 @@ def video_path(cfg, n_frames, path="auto"):
 def background(cfg):
     """The colour (grey level) transparent images are composited on: white (white_bkgd) or black."""
     return 1.0 if cfg.white_bkgd else 0.0
+
+
+def train_split(cfg):
+    """The views cfg's run trains on: a capture's every view but the test views where it reports on test
+    (holdout test: the paper's protocol), its train views where it chooses settings on val; a synthetic
+    scene's train split (its val and test splits are views of their own)."""
+    return "train+val" if cfg.holdout == "test" and kind(scene_folder(cfg)) != "synthetic" else "train"
 
 
 def load_views(cfg, split, skip=1):

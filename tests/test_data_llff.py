@@ -175,6 +175,7 @@ def test_splits_hold_out_every_8th_view_for_test_and_the_4th_after_for_val():
         parts = [set(s[k].tolist()) for k in ("train", "val", "test")]
         assert sum(map(len, parts)) == n and set.union(*parts) == set(range(n))  # disjoint, covering
         assert len(s["train"]) > 0
+        np.testing.assert_array_equal(s["train+val"], [k for k in range(n) if k % 8])  # all but the test views
     assert len(llff.splits(4)["val"]) == 0
     for n in (0, 1):
         with pytest.raises(DataError, match="cannot be split"):

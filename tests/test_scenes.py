@@ -2,6 +2,7 @@
 forward-facing captures, all of space contracted or a box for those that walk around), and short runs on the built-in
 forward-facing scene and on a real capture, whose bad input is one error line."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -64,7 +65,7 @@ def test_the_ndc_box_holds_every_training_ray_of_the_forward_facing_scene_from_n
 
 def test_a_near_or_far_that_leaves_no_interval_with_the_scenes_own_is_one_error_line(tmp_path, capsys):
     """--near 7 on a Blender scene (its far is 6): refused once the scene has said its far, naming whose is whose."""
-    blender = builtin.write_scene(str(tmp_path / "b"), 8, splits={"train": 1, "val": 1, "test": 1})
+    blender = builtin.write_scene(str(tmp_path / "b"), 16, splits={"train": 1, "val": 1, "test": 1})
     with pytest.raises(DataError, match=r"near 7 \(given\) is not below far 6 \(the scene's\)"):
         scenes.resolve(ns.Config(scene_dir=blender, near=7.0))
     assert scenes.resolve(ns.Config(scene_dir=blender, near=5.0))[0].far == 6.0
@@ -191,3 +192,58 @@ def test_a_capture_folder_trains_evaluates_and_renders_from_its_folder_alone(len
     assert done.returncode == 0, done.stderr
     frames = imageio.mimread(tmp_path / "out" / "run" / "render_000100.mp4")
     assert len(frames) == 3 and frames[0].shape[:2] == (LENS_WIDTH, 2 * LENS_WIDTH) and np.ptp(frames[0]) > 50
+
+
+@pytest.mark.parametrize("layout", ["llff", "colmap", "nerfstudio", "synthetic"])
+def test_a_run_reported_on_test_trains_on_every_view_of_a_capture_but_the_test_views(forward, lens_scenes, tmp_path,
+                                                                                     layout):  # fmt: skip
+    """The paper's protocol: a capture's run that reports on test trains on every view but every 8th (the val
+    views too); one that chooses on val keeps them out. A Blender scene's val and test are views of their own:
+    its run trains on its train split either way."""
+    scene = {
+        "llff": forward[0],
+        "colmap": lens_scenes[False],
+        "nerfstudio": lambda: to_nerfstudio(lens_scenes[False], str(tmp_path / "ns")),
+        "synthetic": lambda: builtin.write_scene(str(tmp_path / "b"), 16, splits={"train": 3, "val": 2, "test": 2}),
+    }[layout]
+    scene = scene() if callable(scene) else scene
+    for holdout in ("test", "val"):
+        cfg, _ = scenes.resolve(tiny_config(scene, tmp_path / holdout, res=16, holdout=holdout))
+        run = ns.Run(cfg)
+        if layout == "synthetic":
+            assert len(run.train_views.poses) == 3
+            continue
+        poses = scenes.cameras(scene, cfg.factor, spherical=cfg.scene_space != "ndc")[0]
+        held = (0, 4) if holdout == "val" else (0,)
+        trained = [k for k in range(len(poses)) if k % 8 not in held]
+        assert len(run.train_views.poses) == len(trained) < len(poses)
+        np.testing.assert_allclose(run.train_views.poses.numpy(), poses[trained], atol=1e-6)
+
+
+def test_a_capture_whose_views_see_beyond_the_box_is_contracted(tmp_path):
+    """The box is chosen where everything each view sees between its depth bounds lies inside it (scenes.in_box):
+    the built-in walk-around scene with its far bounds cut to 4 (its cameras at radius 1: points 3 from the centre
+    behind the object, beyond the box +-2) is contracted, though 4 is within its farthest camera's distance plus
+    the box's half-diagonal (the rule before); cut to where every frustum's corners are inside, a box."""
+    scene = builtin.write_around_scene(str(tmp_path / "around"), 16, n_views=16)
+    rows = np.load(os.path.join(scene, "poses_bounds.npy"))
+    poses, bounds = scenes.cameras(scene, 0, spherical=True)
+    scale = bounds[0, 0] / rows[0, 15]  # the similarity the reader applies, to the bounds too
+    fits = {}
+    for far in (4.0, 1.2):
+        rows[:, 16] = far / scale
+        rows[:, 15] = np.minimum(rows[:, 15], 0.5 * rows[:, 16])
+        np.save(os.path.join(scene, "poses_bounds.npy"), rows)
+        cfg, says = scenes.resolve(ns.Config(scene_dir=scene, res=16))
+        poses, bounds = scenes.cameras(scene, cfg.factor, spherical=True)
+        np.testing.assert_allclose(bounds[:, 1], far, rtol=1e-6)
+        # the far corners as the rays make them: the box holds them all, or some lie outside
+        views = scenes.load_views(dataclasses.replace(cfg, scene_space="box"), "train")
+        ends = []
+        for k in range(len(views.poses)):
+            camera = scenes.view_camera(views.camera, k)
+            o, d = ns.get_rays(camera.height, camera.width, camera.focal, views.poses[k], camera.center, camera.dist)
+            ends.append((o + far * d).reshape(-1, 3).abs().max().item())
+        fits[far] = (cfg.scene_space, max(ends) <= scenes.CAPTURE_BOX)
+    assert np.linalg.norm(poses[:, :3, 3], axis=-1).max() + scenes.CAPTURE_BOX * 3**0.5 > 4.0
+    assert fits == {4.0: ("contract", False), 1.2: ("box", True)}, fits

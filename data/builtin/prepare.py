@@ -350,16 +350,18 @@ def hit_dome(o, d, r):
     return t, -(o + t[:, None] * d) / r
 
 
-def around_cameras(n_views=48, seed=0):
-    """Camera-to-world [n_views, 4, 4] (float64, OpenGL axes) of the walk-around scene: a walk once around the
-    shapes at the height of a phone held by a person, AROUND_RADIUS from them (azimuths evenly spaced, each
-    jittered by a quarter step; radius within 5%, height within 0.1), each looking at the origin."""
+def around_cameras(n_views=48, seed=0, span=360.0, radius=AROUND_RADIUS):
+    """Camera-to-world [n_views, 4, 4] (float64, OpenGL axes) of the walk-around scene: a walk around the
+    shapes over `span` degrees of azimuth (once around: 360) at the height of a phone held by a person, `radius`
+    from them (azimuths evenly spaced, each jittered by a quarter step; radius within 5%, height within 0.1),
+    each looking at the origin."""
     rng = np.random.default_rng([seed, 2])
     c2ws = []
     for k in range(n_views):
-        azimuth = 2 * math.pi * (k + rng.uniform(-0.25, 0.25)) / n_views
-        radius, z = AROUND_RADIUS * rng.uniform(0.95, 1.05), AROUND_HEIGHT + rng.uniform(-0.1, 0.1)
-        c2ws.append(look_at([radius * math.cos(azimuth), radius * math.sin(azimuth), z]))
+        k_jittered = k + rng.uniform(-0.25, 0.25)
+        azimuth = 2 * math.pi * k_jittered / n_views if span >= 360 else math.radians(span) * k_jittered / (n_views - 1)
+        radius_k, z = radius * rng.uniform(0.95, 1.05), AROUND_HEIGHT + rng.uniform(-0.1, 0.1)
+        c2ws.append(look_at([radius_k * math.cos(azimuth), radius_k * math.sin(azimuth), z]))
     return torch.stack(c2ws)
 
 
@@ -375,12 +377,12 @@ def cast_around(rays_o, rays_d):
     return t, rgb, torch.isfinite(t), far
 
 
-def write_around_scene(root, width=64, n_views=48, seed=0):
-    """Write the walk-around scene to root in the LLFF layout (write_llff): around_cameras(n_views, seed),
+def write_around_scene(root, width=64, n_views=48, seed=0, span=360.0, radius=AROUND_RADIUS):
+    """Write the walk-around scene to root in the LLFF layout (write_llff): around_cameras(n_views, seed, span, radius),
     AROUND_FOV across width x 3/4 width images; every pixel sees the shapes, the floor or the dome."""
     height = round(width * 3 / 4)
     f = 0.5 * width / math.tan(0.5 * AROUND_FOV)
-    c2ws, names = around_cameras(n_views, seed), view_names(n_views)
+    c2ws, names = around_cameras(n_views, seed, span, radius), view_names(n_views)
     os.makedirs(os.path.join(root, "images"), exist_ok=True)
     imgs, depths = [], []
     for name, c2w in zip(names, c2ws):

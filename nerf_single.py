@@ -210,21 +210,25 @@ def native_bf16():  # AVX-512 BF16 or AMX, as PyTorch reads an x86 CPU's flags (
 
 
 @functools.lru_cache
-def bf16_speedup(width, points=1024, clock=time.perf_counter):
+def bf16_speedup(width, points=1024, rounds=3, clock=time.perf_counter):
     """fp32's time over bf16 autocast's for one of the MLP's layers (width x width, forward and backward) on
-    `points` points, this CPU's threads, best of 2 after a warm-up: tens of milliseconds, once a process."""
+    `points` points: on one thread, the two in turns, the best of `rounds` of each after a warm-up, once a
+    process. A busy machine slows some of the tries, and two threads wait on the slower; the best of each on
+    one thread is what the core computes (a fraction of a second where bf16 is emulated)."""
     g = torch.Generator().manual_seed(0)  # the run's own random state is not touched
     x, w = torch.randn(points, width, generator=g), torch.randn(width, width, generator=g).requires_grad_()
-    best = {}
-    for dtype in (None, torch.bfloat16):
-        times = []
-        for _ in range(3):
-            t0 = clock()
-            with torch.autocast("cpu", dtype=dtype or torch.float32, enabled=dtype is not None):
-                F.linear(x, w).float().sum().backward()
-            times.append(clock() - t0)
-        best[dtype] = min(times[1:])
-    return best[None] / best[torch.bfloat16]
+    times, threads = {None: [], torch.bfloat16: []}, torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for _ in range(rounds + 1):
+            for dtype, tries in times.items():
+                t0 = clock()
+                with torch.autocast("cpu", dtype=dtype or torch.float32, enabled=dtype is not None):
+                    F.linear(x, w).float().sum().backward()
+                tries.append(clock() - t0)
+    finally:
+        torch.set_num_threads(threads)
+    return min(times[None][1:]) / min(times[torch.bfloat16][1:])
 
 
 def autocast(device, dtype):

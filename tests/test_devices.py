@@ -166,8 +166,14 @@ def test_auto_picks_fp16_on_cuda_bf16_on_mps_and_on_a_cpu_what_it_computes_fast(
 
 
 def test_the_bf16_probe_times_both_precisions_of_one_layer():
-    """bf16_speedup is fp32's time over bf16's, the best of 2 after a warm-up each."""
-    ticks = iter([0.0, 9.0, 10.0, 11.0, 20.0, 21.0,  # fp32: warm-up 9 s, then 1 s and 1 s
-                  30.0, 50.0, 60.0, 64.0, 70.0, 75.0])  # fmt: skip  # bf16: warm-up 20 s, then 4 s and 5 s
-    assert ns.bf16_speedup(8, points=4, clock=lambda: next(ticks)) == 1 / 4
+    """bf16_speedup is fp32's time over bf16's, each the best of its tries after a warm-up, the two taken in
+    turns on one thread; the run's threads are given back."""
+    ticks = iter([0.0, 9.0, 10.0, 30.0,  # warm-ups: fp32 9 s, bf16 20 s
+                  40.0, 42.0, 50.0, 55.0,  # fp32 2 s, bf16 5 s
+                  60.0, 61.0, 70.0, 74.0,  # fp32 1 s, bf16 4 s
+                  80.0, 83.0, 90.0, 96.0])  # fmt: skip  # fp32 3 s, bf16 6 s
+    threads, seen = torch.get_num_threads(), []
+    clock = lambda: seen.append(torch.get_num_threads()) or next(ticks)
+    assert ns.bf16_speedup(8, points=4, clock=clock) == 1 / 4
+    assert set(seen) == {1} and torch.get_num_threads() == threads
     assert 0 < ns.bf16_speedup(8, points=4) < math.inf  # a real measurement of this CPU

@@ -87,6 +87,7 @@ class Config:
     precrop_iters: int = 500  # the first iterations sample only the image centre ...
     precrop_frac: float = 0.5  # ... this fraction of it, so white scenes do not collapse to empty space
     collapse_check: int = 2000  # warn if the train PSNR is still at the background-only level here
+    stall_check: int = 300  # warn if the train PSNR has not risen STALL_DB above the first iterations' by here
     # device and precision
     device: str = "auto"  # auto (cuda, then mps, then cpu) | cuda | mps | cpu
     precision: str = "auto"  # the MLP's autocast: auto (fp16 on cuda, bf16 on mps or a native-bf16 CPU) | fp32 | bf16
@@ -129,7 +130,8 @@ LIMITS = {
     "W": (2, 4096), "W_coarse": (0, 4096), "N_coarse": (3, 1024), "N_fine": (1, 2048), "occ_res": (1, 512),
     "occ_thresh": (0, 1), "occ_warmup": (0, None), "occ_every": (1, None), "occ_decay": (0, 1), "occ_sight": (0, 1),
     "batch_rays": (1, 1 << 16), "warmup_iters": (0, None), "lr_decay": (1, None), "n_iters": (1, None),
-    "time_budget": (0, math.inf), "precrop_iters": (0, None), "collapse_check": (0, None), "chunk": (1, 1 << 16),
+    "time_budget": (0, math.inf), "precrop_iters": (0, None), "collapse_check": (0, None), "stall_check": (0, None),
+    "chunk": (1, 1 << 16),
     "i_print": (1, None), "i_test": (1, None), "i_video": (1, None), "i_save": (1, None),
 }
 CHOICES = {
@@ -137,6 +139,20 @@ CHOICES = {
     "precision": ("auto", "fp32", "bf16", "fp16"), "scene_space": ("auto", "ndc", "box", "contract"),
 }
 # fmt: on
+
+
+def preset_config(name, overrides):
+    """The Config of preset `name` (none: the defaults) under the settings given. A preset's res is at most the
+    images' own width: a capture narrower than it is read as it is (a --res given is the user's, and refused
+    where it would upsample). A scene that cannot be read keeps it: the run says why it cannot."""
+    preset = PRESETS.get(name, {})
+    cfg = Config(**{**preset, **overrides})
+    if "res" in preset and "res" not in overrides and cfg.scene_dir not in scenes.BUILTIN:
+        try:
+            cfg = replace(cfg, res=min(cfg.res, scenes.widest(cfg.scene_dir, cfg.factor)))
+        except DataError:
+            pass
+    return cfg
 
 
 class UserError(Exception):
@@ -1238,17 +1254,35 @@ def film(model, camera, cfg, dtype, n_frames, grid=None, path="auto"):
     return across_ranks(poses, frame)
 
 
-def log_progress(run, losses, loss, lr, rays_s, background):
-    """A log line and metrics record; at collapse_check, a warning if training fits only the background."""
-    train_psnr = float(np.mean([-10.0 * math.log10(max(x, 1e-10)) for x in losses]))
+# stall_check: a run whose train PSNR has risen less than STALL_DB over its first FIRST_ITERS iterations' learns
+# nothing (a dead network, too high a learning rate, a scene space that cuts off what the views see)
+FIRST_ITERS, STALL_DB = 20, 3.0
+
+
+def batch_psnr(losses):
+    """The train-batch PSNR of a log line: the mean of its iterations' PSNRs."""
+    return float(np.mean([-10.0 * math.log10(max(x, 1e-10)) for x in losses]))
+
+
+def log_progress(run, losses, loss, lr, rays_s, background, first):
+    """A log line and metrics record; warnings where training learns nothing: at stall_check, if the train PSNR
+    has not risen STALL_DB above `first` (the first FIRST_ITERS iterations', None on a resumed run), at
+    collapse_check if it fits only the background."""
+    train_psnr = batch_psnr(losses)
     occupied = {"occupied": run.grid.occupied.float().mean().item()} if run.grid is not None else {}
     cells = f" | {occupied['occupied']:.1%} of cells occupied" if occupied else ""
     speed = f"{run.train_time:.0f}s | {rays_s:.0f} rays/s"
     log(f"iter {run.it:06d} | loss {loss:.4f} | train-batch psnr {train_psnr:.2f} dB | lr {lr:.2e} | {speed}{cells}")
     append_metrics(run, {"loss": loss, "train_psnr": train_psnr, "lr": lr, **occupied})
-    if run.cfg.collapse_check <= run.it < run.cfg.collapse_check + run.cfg.i_print and train_psnr < background + 1.0:
-        at = f"train PSNR {train_psnr:.2f} dB at iteration {run.it}, the background-only level ({background:.2f} dB)"
-        log(f"warning: {at}: the scene may have collapsed to empty space; try a longer --precrop_iters or a new --seed")
+    at = lambda check: check <= run.it < check + run.cfg.i_print
+    if at(run.cfg.stall_check) and first is not None and train_psnr < first + STALL_DB:
+        rose = f"train PSNR {train_psnr:.2f} dB at iteration {run.it}, {train_psnr - first:+.2f} dB on the first"
+        rose += f" {FIRST_ITERS} iterations' ({first:.2f} dB)"
+        log(f"warning: {rose}: it is learning nothing; try a lower --lr (now {run.cfg.lr:g}), a new --seed, "
+            f"or another --scene_space (now {run.cfg.scene_space})")  # fmt: skip
+    if at(run.cfg.collapse_check) and train_psnr < background + 1.0:
+        level = f"train PSNR {train_psnr:.2f} dB at iteration {run.it}, the background-only level ({background:.2f} dB)"
+        log(f"warning: {level}: the scene may have collapsed to empty space; try a longer --precrop_iters or a new --seed")
 
 
 def log_holdout(run, result):
@@ -1363,7 +1397,7 @@ def train(cfg, resume=None):
     cfg = run.cfg  # with what the scene decided
     background = psnr(torch.full_like(run.train_views.images, scenes.background(cfg)), run.train_views.images)
     views, camera = run.train_views, run.train_views.camera
-    start, start_time, losses, stop = run.it, run.train_time, [], []
+    start, start_time, losses, stop, first = run.it, run.train_time, [], [], []
     quiet = not sys.stderr.isatty() or distributed()[0] > 0  # in a log file, the log lines carry the progress
     bar = tqdm(range(run.it, cfg.n_iters), initial=run.it, total=cfg.n_iters, dynamic_ncols=True, disable=quiet)
     with stop_signals(stop), bar:
@@ -1379,6 +1413,7 @@ def train(cfg, resume=None):
                 loss, loss_f, lr = timed_step(run, i)
                 signum, out_of_time = agree([stop[0] if stop else 0, 0 < cfg.time_budget <= run.train_time], run.device)
             losses.append(loss_f.item())
+            first += losses[-1:] if start == 0 and run.it <= FIRST_ITERS else []
             last = run.it == cfg.n_iters or out_of_time
             with phase(run, "writing the log"):
                 if run.it == start + 10 and run.device.type == "cpu":
@@ -1386,7 +1421,8 @@ def train(cfg, resume=None):
                 if run.it % cfg.i_print == 0 or last:
                     rays_s = (run.it - start) * cfg.batch_rays / max(run.train_time - start_time, 1e-9)
                     bar.set_postfix(loss=f"{loss.item():.4f}", rays_s=f"{rays_s:.0f}")
-                    log_progress(run, losses, loss.item(), lr, rays_s, background)
+                    early = batch_psnr(first) if len(first) == FIRST_ITERS else None
+                    log_progress(run, losses, loss.item(), lr, rays_s, background, early)
                     losses = []
             if run.it % cfg.i_save == 0 or last or signum:  # the checkpoint first: nothing after it can lose it
                 run.save()
@@ -1499,7 +1535,7 @@ def main(argv=None):
                 raise UserError("--preset is for a new run: a resumed run keeps the settings of its checkpoint")
             train(load_checkpoint(opts["resume"], overrides)[1], opts["resume"])
         else:
-            train(Config(**{**PRESETS.get(opts.get("preset"), {}), **overrides}))
+            train(preset_config(opts.get("preset"), overrides))
         return 0
     except (UserError, DataError, RunError, Stopped) as e:  # DataError: a scene that cannot be read, the user's
         if rank == 0 or isinstance(e, RunError) and not e.agreed:  # an outcome all agreed on is said once

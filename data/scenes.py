@@ -32,9 +32,11 @@ across the azimuths they cover where they do not; `render --path` chooses.
 
 import collections
 import dataclasses
+import os
 
 import numpy as np
 import torch
+from PIL import Image
 
 from data import DataError, blender, colmap, layout, llff
 from data.builtin import prepare as builtin
@@ -76,6 +78,26 @@ def cameras(scene_dir, factor=0, spherical=False):
     """A capture's camera-to-world poses [N, 4, 4] and depth bounds [N, 2] (None without them) as its
     reader normalises them, or (None, None) for a synthetic scene."""
     return views_of(scene_dir, factor, spherical)[:2]
+
+
+def widest(scene_dir, factor=0):
+    """The widest a scene's views can be read (images are never upsampled): an LLFF capture's largest images
+    (images_<factor>/'s, downscaled, where factor is given), a COLMAP capture's narrowest camera, the first
+    training frame of a transforms file."""
+    scene = kind(scene_dir)
+    if scene == "llff":
+        folder, have, want = llff.source(scene_dir, factor or min(llff.image_folders(scene_dir), default=1))
+        width = llff.image_sizes(folder, llff.cameras(scene_dir, have)["names"][:1])[0]
+        return round(width * have / want)
+    if scene == "colmap":
+        return int(colmap.cameras(scene_dir)["sizes"][:, 1].min())
+    meta, path = (
+        (blender.read_json(os.path.join(scene_dir, blender.CAPTURE)), os.path.join(scene_dir, blender.CAPTURE))
+        if scene == "nerfstudio"
+        else blender.read_transforms(scene_dir, "train")
+    )
+    with Image.open(blender.frame_file(scene_dir, path, 0, meta["frames"][0])) as im:
+        return im.size[0]
 
 
 def views_of(scene_dir, factor=0, spherical=False):

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 import nerf_single as ns
-from conftest import ROOT, cli_flags, run_cli, snapshot, user_error
+from conftest import ROOT, cli_flags, run_cli, snapshot, user_error, write_scene
+from data.builtin import prepare as builtin
 
 
 def test_parse_args_types_every_config_field_kind():
@@ -143,6 +144,22 @@ def test_a_preset_sets_its_fields_under_the_ones_given(monkeypatch):
     assert ns.main(["train", "--preset", "cpu"]) == 0 and seen[-1] == ns.Config(**ns.PRESETS["cpu"])
     assert ns.main([]) == 0 and seen[-1] == ns.Config()  # no preset: Config's defaults
     assert ns.main(["--preset", "nope"]) == 2
+
+
+def test_a_preset_reads_a_capture_narrower_than_its_res_at_the_images_width(monkeypatch, tmp_path, capsys):
+    """capture-cpu's 240 px on a forward-facing capture 24 px wide (and cpu's 100 on a Blender scene 8 px wide)
+    takes the images' own width; a --res given is the user's: one that would upsample is still refused."""
+    seen = []
+    monkeypatch.setattr(ns, "train", lambda cfg, resume=None: seen.append(cfg))
+    capture = builtin.prepare(24, str(tmp_path), "forward")
+    write_scene(str(tmp_path / "blender"))
+    assert ns.main(["--preset", "capture-cpu", "--scene_dir", capture]) == 0 and seen[-1].res == 24
+    assert ns.main(["--preset", "capture-cpu", "--scene_dir", capture, "--factor", "2"]) == 0 and seen[-1].res == 12
+    assert ns.main(["--preset", "cpu", "--scene_dir", str(tmp_path / "blender")]) == 0 and seen[-1].res == 8
+    assert ns.main(["--preset", "capture-cpu", "--scene_dir", capture, "--res", "16"]) == 0 and seen[-1].res == 16
+    monkeypatch.undo()
+    assert ns.main(["--preset", "capture-cpu", "--scene_dir", capture, "--res", "240", "--out_dir", str(tmp_path)]) == 2
+    assert "res=240 is larger than" in capsys.readouterr().err
 
 
 def test_the_paper_preset_is_the_papers_training(monkeypatch):

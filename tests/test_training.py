@@ -2,8 +2,10 @@
 learning rate Adam uses, the LR schedule, the EMA, and the guards against non-finite numbers and a
 scene collapsed to empty space."""
 
+import dataclasses
 import math
 import os
+import re
 
 import imageio.v2 as imageio
 import numpy as np
@@ -304,6 +306,37 @@ def test_collapse_warning_fires_when_the_scene_is_empty(tmp_path, monkeypatch, c
     warnings = [line for line in out.splitlines() if line.startswith("warning:")]
     assert len(warnings) == 1 and "at iteration 10," in warnings[0] and "collapsed" in warnings[0], out
     assert f"({-20 * math.log10(1 - 128 / 255):.2f} dB)" in warnings[0]
+
+
+def test_a_run_that_learns_nothing_says_so_once_with_what_to_try(tmp_path, capsys):
+    """At stall_check a train PSNR less than STALL_DB over the first FIRST_ITERS iterations' is a warning that
+    names the settings to change (lr 1e-9: the network never moves); a run that learns, or one resumed (its
+    first iterations not seen), has none."""
+    grey_scene(tmp_path / "scene")
+    cfg = tiny_config(tmp_path / "scene", tmp_path / "out", n_iters=40, i_print=10, stall_check=30, lr=1e-9)
+    ns.train(cfg)
+    out = capsys.readouterr().out
+    psnrs = [float(line.split("batch psnr ")[1].split(" dB")[0]) for line in out.splitlines() if "train-batch" in line]
+    warnings = [line for line in out.splitlines() if line.startswith("warning:")]
+    said = re.fullmatch(
+        r"warning: train PSNR (\S+) dB at iteration 30, (\S+) dB on the first 20 iterations' \((\S+) dB\): it is "
+        r"learning nothing; .*",
+        warnings[0],
+    )
+    now, gain, first = map(float, said.groups())  # the first 20: the mean of the log lines at 10 and 20
+    assert len(warnings) == 1 and now == psnrs[2] and first == pytest.approx((psnrs[0] + psnrs[1]) / 2, abs=0.01)
+    assert gain == pytest.approx(now - first, abs=0.01) and gain < ns.STALL_DB
+    assert "learning nothing; try a lower --lr (now 1e-09), a new --seed, or another --scene_space (now box)" in out
+    learns = dataclasses.replace(cfg, lr=5e-3, run_name="learns")
+    ns.train(learns)
+    out = capsys.readouterr().out
+    psnrs = [float(line.split("batch psnr ")[1].split(" dB")[0]) for line in out.splitlines() if "train-batch" in line]
+    assert psnrs[2] > psnrs[0] + ns.STALL_DB and "warning:" not in out, out
+    ns.train(dataclasses.replace(cfg, n_iters=10, run_name="resumed"))
+    path = os.path.join(cfg.out_dir, "resumed", "ckpt_000010.pt")
+    ns.train(ns.load_checkpoint(path, {"n_iters": 40})[1], path)
+    out = capsys.readouterr().out
+    assert "iter 000030" in out and "warning:" not in out, out
 
 
 def test_no_collapse_warning_when_training_beats_the_background(tmp_path, capsys):

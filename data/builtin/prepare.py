@@ -365,11 +365,11 @@ def around_cameras(n_views=48, seed=0, span=360.0, radius=AROUND_RADIUS):
     return torch.stack(c2ws)
 
 
-def cast_around(rays_o, rays_d):
+def cast_around(rays_o, rays_d, dome=AROUND_DOME):
     """The walk-around scene: the shapes on a floor that reaches AROUND_FLOOR, inside a textured dome of radius
-    AROUND_DOME; (t, rgb, hit) as cast, and far, whether the hit lies beyond AROUND_FAR of the origin."""
+    `dome`; (t, rgb, hit) as cast, and far, whether the hit lies beyond AROUND_FAR of the origin."""
     t, rgb, hit = cast(rays_o, rays_d, boxes=BOXES + [AROUND_FLOOR])
-    t_dome, n = hit_dome(rays_o, rays_d, AROUND_DOME)
+    t_dome, n = hit_dome(rays_o, rays_d, dome)
     dome = ~hit | (t_dome < t)
     rgb[dome] = shade("dome", rays_o[dome] + t_dome[dome, None] * rays_d[dome], n[dome], rays_d[dome])
     t = torch.where(dome, t_dome, t)
@@ -377,16 +377,17 @@ def cast_around(rays_o, rays_d):
     return t, rgb, torch.isfinite(t), far
 
 
-def write_around_scene(root, width=64, n_views=48, seed=0, span=360.0, radius=AROUND_RADIUS):
+def write_around_scene(root, width=64, n_views=48, seed=0, span=360.0, radius=AROUND_RADIUS, dome=AROUND_DOME):
     """Write the walk-around scene to root in the LLFF layout (write_llff): around_cameras(n_views, seed, span, radius),
-    AROUND_FOV across width x 3/4 width images; every pixel sees the shapes, the floor or the dome."""
+    AROUND_FOV across width x 3/4 width images, the dome at radius `dome` (beyond the floor's corners, 12.7);
+    every pixel sees the shapes, the floor or the dome."""
     height = round(width * 3 / 4)
     f = 0.5 * width / math.tan(0.5 * AROUND_FOV)
     c2ws, names = around_cameras(n_views, seed, span, radius), view_names(n_views)
     os.makedirs(os.path.join(root, "images"), exist_ok=True)
     imgs, depths = [], []
     for name, c2w in zip(names, c2ws):
-        t, rgb, hit, _ = cast_around(*pinhole_rays(c2w, width, height, f, (width / 2, height / 2)))
+        t, rgb, hit, _ = cast_around(*pinhole_rays(c2w, width, height, f, (width / 2, height / 2)), dome)
         if not hit.all():
             raise RuntimeError("a ray of the walk-around scene leaves the dome: AROUND_DOME moved?")
         imgs.append((rgb.reshape(height, width, 3).numpy() * 255 + 0.5).astype(np.uint8))

@@ -3,16 +3,20 @@ in nerfstudio's or instant-ngp's single transforms.json.
 
     python data/blender.py data/nerf_synthetic/lego      # what a scene holds, or what is wrong with it
 
-nerf_single.py reads every scene through load: read_split, then composited on the background
-and downsampled, with the cameras scaled to match. Bad input is a DataError naming the file
-and the frame.
+nerf_single.py reads every scene through load: read_split, each frame downsampled as it is read
+with its camera scaled to match, then composited on the background. Bad input is a DataError
+naming the file and the frame.
 
-A file_path without an extension is tried as .png, .jpg and .jpeg, in that order. The cameras
+A file_path is relative to the scene's folder, or absolute; one without an extension is tried as
+.png, .jpg and .jpeg, then .PNG, .JPG and .JPEG, in that order. The cameras
 (`lens`), from a transforms file's top level or from a frame (a frame's own values win):
   fl_x, fl_y      focal lengths in pixels (one alone serves both); without either, camera_angle_x
                   and camera_angle_y (the full angles across and down, in radians) give them
                   (a frame with any of the four has its own focal length)
-  cx, cy, w, h    the principal point (default: the centre) and the images' size (checked)
+  cx, cy, w, h    the principal point (default: the centre) and the size of the images they are
+                  given for: images of another size of the same shape are a smaller (or larger)
+                  copy, and the intrinsics are scaled to them; another shape is refused. Frames
+                  of several sizes of one shape are read at the narrowest one's width
   k1 k2 k3 p1 p2  OpenCV's radial-tangential distortion (colmap.distort), missing terms 0; a lens
                   that folds the image is refused (colmap.check_lens), as is a k4 (nerfstudio's
                   r^8 term)
@@ -54,7 +58,7 @@ import torch
 
 if __package__ in (None, ""):  # run as a script: the project root holds the data package
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from data import DataError, colmap, layout, llff, read_rgba, resize, script  # noqa: E402
+from data import DataError, colmap, composite, image_size, layout, llff, read_rgba, scaled, script, shrink  # noqa: E402
 
 SPLITS = ("train", "val", "test")
 CAPTURE = "transforms.json"
@@ -100,20 +104,18 @@ def read_transforms(scene_dir, split):
 
 
 def frame_file(scene_dir, path, k, frame, key="file_path", exts=IMAGE_EXTS):
-    """The file a frame names, which must lie inside the scene directory (textually: a
-    scene may hold symlinks, but no `..` may lead out of it); a name without an extension is
-    the first of it + each of exts that exists."""
+    """The file a frame names: relative to the scene directory, or absolute (nerfstudio and instant-ngp
+    read both, and `..` in them); a name without an extension is the first of it + each of exts, then
+    each in upper case (a camera's IMG_0001.JPG), that exists."""
     if not isinstance(frame, dict) or not isinstance(frame.get(key), str):
         raise DataError(f"{path}: frame {k} has no {key}")
-    root = os.path.abspath(scene_dir)
-    fname = os.path.abspath(os.path.join(root, frame[key]))
-    if os.path.commonpath([root, fname]) != root:
-        raise DataError(f"{path}: frame {k}'s {key} {frame[key]!r} points outside the scene directory")
-    names = [fname] if os.path.splitext(fname)[1] else [fname + ext for ext in exts]
+    fname = os.path.join(scene_dir, frame[key])  # an absolute file_path is itself
+    tried = exts + tuple(ext.upper() for ext in exts)
+    names = [fname] if os.path.splitext(fname)[1] else [fname + ext for ext in tried]
     for name in names:
         if os.path.isfile(name):
             return name
-    others = f" (nor {', '.join(exts[1:])})" if len(names) > 1 else ""
+    others = f" (nor {', '.join(tried[1:])})" if len(names) > 1 else ""
     raise DataError(f"{names[0]} not found{others} (frame {k} of {path})")
 
 
@@ -192,6 +194,20 @@ def lens(meta, frame, path, k, width, height):
     return (fx, fy, cx, cy), dist, model
 
 
+def stated_size(meta, frame, path, k, fname, width, height):
+    """The w x h a frame's camera is given for (a frame's own w, h before the file's; default: its image's
+    width x height). A smaller copy of the images keeps their shape: the intrinsics are scaled to it by
+    the caller; any other shape is a DataError."""
+    where = f"{path}: frame {k}" if "w" in frame or "h" in frame else path
+    w, h = (number(frame.get(key, meta.get(key, size)), where, key) for key, size in (("w", width), ("h", height)))
+    if not (w > 0 and h > 0 and math.isfinite(w * h)) or abs(h * width / w - height) > 1.0:
+        raise DataError(
+            f"{where} says the images are {w:g}x{h:g} (w x h) but {fname} is {width}x{height}: not the same shape "
+            f"(rotated or cropped?)"
+        )
+    return w, h
+
+
 def read_pose(path, k, frame, tol=1e-3):
     """A frame's camera-to-world matrix (float64), checked: finite, a rotation (orthonormal within
     tol, determinant +1: not scaled, sheared or mirrored) and a bottom row [0, 0, 0, 1]."""
@@ -258,14 +274,18 @@ def capture_poses(scene_dir):
     return spherify_capture(np.stack([read_pose(path, k, frames[k]) for k in order]), path), order
 
 
-def read_split(scene_dir, split, skip=1):
+def read_split(scene_dir, split, skip=1, res=None):
     """Every skip-th frame of a split: of transforms_<split>.json, or of a capture's transforms.json
-    (is_capture; the module says how its frames are split). Returns rgba [N, H, W, 4] (straight
-    alpha), poses float32 [N, 4, 4] (OpenGL camera-to-world; a capture's normalised by
-    spherify_capture over all its frames), intrinsics float64 [N, 4] (fx, fy, cx, cy in pixels),
+    (is_capture; the module says how its frames are split), each area-downsampled to width `res` as it
+    is read (data.shrink; None: the narrowest frame's width, 0: load's default; frames of several sizes
+    must have one shape, their heights at that width within a pixel). Returns rgba [N, H, W, 4]
+    (straight alpha), poses float32 [N, 4, 4] (OpenGL camera-to-world; a capture's normalised by
+    spherify_capture over all its frames), intrinsics float64 [N, 4] (fx, fy, cx, cy in pixels of
+    these images; a w and h that differ from the files' are a smaller copy's, scaled to them),
     dist float64 [N, 5] (k1, k2, p1, p2, k3), depths [N, H, W] where every frame of a Blender
-    scene's split names a depth_file_path (.npy z-depth), else None; capture (bool), and ngp:
-    instant-ngp's scale, offset and aabb_scale as the file gives them (ngp_box; not applied)."""
+    scene's split names a depth_file_path (.npy z-depth; downsampled weighed by alpha), else None;
+    capture (bool), and ngp: instant-ngp's scale, offset and aabb_scale as the file gives them
+    (ngp_box; not applied)."""
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
     capture = is_capture(scene_dir)
@@ -292,42 +312,60 @@ def read_split(scene_dir, split, skip=1):
         frames = meta["frames"]
         ids, poses = range(0, len(frames), skip), []
     box = ngp_box(meta, path)
+    # one size for every view: the narrowest frame's width (of all a capture's frames, so that its
+    # splits agree, as a COLMAP capture's do), the others of the same shape averaged down to it
+    sized = order if capture else ids
+    files = {k: frame_file(scene_dir, path, k, frames[k]) for k in sized}
+    sizes = {k: image_size(files[k]) for k in sized}
+    narrow = min(sized, key=lambda k: sizes[k][0])
+    w0 = sizes[narrow][0]
+    width = w0 if res is None else res or (w0 if capture else min(HALF_RES, w0))
+    if width > w0:
+        raise DataError(f"res={width} is larger than {files[narrow]}'s width {w0}: no upsampling in {scene_dir}")
+    tall = {k: h * width / w for k, (w, h) in sizes.items()}  # every frame's height at that width
+    lo, hi = min(tall, key=tall.get), max(tall, key=tall.get)
+    if tall[hi] - tall[lo] > 1.0:
+        whole = "capture" if capture else "split"
+        raise DataError(
+            f"{files[lo]} is {sizes[lo][0]}x{sizes[lo][1]} but {files[hi]} is {sizes[hi][0]}x{sizes[hi][1]}: "
+            f"frames of different aspect ratios are not supported: one aspect ratio per {whole}"
+        )
+    height = round(tall[narrow])
     rgba, intrinsics, dist, depths, checked = [], [], [], [], set()
     with_depth = not capture and all(isinstance(frames[k], dict) and "depth_file_path" in frames[k] for k in ids)
     for k in ids:
-        fname = frame_file(scene_dir, path, k, frames[k])
+        fname = files[k]
         img = read_rgba(fname)
-        if rgba and img.shape != rgba[0].shape:
-            raise DataError(
-                f"{fname} is {img.shape[1]}x{img.shape[0]} but the split's first image is "
-                f"{rgba[0].shape[1]}x{rgba[0].shape[0]}: all images of a split must be one size"
-            )
-        rgba.append(img)
+        h, w = img.shape[:2]
         if not capture:
             poses.append(read_pose(path, k, frames[k]))
-        pinhole, d, model = lens(meta, frames[k], path, k, img.shape[1], img.shape[0])
-        if (pinhole, d, img.shape) not in checked:  # most frames share a lens: check it once
-            colmap.check_lens(
-                pinhole, img.shape[1], img.shape[0], d, f"{path}: frame {k}", "its camera", model or "OPENCV"
-            )
-            checked.add((pinhole, d, img.shape))
-        intrinsics.append(pinhole)
-        dist.append(d)
+        sw, sh = stated_size(meta, frames[k], path, k, fname, w, h)
+        pinhole, d, model = lens(meta, frames[k], path, k, sw, sh)
+        pinhole = scaled(pinhole, sw, sh, w, h)  # the file's camera, for a smaller copy of its images
+        if (pinhole, d) not in checked:  # most frames share a lens: check it once
+            colmap.check_lens(pinhole, w, h, d, f"{path}: frame {k}", "its camera", model or "OPENCV")
+            checked.add((pinhole, d))
+        x = torch.from_numpy(img)
         if with_depth:
             dname = frame_file(scene_dir, path, k, frames[k], "depth_file_path", (".npy",))
             try:
                 depth = np.load(dname, allow_pickle=False)
             except Exception as e:
                 raise DataError(f"{dname} cannot be read as a depth map ({type(e).__name__})") from None
-            if depth.shape != img.shape[:2]:
-                raise DataError(f"{dname} is {depth.shape} but its image {fname} is {img.shape[:2]}")
-            depths.append(depth.astype(np.float32))
+            if depth.shape != (h, w):
+                raise DataError(f"{dname} is {depth.shape} but its image {fname} is {(h, w)}")
+            x = torch.cat([x, torch.from_numpy(depth.astype(np.float32))[..., None]], -1)
+        x = shrink(x, height, width)  # each frame as it is read: a capture's full-size photographs never pile up
+        rgba.append(x[..., :4])
+        depths.append(x[..., 4:])
+        intrinsics.append(scaled(pinhole, w, h, width, height))
+        dist.append(d)
     return {
-        "rgba": np.stack(rgba),
+        "rgba": torch.stack(rgba).numpy(),
         "poses": np.stack(poses).astype(np.float32),
         "intrinsics": np.array(intrinsics, np.float64),
         "dist": np.array(dist, np.float64),
-        "depths": np.stack(depths) if with_depth else None,
+        "depths": torch.stack(depths)[..., 0].numpy() if with_depth else None,
         "capture": capture,
         "ngp": box,
     }
@@ -347,30 +385,22 @@ def pose_spherical(theta, phi, radius):
 
 
 def load(scene_dir, split, res, background, skip=1):
-    """Every skip-th view of a split (read_split) at width `res`, as torch tensors: straight alpha
-    composited on the background (rgb*a + bg*(1-a)), then area-downsampled (compositing
-    first is the premultiplied-correct order; a scene already at width `res` is left
-    untouched, so a 400x400 copy is not halved again), and the intrinsics scaled with the
-    image (the angle holds at any size). Depth is averaged where the surface covers the
-    pixel, as rendering weighs it. Returns images [N, H, W, 3], alphas [N, H, W], poses
-    [N, 4, 4], cameras (height, width, intrinsics [N, 4], dist [N, 5] or None where no view is
-    distorted, no NDC) and depths [N, H, W] or None. res 0 reads a Blender scene at HALF_RES wide,
-    or the images' width where they are narrower, and a capture at its images' width."""
-    scene = read_split(scene_dir, split, skip)
-    rgba = torch.from_numpy(scene["rgba"])
-    a = rgba[..., 3:]
-    x = torch.cat([rgba[..., :3] * a + background * (1.0 - a), a], -1)
-    if scene["depths"] is not None:
-        x = torch.cat([x, torch.from_numpy(scene["depths"])[..., None] * a], -1)
-    width = res or (x.shape[2] if scene["capture"] else min(HALF_RES, x.shape[2]))
-    try:
-        x, intrinsics = resize(x, torch.from_numpy(scene["intrinsics"]), width)
-    except DataError as e:
-        raise DataError(f"{e} in {scene_dir}") from None
+    """Every skip-th view of a split (read_split) at width `res`, as torch tensors: area-downsampled
+    as read (a scene already at width `res` is left untouched, so a 400x400 copy is not halved
+    again), with the intrinsics scaled with the image (the angle holds at any size), then straight
+    alpha composited on the background (rgb*a + bg*(1-a); read_split averages colour weighed by
+    alpha, which is compositing first: the premultiplied-correct order). Depth is averaged where the
+    surface covers the pixel, as rendering weighs it, and 0 where nothing does. Returns images
+    [N, H, W, 3], alphas [N, H, W], poses [N, 4, 4], cameras (height, width, intrinsics [N, 4], dist
+    [N, 5] or None where no view is distorted, no NDC) and depths [N, H, W] or None. res 0 reads a
+    Blender scene at HALF_RES wide, or the images' width where they are narrower, and a capture at
+    its images' width."""
+    scene = read_split(scene_dir, split, skip, res)
+    x = composite(torch.from_numpy(scene["rgba"]), background)
     alpha = x[..., 3].contiguous()
-    depths = (x[..., 4] / alpha.clamp(min=1e-6) * (alpha > 0)).contiguous() if x.shape[-1] > 4 else None
+    depths = None if scene["depths"] is None else torch.from_numpy(scene["depths"]) * (alpha > 0)
     dist = torch.from_numpy(scene["dist"]) if scene["dist"].any() else None
-    cameras = (x.shape[1], x.shape[2], intrinsics, dist, None)
+    cameras = (x.shape[1], x.shape[2], torch.from_numpy(scene["intrinsics"]), dist, None)
     return x[..., :3].contiguous(), alpha, torch.from_numpy(scene["poses"]), cameras, depths
 
 

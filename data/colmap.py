@@ -2,7 +2,9 @@
 
     python data/colmap.py data/myscene          # what the model holds, or what is wrong with it
 
-A scene is `images/<name>` beside a model in `sparse/0/` (or `sparse/`). `read` gives the model
+A scene is `images/<name>` beside a model in `sparse/0/` (or `sparse/`); of several models
+(`sparse/0`, `sparse/1`, ...: parts of the scene COLMAP's mapper could not join) the one that
+registers the most images is read, and the run's first log line says so (model_choice). `read` gives the model
 as it is: OpenGL camera-to-world poses in COLMAP's own world frame, near/far bounds, intrinsics
 and distortion per image, images ordered by name. `cameras` normalises them as the LLFF reader
 normalises a capture (llff.normalise, and llff.spherify for cameras that look around an object),
@@ -52,11 +54,10 @@ import sys
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 if __package__ in (None, ""):  # run as a script: the project root holds the data package
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from data import DataError, llff, read_rgba, script  # noqa: E402
+from data import DataError, composite, llff, read_rgba, scaled, script, shrink  # noqa: E402
 
 # name: (binary model id, parameter names)
 MODELS = {
@@ -620,17 +621,39 @@ def bounds(images, points, ids=None, where="points3D"):
     return out
 
 
-def find_model(scene_dir):
-    """scene_dir/sparse/0 where it holds a model, else scene_dir/sparse."""
+def models(scene_dir):
+    """{folder: the number of images it registers} of the models in scene_dir/sparse/<n>/ (COLMAP's mapper
+    writes one a part of the scene it could not join to the rest), else of scene_dir/sparse itself."""
     if not os.path.isdir(scene_dir):
         raise DataError(f"scene directory {scene_dir!r} not found")
-    for folder in (os.path.join(scene_dir, "sparse", "0"), os.path.join(scene_dir, "sparse")):
-        if os.path.isfile(os.path.join(folder, "cameras.bin")) or os.path.isfile(os.path.join(folder, "cameras.txt")):
-            return folder
+    sparse = os.path.join(scene_dir, "sparse")
+    numbered = sorted((int(n), n) for n in os.listdir(sparse) if n.isdigit()) if os.path.isdir(sparse) else []
+    for folders in ([os.path.join(sparse, n) for _, n in numbered], [sparse]):
+        found = [f for f in folders if any(os.path.isfile(os.path.join(f, f"cameras.{ext}")) for ext in ("bin", "txt"))]
+        if found:
+            return {f: len(read_images(model_files(f)[1])) for f in found}
+    return {}
+
+
+def find_model(scene_dir):
+    """The model of models(scene_dir) that registers the most images (the first of those that tie)."""
+    found = models(scene_dir)
+    if found:
+        return max(found, key=found.get)
     raise DataError(
         f"no COLMAP model in {scene_dir}: expected {os.path.join(scene_dir, 'sparse', '0')}/"
         f"cameras.bin (or .txt), images and points3D, or the same in {os.path.join(scene_dir, 'sparse')}"
     )
+
+
+def model_choice(scene_dir):
+    """Which model find_model reads, and why, where the scene has several ("" where it has one)."""
+    found = models(scene_dir)
+    if len(found) < 2:
+        return ""
+    chosen = max(found, key=found.get)  # find_model's
+    others = ", ".join(f"sparse/{os.path.basename(f)} {n}" for f, n in found.items() if f != chosen)
+    return f" (sparse/{os.path.basename(chosen)} read, the model of the most images: {found[chosen]}; {others})"
 
 
 def read(scene_dir):
@@ -708,34 +731,24 @@ def cameras(scene_dir, spherical=False):
 
 
 def read_image(fname, height, width):
-    """An image's RGB float32 [H, W, 3] in [0, 1] (alpha dropped), which must be its camera's size."""
+    """An image's straight-alpha RGBA float32 [H, W, 4] in [0, 1] (read_rgba), which must be its
+    camera's size."""
     img = read_rgba(fname)
     if img.shape[:2] != (height, width):
         raise DataError(
             f"{fname} is {img.shape[1]}x{img.shape[0]} but its camera is {width}x{height}: are these "
             f"downscaled copies of the images the model was made from?"
         )
-    return img[..., :3]
+    return img
 
 
-def fit(x, intrinsics, height, width):
-    """Images x [N, H, W, C] (torch) area-averaged to height x width, and their intrinsics [N, 4]
-    scaled with them, as data.resize does but to a given height: views of one aspect ratio but
-    several sizes may round to heights a pixel apart at the common width, and must stack. Images
-    already that size are left untouched."""
-    h, w = x.shape[1:3]
-    if (h, w) != (height, width):
-        x = F.interpolate(x.permute(0, 3, 1, 2), size=(height, width), mode="area").permute(0, 2, 3, 1).contiguous()
-    sx, sy = width / w, height / h
-    return x, intrinsics * torch.tensor([sx, sy, sx, sy], dtype=intrinsics.dtype)
-
-
-def load(scene_dir, split, res=0, skip=1, spherical=False):
+def load(scene_dir, split, res=0, skip=1, spherical=False, background=0.0):
     """Every skip-th view of a split (llff.splits of the views ordered by name: test every 8th from
     view 0, val the 4th after each, train the rest) at the common width `res` (0: the narrowest
     view's width), in the form every reader's load gives (data/__init__.py): images [N, H, W, 3]
-    from images/<name> (alpha dropped, alphas ones: photographs have no transparency), each
-    area-averaged to res x H, H the narrowest view's height at that width, with its intrinsics;
+    from images/<name> (straight alpha composited on the background, as a Blender scene's is: a
+    capture with its background removed keeps it; ones for photographs), each area-averaged as it is
+    read (data.shrink) to res x H, H the narrowest view's height at that width, with its intrinsics;
     poses float32 (cameras' normalisation); dist [N, 5] or None where no view of the split is
     distorted; cameras' ndc; no depths. Views whose heights at the common width differ by more than
     a pixel (several aspect ratios) are refused. Only the split's images are decoded."""
@@ -764,18 +777,21 @@ def load(scene_dir, split, res=0, skip=1, spherical=False):
             f"of different aspect ratios are not supported: one aspect ratio per capture"
         )
     height = int(round(heights[narrow] * width / widths[narrow]))
-    images, intrinsics = [], []
-    for i in idx:
-        img = torch.from_numpy(read_image(files[i], int(heights[i]), int(widths[i])))
-        x, k = fit(img[None], torch.from_numpy(cams["intrinsics"][i : i + 1]), height, width)
-        images.append(x)
-        intrinsics.append(k)
+    images = [shrink(torch.from_numpy(read_image(files[i], heights[i], widths[i])), height, width) for i in idx]
+    x = composite(torch.stack(images), background)
+    intrinsics = [scaled(cams["intrinsics"][i], widths[i], heights[i], width, height) for i in idx]
     dist = cams["dist"][idx]
     return (
-        torch.cat(images),
-        torch.ones(len(idx), height, width),
+        x[..., :3].contiguous(),
+        x[..., 3].contiguous(),
         torch.from_numpy(cams["poses"][idx].astype(np.float32)),
-        (height, width, torch.cat(intrinsics), torch.from_numpy(dist) if dist.any() else None, cams["ndc"]),
+        (
+            height,
+            width,
+            torch.tensor(intrinsics, dtype=torch.float64),
+            torch.from_numpy(dist) if dist.any() else None,
+            cams["ndc"],
+        ),
         None,
     )
 

@@ -43,12 +43,10 @@ import sys
 
 import numpy as np
 import torch
-import torch.nn.functional as F
-from PIL import Image
 
 if __package__ in (None, ""):  # run as a script: the project root holds the data package
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from data import DataError, read_rgba, resize, script  # noqa: E402
+from data import DataError, composite, image_size, read_rgba, script, shrink  # noqa: E402
 
 BD_FACTOR = 0.75
 LLFF_HOLD = 8
@@ -321,13 +319,7 @@ def image_sizes(folder, names):
     sizes = []
     for name in names:
         fname = os.path.join(folder, name)
-        try:
-            with Image.open(fname) as im:
-                sizes.append(im.size)
-        except Exception as e:
-            raise DataError(
-                f"{fname} cannot be read as an image ({type(e).__name__}): is it truncated or not an image?"
-            ) from None
+        sizes.append(image_size(fname))
         if sizes[-1] != sizes[0]:
             raise DataError(
                 f"{fname} is {sizes[-1][0]}x{sizes[-1][1]} but {os.path.join(folder, names[0])} is "
@@ -336,11 +328,14 @@ def image_sizes(folder, names):
     return sizes[0]
 
 
-def read(scene_dir, split, skip=1, factor=0, spherical=False):
-    """Every skip-th view of a split: rgb float32 [N, H, W, 3] in [0, 1], poses float32 [N, 4, 4]
-    (normalised, or in a box with spherical: cameras; OpenGL axes), intrinsics float64 [N, 4] (fx,
-    fy, cx, cy in pixels of these images), bounds float32 [N, 2] (normalised) and names. Only the
-    split's images are decoded."""
+def read(scene_dir, split, skip=1, factor=0, spherical=False, res=0):
+    """Every skip-th view of a split, each area-downsampled (data.shrink) to its factor's size and then
+    to width res (0: the factor's) as it is read, so that a folder of full-size photographs is never
+    held at full size: rgba float32 [N, H, W, 4] in [0, 1] (straight alpha: a capture with its
+    background removed keeps it; photographs are opaque), poses float32 [N, 4, 4] (normalised, or
+    in a box with spherical: cameras; OpenGL axes), intrinsics float64 [N, 4] (fx, fy, cx, cy in
+    pixels of these images), bounds float32 [N, 2] (normalised) and names. Only the split's images
+    are decoded."""
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
     if not isinstance(skip, (int, np.integer)) or skip < 1:
@@ -364,27 +359,26 @@ def read(scene_dir, split, skip=1, factor=0, spherical=False):
             f"{folder}'s images are {width}x{height} but {path} says the originals are {w:g}x{h:g}: "
             f"not the same shape (rotated or cropped?)"
         )
-    rgb = []
+    size = (round(h / want), round(w / want)) if want != have else (height, width)
+    if size[0] > height or size[1] > width:
+        raise DataError(
+            f"{folder}'s images are {width}x{height}, smaller than factor {want} of the originals "
+            f"({size[1]}x{size[0]}): no upsampling"
+        )
+    if res > size[1]:
+        raise DataError(f"res={res} is larger than the images' width {size[1]}: no upsampling in {scene_dir}")
+    out = (round(size[0] * res / size[1]), res) if res else size
+    rgba = []
     for k in idx:
         fname = os.path.join(folder, cams["names"][k])
-        img = read_rgba(fname)[..., :3]
+        img = read_rgba(fname)
         if img.shape[:2] != (height, width):
             raise DataError(f"{fname} decodes to {img.shape[1]}x{img.shape[0]} but its header says {width}x{height}")
-        rgb.append(img)
-    rgb = np.stack(rgb)
-    if want != have:
-        size = (round(h / want), round(w / want))
-        if size[0] > height or size[1] > width:
-            raise DataError(
-                f"{folder}'s images are {width}x{height}, smaller than factor {want} of the originals "
-                f"({size[1]}x{size[0]}): no upsampling"
-            )
-        x = F.interpolate(torch.from_numpy(rgb).permute(0, 3, 1, 2), size=size, mode="area")
-        rgb = x.permute(0, 2, 3, 1).contiguous().numpy()
-    H, W = rgb.shape[1:3]
+        rgba.append(shrink(shrink(torch.from_numpy(img), *size), *out))
+    H, W = out
     intrinsics = np.tile([f * W / w, f * H / h, W / 2, H / 2], (len(idx), 1)).astype(np.float64)
     return {
-        "rgb": rgb.astype(np.float32),
+        "rgba": torch.stack(rgba).numpy(),
         "poses": cams["poses"][idx].astype(np.float32),
         "intrinsics": intrinsics,
         "bounds": cams["bounds"][idx].astype(np.float32),
@@ -392,20 +386,19 @@ def read(scene_dir, split, skip=1, factor=0, spherical=False):
     }
 
 
-def load(scene_dir, split, res=0, skip=1, factor=0, spherical=False):
-    """read's views as torch tensors, area-downsampled to width res (0: as read) with the cameras, in
-    the form every reader's load gives (data/__init__.py): alphas are ones (photographs have no
-    transparency), no distortion, no depths; and the scene's NDC projection scale (2 f / w, 2 f / h)."""
-    scene = read(scene_dir, split, skip, factor, spherical)
-    images = torch.from_numpy(scene["rgb"])
-    images, intrinsics = resize(images, torch.from_numpy(scene["intrinsics"]), res or images.shape[2])
+def load(scene_dir, split, res=0, skip=1, factor=0, spherical=False, background=0.0):
+    """read's views at width res (0: as read) as torch tensors, in the form every reader's load gives
+    (data/__init__.py): straight alpha composited on the background, as a Blender scene's is (ones for
+    photographs), no distortion, no depths; and the scene's NDC projection scale (2 f / w, 2 f / h)."""
+    scene = read(scene_dir, split, skip, factor, spherical, res)
+    x = composite(torch.from_numpy(scene["rgba"]), background)
     h, w, f = cameras(scene_dir, factor)["hwf"]
     ndc = (2 * f / w, 2 * f / h)  # the scene's NDC projection: every view shares the originals' camera
     return (
-        images,
-        torch.ones(images.shape[:3]),
+        x[..., :3].contiguous(),
+        x[..., 3].contiguous(),
         torch.from_numpy(scene["poses"]),
-        (*images.shape[1:3], intrinsics, None, ndc),
+        (*x.shape[1:3], torch.from_numpy(scene["intrinsics"]), None, ndc),
         None,
     )
 
@@ -430,7 +423,7 @@ def main(argv=None):
             print("val: no views (fewer than 5)")
             continue
         s = read(args.scene_dir, split, factor=args.factor)
-        n, H, W = s["rgb"].shape[:3]
+        n, H, W = s["rgba"].shape[:3]
         fx, fy, cx, cy = s["intrinsics"][0]
         print(f"{split}: {n} views of {W}x{H}, focal {fx:.2f} x {fy:.2f} px, principal point ({cx:g}, {cy:g})")
     b, sc = cams["bounds"], cams["scale"]

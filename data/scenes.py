@@ -3,14 +3,15 @@ through its layout's reader (data/README.md), the video paths its cameras give a
 
     synthetic    Blender transforms_<split>.json: rendered on transparency, cameras around the object
     llff         poses_bounds.npy (data/llff.py): a capture with each view's depth bounds
-    colmap       sparse/0/ or sparse/ (data/colmap.py): a capture, bounds from the points each view sees
+    colmap       sparse/<n>/ or sparse/ (data/colmap.py): a capture, bounds from the points each view sees
     nerfstudio   one transforms.json (data/blender.py): a capture without depth bounds
 
 The settings a scene decides (settings), where the user leaves them to it:
 
   - synthetic scenes: the box [-1.5, 1.5]^3 of the Blender scenes, t in [2, 6], every 8th held-out
     view (their test split has 200), composited on the background.
-  - captures keep their own background (no white), and their held-out views are already 1 in 8. A
+  - captures keep their own background (no white; images with alpha, their background removed, are
+    composited on black), and their held-out views are already 1 in 8. A
     capture faces forward when every view direction lies within FORWARD_ANGLE of their mean; with
     depth bounds (llff, colmap) it then takes NDC (Appendix C): t' in [0, 1] and the grid over the
     NDC box that holds every training ray (nerf_single.ndc_reach; the mean camera's cube [-1, 1]^3
@@ -108,7 +109,8 @@ def settings(scene_dir, factor=0, space="auto", res=0):
     if space == "ndc" and (bounds is None or angle >= 90):
         why = "it has no depth bounds" if bounds is None else f"a view looks {angle:.0f} degrees from the mean"
         raise DataError(f"scene_space ndc: {scene_dir} cannot go in NDC: {why}")
-    why = f"{scene} capture, views within {angle:.0f} degrees of their mean"
+    choice = colmap.model_choice(scene_dir) if scene == "colmap" else ""
+    why = f"{scene} capture{choice}, views within {angle:.0f} degrees of their mean"
     if space == "ndc":
         found = dict(near=0.0, far=1.0, bound=1.0, says=f"{why}: forward-facing, in NDC")
     else:
@@ -128,13 +130,13 @@ def settings(scene_dir, factor=0, space="auto", res=0):
 
 def load(scene_dir, split, res=0, skip=1, background=1.0, factor=0, space="box"):
     """Every skip-th view of a split at width res as Views (float32 cameras), from the form every reader's
-    load gives (data/__init__.py): synthetic scenes composited on the background, captures in the box of
-    space box (spherify)."""
+    load gives (data/__init__.py): transparent images composited on the background (a capture's have their
+    background removed), captures in the box of space box (spherify)."""
     scene, spherical = kind(scene_dir), space != "ndc"
     if scene == "llff":
-        views = llff.load(scene_dir, split, res, skip, factor, spherical)
+        views = llff.load(scene_dir, split, res, skip, factor, spherical, background)
     elif scene == "colmap":
-        views = colmap.load(scene_dir, split, res, skip, spherical)
+        views = colmap.load(scene_dir, split, res, skip, spherical, background)
     else:
         views = blender.load(scene_dir, split, res, background, skip)
     images, alphas, poses, (height, width, intrinsics, dist, ndc), depths = views

@@ -8,6 +8,7 @@ import os
 import re
 import shutil
 import struct
+import tracemalloc
 import zlib
 
 import imageio.v2 as imageio
@@ -87,10 +88,8 @@ def test_grey_rgb_and_16_bit_images_are_read_correctly(tmp_path):
     write_png(tmp_path / "train" / "r_3.png", imgs["train"][3][..., [0, 3]])  # grey + alpha
     v = load_blender(str(tmp_path), "train", 8, white_bkgd=True)
     x = rgba16 / 65535.0
-    np.testing.assert_allclose(
-        v.images[0].numpy(), x[..., :3] * x[..., 3:] + 1 - x[..., 3:], atol=2.01 / 255
-    )  # 8 bits of rgb and of alpha
-    np.testing.assert_allclose(v.alphas[0].numpy(), x[..., 3], atol=1.01 / 255)
+    np.testing.assert_allclose(v.images[0].numpy(), x[..., :3] * x[..., 3:] + 1 - x[..., 3:], atol=1e-6)  # 16 bits
+    np.testing.assert_allclose(v.alphas[0].numpy(), x[..., 3], atol=1e-6)
     np.testing.assert_allclose(v.images[1].numpy(), np.repeat(grey16[..., None] / 65535.0, 3, -1), atol=1e-6)
     np.testing.assert_allclose(v.images[2].numpy(), imgs["train"][2][..., :3] / 255.0, atol=1e-6)
     assert torch.all(v.alphas[1:3] == 1)
@@ -99,6 +98,43 @@ def test_grey_rgb_and_16_bit_images_are_read_correctly(tmp_path):
         v.images[3].numpy(), np.repeat(la[..., :1] * la[..., 1:] + 1 - la[..., 1:], 3, -1), atol=1e-6
     )
     np.testing.assert_allclose(v.alphas[3].numpy(), la[..., 1], atol=1e-6)
+
+
+def test_palette_png_with_transparency_keeps_its_alpha(tmp_path):
+    from PIL import Image
+
+    write_scene(tmp_path, n=1, splits=("train",))
+    rng = np.random.default_rng(4)
+    index = rng.integers(0, 4, (8, 8), dtype=np.uint8)
+    palette = rng.integers(0, 256, (4, 3), dtype=np.uint8)
+    pal = Image.fromarray(index, "P")
+    pal.putpalette(palette.ravel().tolist())
+    pal.save(tmp_path / "train" / "r_0.png", transparency=2)  # palette entry 2 is transparent
+    v = load_blender(str(tmp_path), "train", 8, white_bkgd=False)
+    alpha = (index != 2).astype(np.float32)
+    np.testing.assert_allclose(v.alphas[0].numpy(), alpha, atol=1e-6)
+    np.testing.assert_allclose(v.images[0].numpy(), palette[index] / 255.0 * alpha[..., None], atol=1e-6)
+
+
+def test_cmyk_jpeg_is_ink_on_white_and_opaque(tmp_path):
+    from PIL import Image
+
+    write_scene(tmp_path, n=2, splits=("train",))
+    for k, ink in ((0, (0, 0, 0, 0)), (1, (0, 255, 255, 0))):  # white paper; magenta and yellow ink: red
+        os.remove(tmp_path / "train" / f"r_{k}.png")
+        Image.new("CMYK", (8, 8), ink).save(tmp_path / "train" / f"r_{k}.jpg", quality=100)
+    v = load_blender(str(tmp_path), "train", 8, white_bkgd=False)
+    assert torch.all(v.alphas == 1)
+    np.testing.assert_allclose(v.images[0].numpy(), np.ones((8, 8, 3)), atol=1.01 / 255)
+    np.testing.assert_allclose(v.images[1].numpy(), np.broadcast_to([1.0, 0.0, 0.0], (8, 8, 3)), atol=1.01 / 255)
+
+
+def test_16_bit_rgb_png_keeps_its_16_bits(tmp_path):
+    write_scene(tmp_path, n=1, splits=("train",))
+    rgb16 = np.random.default_rng(4).integers(0, 65536, size=(8, 8, 3)).astype(np.uint16)
+    write_png(tmp_path / "train" / "r_0.png", rgb16)
+    v = load_blender(str(tmp_path), "train", 8, white_bkgd=False)
+    np.testing.assert_allclose(v.images[0].numpy(), rgb16 / 65535.0, atol=1e-6)  # not Pillow's 8 bits
 
 
 def test_instant_ngp_intrinsics_are_used(tmp_path):
@@ -164,10 +200,6 @@ def float_tiff(scene):
     edit_json(scene, lambda m: m["frames"][2].update(file_path=m["frames"][2]["file_path"] + ".tif"))
 
 
-def escape(meta):
-    meta["frames"][2]["file_path"] = "../../x"
-
-
 BAD_SCENES = {  # name: (how to break a copy of the scene, words the message must hold)
     "missing": (lambda s: shutil.rmtree(s), ["not found", "--scene_dir builtin"]),
     "empty": (lambda s: [shutil.rmtree(s), os.makedirs(s)], ["empty", "transforms_"]),
@@ -197,10 +229,13 @@ BAD_SCENES = {  # name: (how to break a copy of the scene, words the message mus
         lambda s: [
             imageio.imwrite(os.path.join(s, x, "r_2.png"), np.zeros((6, 8, 4), np.uint8)) for x in ("train", "test")
         ],
-        ["r_2.png", "8x6", "one size"],
+        ["r_2.png", "8x6", "r_0.png", "8x8", "one aspect ratio per split"],
     ),
     "float pixels": (float_tiff, ["r_2.tif", "float32"]),
-    "escapes": (lambda s: edit_json(s, escape), ["../../x", "outside the scene directory"]),
+    "missing outside the scene": (
+        lambda s: edit_json(s, lambda m: m["frames"][2].update(file_path="../../x")),
+        ["../../x.png not found", "frame 2"],
+    ),
     "intrinsics disagree": (lambda s: edit_json(s, lambda m: m.update(w=16, h=8)), ["transforms_", "16x8", "8x8"]),
     # cameras
     "pose not finite": (lambda s: edit_pose(s, lambda P: P[0].__setitem__(3, float("nan"))), ["frame 2", "NaN or inf"]),
@@ -354,9 +389,14 @@ def test_capture_file_paths_without_an_extension(tmp_path):
     rgb = blender.load(str(tmp_path), "train", 0, 1.0)[0]  # frames 1, 2, 3, 5, ...
     assert torch.equal(rgb[2], torch.from_numpy(imageio.imread(tmp_path / "images" / "f_03.jpg") / 255).float())
     assert torch.equal(rgb[3], torch.from_numpy(images[5] / 255).float())
-    os.remove(tmp_path / "images" / "f_03.jpg")
+    os.rename(tmp_path / "images" / "f_03.jpg", tmp_path / "images" / "f_03.JPG")  # as a camera names it
+    assert torch.equal(blender.load(str(tmp_path), "train", 0, 1.0)[0][2], rgb[2])
+    os.remove(tmp_path / "images" / "f_03.JPG")
     missing = os.path.join(str(tmp_path), "images", "f_03.png")
-    with pytest.raises(DataError, match=rf"{missing} not found \(nor .jpg, .jpeg\) \(frame \d of .*transforms.json\)"):
+    with pytest.raises(
+        DataError,
+        match=rf"{missing} not found \(nor .jpg, .jpeg, .PNG, .JPG, .JPEG\) \(frame \d of .*transforms.json\)",
+    ):
         blender.load(str(tmp_path), "train", 0, 1.0)
 
 
@@ -427,3 +467,72 @@ def test_capture_of_rgba_images_keeps_alpha_and_bad_captures_name_the_file(tmp_p
     edit_capture(tmp_path, lambda m: m["frames"].__setitem__(slice(3, None), []))
     with pytest.raises(DataError, match=rf"{re.escape(path)}: the val split of 3 frames is empty"):
         blender.load(str(tmp_path), "val", 0, 0.0)
+
+
+def test_capture_file_paths_absolute_and_out_of_the_folder(tmp_path):
+    images, frames = write_capture(tmp_path / "capture")
+    shutil.move(tmp_path / "capture" / "images", tmp_path / "shared")
+    for f in frames:  # as nerfstudio and instant-ngp write them for images kept elsewhere
+        name = os.path.basename(f["file_path"])
+        f["file_path"] = str(tmp_path / "shared" / name) if int(name[2:4]) % 3 else f"../shared/{name}"
+    edit_capture(tmp_path / "capture", lambda m: m.update(frames=frames))
+    rgb = blender.load(str(tmp_path / "capture"), "train", 0, 1.0)[0]
+    order = [int(os.path.basename(p)[2:4]) for p in sorted(f["file_path"] for f in frames)]
+    want = np.stack([images[order[i]] for i in llff.splits(10)["train"]]).astype(np.float32) / 255
+    assert torch.equal(rgb, torch.from_numpy(want))
+
+
+def test_capture_of_a_smaller_copy_of_the_images_scales_the_cameras_to_them(tmp_path):
+    """w and h say the size the intrinsics are for: images half that size (a downscaled copy) have
+    them halved; images of another shape are an error naming the file."""
+    write_capture(tmp_path, W=8, H=6)
+    edit_capture(tmp_path, fl_x=14.0, fl_y=15.0, cx=8.5, cy=5.5, w=16, h=12, k1=0.01)
+    rgb, _, _, (h, w, intrinsics, dist, _), _ = blender.load(str(tmp_path), "val", 0, 1.0)
+    assert (h, w) == (6, 8) and dist[0, 0].item() == 0.01
+    np.testing.assert_allclose(intrinsics.numpy(), [[7.0, 7.5, 4.25, 2.75]], rtol=0, atol=1e-6)
+    edit_capture(tmp_path, lambda m: m["frames"][0].update(w=8, h=6))  # a frame's own size wins
+    k = int(json.load(open(tmp_path / "transforms.json"))["frames"][0]["file_path"][9:11])
+    ks = [i for s in ("train", "val", "test") for i in llff.splits(10)[s]]
+    got = torch.cat([v[3][2] for v in all_splits(tmp_path).values()])[ks.index(k)]
+    np.testing.assert_allclose(got.numpy(), [14.0, 15.0, 8.5, 5.5], rtol=0, atol=1e-6)
+    edit_capture(tmp_path, w=16, h=16)
+    path = os.path.join(str(tmp_path), "transforms.json")
+    with pytest.raises(DataError, match=rf"{re.escape(path)} says the images are 16x16 .* but .*f_04.png is 8x6"):
+        blender.load(str(tmp_path), "val", 0, 1.0)
+
+
+def test_capture_of_full_size_photographs_is_downsampled_a_frame_at_a_time(tmp_path):
+    """At a small width, each frame is averaged down as it is read: the split is never held at full
+    size (75 of a phone's 4032x3024 photographs would take 15 GB as float RGBA)."""
+    write_capture(tmp_path, n=16, H=300, W=400)
+    tracemalloc.start()
+    try:
+        rgb, alphas, _, (h, w, intrinsics, _, _), _ = blender.load(str(tmp_path), "train", 20, 0.0)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    frame = 300 * 400 * 4 * 4  # one image as float32 RGBA; the 12 training views at full size are 12 of these
+    assert peak < 3 * frame, peak
+    full = blender.load(str(tmp_path), "train", 0, 0.0)
+    torch.testing.assert_close(rgb, full[0].reshape(12, 15, 20, 20, 20, 3).mean((2, 4)), rtol=0, atol=1e-6)
+    assert (h, w) == (15, 20) and torch.all(alphas == 1)
+    np.testing.assert_allclose(intrinsics.numpy(), full[3][2].numpy() / 20, rtol=1e-12)
+
+
+def test_capture_frames_of_different_sizes_are_averaged_to_the_narrowest(tmp_path):
+    """Frames of one shape but several sizes (a camera's and a copy at twice its size, each with its own
+    w and h) are read at the narrowest frame's width, each with its intrinsics scaled to it; another
+    shape is an error naming both files."""
+    images, _ = write_capture(tmp_path, W=8, H=6)
+    for k in (2, 6):  # training frames, each pixel written 2x2
+        imageio.imwrite(tmp_path / "images" / f"f_{k:02d}.png", images[k].repeat(2, 0).repeat(2, 1))
+    big = dict(fl_x=14.0, fl_y=15.0, cx=8.5, cy=5.5, w=16, h=12)
+    edit_capture(tmp_path, lambda m: [f.update(big) for f in m["frames"] if f["file_path"][9:11] in ("02", "06")])
+    views = all_splits(tmp_path)
+    rgb, _, _, (h, w, intrinsics, _, _), _ = views["train"]  # frames 1, 2, 3, 5, 6, 7, 9
+    assert (h, w) == (6, 8) and all(v[3][:2] == (6, 8) for v in views.values())
+    assert torch.equal(rgb, torch.from_numpy(np.stack([images[k] for k in (1, 2, 3, 5, 6, 7, 9)]) / 255).float())
+    assert intrinsics.tolist() == [[7.0, 7.5, 4.25, 2.75]] * 7
+    imageio.imwrite(tmp_path / "images" / "f_06.png", np.zeros((12, 12, 3), np.uint8))
+    with pytest.raises(DataError, match=r"f_\d\d.png is 8x6 but .*f_06.png is 12x12: .* one aspect ratio per capture"):
+        blender.load(str(tmp_path), "test", 0, 1.0)

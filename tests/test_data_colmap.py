@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from conftest import JUICEBOX, needs_juicebox
-from data import DataError, colmap, llff
+from data import DataError, colmap, llff, scenes
 from data.builtin import prepare
 
 # id: (model, width, height, params): every supported model, ids not contiguous
@@ -645,3 +645,39 @@ def test_prepare_writes_the_colmap_scene_once_binary_and_distorted(tmp_path, cap
     assert len(scene["files"]) == 24 and 250 <= scene["n_points"] <= 350
     np.testing.assert_array_equal(scene["distortion"], np.tile(prepare.COLMAP_DISTORTION, (24, 1)))
     assert prepare.prepare(16, str(tmp_path), kind="colmap") == root and capsys.readouterr().out == ""
+
+
+def test_several_models_the_one_of_the_most_images_is_read_and_the_log_says_so(tmp_path):
+    cameras, images, points, _, _ = model = known_model()
+    write_scene(str(tmp_path), True, model, sparse=("sparse", "2"))  # all 7 images, as text below
+    few = dict(list(images.items())[:3])
+    for n, binary in (("0", True), ("1", False)):  # parts of the scene the mapper could not join to the rest
+        colmap.write_model(os.path.join(tmp_path, "sparse", n), cameras, few, points, binary)
+    scene = colmap.read(str(tmp_path))
+    assert scene["model"] == os.path.join(str(tmp_path), "sparse", "2") and len(scene["names"]) == 7
+    says = scenes.settings(str(tmp_path))["says"]
+    assert "(sparse/2 read, the model of the most images: 7; sparse/0 3, sparse/1 3)" in says, says
+    shutil.rmtree(tmp_path / "sparse" / "2")  # a tie: the first
+    assert colmap.read(str(tmp_path))["model"] == os.path.join(str(tmp_path), "sparse", "0")
+    shutil.rmtree(tmp_path / "sparse" / "0")  # no sparse/0 (a model deleted): still a COLMAP capture
+    assert scenes.kind(str(tmp_path)) == "colmap"
+    assert colmap.read(str(tmp_path))["model"] == os.path.join(str(tmp_path), "sparse", "1")
+
+
+def test_rgba_images_keep_their_alpha_composited_as_a_blender_scenes(builtin_scenes, tmp_path):
+    """A capture with its background removed: the alpha of its images is the views' alphas, and
+    their colour is composited on the background before it is averaged down."""
+    root = copy_scene(builtin_scenes[(True, False)], tmp_path / "rgba")
+    names, rng = colmap.cameras(root)["names"], np.random.default_rng(2)
+    for name in names:
+        fname = os.path.join(root, "images", name)
+        imageio.imwrite(fname, np.dstack([imageio.imread(fname), rng.integers(0, 256, (W, W), dtype=np.uint8)]))
+    idx = llff.splits(N_VIEWS)["train"]
+    x = np.stack([imageio.imread(os.path.join(root, "images", names[i])) for i in idx]).astype(np.float32) / 255
+    on_white = x[..., :3] * x[..., 3:] + 1 - x[..., 3:]
+    v = scenes.load(root, "train", W, background=1.0, space="ndc")
+    np.testing.assert_allclose(v.alphas.numpy(), x[..., 3], atol=1e-6)
+    np.testing.assert_allclose(v.images.numpy(), on_white, atol=1e-6)
+    half = scenes.load(root, "train", W // 2, background=1.0, space="ndc")
+    block = on_white.reshape(len(idx), W // 2, 2, W // 2, 2, 3).mean((2, 4))
+    np.testing.assert_allclose(half.images.numpy(), block, atol=1e-6)

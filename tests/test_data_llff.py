@@ -7,10 +7,12 @@ import math
 import os
 import re
 import shutil
+import tracemalloc
 
 import imageio.v2 as imageio
 import numpy as np
 import pytest
+import torch
 
 from conftest import JUICEBOX, needs_juicebox
 from data import DataError, llff
@@ -112,7 +114,7 @@ def test_pixel_rays_agree_with_the_same_scene_in_the_blender_layout(scenes):
     seen = 0
     for split in ("train", "val", "test"):
         s = llff.read(llff_dir, split, factor=1)
-        assert s["rgb"].shape[1:] == (H, W, 3) and s["rgb"].dtype == np.float32
+        assert s["rgba"][..., :3].shape[1:] == (H, W, 3) and s["rgba"][..., :3].dtype == np.float32
         for k, name in enumerate(s["names"]):
             fr, meta, bsplit = frames[name[:-4]]
             assert bsplit == split  # one split rule for both layouts
@@ -126,7 +128,7 @@ def test_pixel_rays_agree_with_the_same_scene_in_the_blender_layout(scenes):
             np.testing.assert_allclose(o_world, bo, atol=1e-5)
             np.testing.assert_allclose(d_world, bd, atol=1e-6)
             img = png(os.path.join(blender_dir, fr["file_path"] + ".png"))
-            np.testing.assert_allclose(s["rgb"][k], img, atol=1e-6)
+            np.testing.assert_allclose(s["rgba"][..., :3][k], img, atol=1e-6)
             seen += 1
     assert seen == N
 
@@ -141,12 +143,12 @@ def test_factor_reads_images_n_or_area_averages_the_nearest_larger(scenes, tmp_p
 
     for factor in (0, 2):  # 0: the smallest images there are
         s = llff.read(llff_dir, "test", factor=factor)
-        assert s["rgb"].shape == (3, H // 2, W // 2, 3)
-        np.testing.assert_allclose(s["rgb"], np.stack(half), atol=1e-6)
+        assert s["rgba"][..., :3].shape == (3, H // 2, W // 2, 3)
+        np.testing.assert_allclose(s["rgba"][..., :3], np.stack(half), atol=1e-6)
         np.testing.assert_allclose(s["intrinsics"], np.tile([f / 2, f / 2, W / 4, H / 4], (3, 1)), rtol=1e-12)
     s = llff.read(llff_dir, "test", factor=4)  # no images_4: from images_2, not images/
-    assert s["rgb"].shape == (3, H // 4, W // 4, 3) and s["rgb"].dtype == np.float32
-    np.testing.assert_allclose(s["rgb"], np.stack([area(b, 2) for b in half]), atol=1e-6)
+    assert s["rgba"][..., :3].shape == (3, H // 4, W // 4, 3) and s["rgba"][..., :3].dtype == np.float32
+    np.testing.assert_allclose(s["rgba"][..., :3], np.stack([area(b, 2) for b in half]), atol=1e-6)
     np.testing.assert_allclose(s["intrinsics"], np.tile([f / 4, f / 4, W / 8, H / 8], (3, 1)), rtol=1e-12)
     s = llff.read(llff_dir, "test", factor=1)
     np.testing.assert_allclose(s["intrinsics"][0], [f, f, W / 2, H / 2], rtol=1e-12)
@@ -155,9 +157,9 @@ def test_factor_reads_images_n_or_area_averages_the_nearest_larger(scenes, tmp_p
     os.makedirs(only)
     shutil.copy(os.path.join(llff_dir, "poses_bounds.npy"), only)
     shutil.copytree(os.path.join(llff_dir, "images"), only / "images")
-    assert llff.read(str(only), "test", factor=0)["rgb"].shape == (3, H, W, 3)
+    assert llff.read(str(only), "test", factor=0)["rgba"][..., :3].shape == (3, H, W, 3)
     s = llff.read(str(only), "test", factor=2)
-    np.testing.assert_allclose(s["rgb"], np.stack([area(a, 2) for a in full]), atol=1e-6)
+    np.testing.assert_allclose(s["rgba"][..., :3], np.stack([area(a, 2) for a in full]), atol=1e-6)
     np.testing.assert_allclose(s["intrinsics"][0], [f / 2, f / 2, W / 4, H / 4], rtol=1e-12)
     # every skip-th view of the split, with its own pose and bounds
     t, t2 = llff.read(llff_dir, "train", factor=2), llff.read(llff_dir, "train", skip=2, factor=2)
@@ -231,9 +233,9 @@ def test_juicebox():
     assert len(cams["names"]) == 64 and cams["names"][:3] == ["IMG_4831_0.jpg", "IMG_4831_1.jpg", "IMG_4831_10.jpg"]
     assert cams["hwf"][:2] == (1080, 1920) and cams["hwf"][2] == pytest.approx(1131.39, abs=1e-2)
     s = llff.read(JUICEBOX, "test", factor=4)
-    assert s["rgb"].shape == (8, 270, 480, 3) and s["names"] == [cams["names"][k] for k in range(0, 64, 8)]
+    assert s["rgba"][..., :3].shape == (8, 270, 480, 3) and s["names"] == [cams["names"][k] for k in range(0, 64, 8)]
     np.testing.assert_allclose(s["intrinsics"], np.tile([1131.39 / 4, 1131.39 / 4, 240, 135], (8, 1)), atol=1e-3)
-    np.testing.assert_allclose(s["rgb"][1], png(os.path.join(JUICEBOX, "images_4", s["names"][1])), atol=1e-6)
+    np.testing.assert_allclose(s["rgba"][..., :3][1], png(os.path.join(JUICEBOX, "images_4", s["names"][1])), atol=1e-6)
     assert cams["bounds"].min() == pytest.approx(1 / 0.75, rel=1e-12)
     assert cams["scale"] == pytest.approx(1 / (0.75 * raw[:, 15:].min()), rel=1e-12)
     np.testing.assert_allclose(cams["bounds"], raw[:, 15:] * cams["scale"], rtol=1e-12)
@@ -380,3 +382,39 @@ def test_main_says_what_is_wrong_with_exit_code_2(tmp_path, capsys):
     os.remove(tmp_path / "images" / "img_4.png")
     assert llff.main([str(tmp_path)]) == 2
     assert str(tmp_path / "images") in capsys.readouterr().err
+
+
+def test_rgba_images_keep_their_alpha_composited_as_a_blender_scenes(tmp_path):
+    """A capture with its background removed: the alpha of its images is the views' alphas, and
+    their colour is composited on the background before it is averaged down."""
+    write_llff(tmp_path, n=10, h=4, w=6)
+    rng = np.random.default_rng(1)
+    imgs = [rng.integers(0, 256, (4, 6, 4), dtype=np.uint8) for _ in range(10)]
+    for k, img in enumerate(imgs):
+        imageio.imwrite(tmp_path / "images" / f"img_{k}.png", img)
+    x = np.stack([imgs[k] for k in llff.splits(10)["train"]]).astype(np.float32) / 255
+    on_white = x[..., :3] * x[..., 3:] + 1 - x[..., 3:]
+    v = scene_settings.load(str(tmp_path), "train", 0, background=1.0, space="ndc")
+    np.testing.assert_allclose(v.alphas.numpy(), x[..., 3], atol=1e-6)
+    np.testing.assert_allclose(v.images.numpy(), on_white, atol=1e-6)
+    half = scene_settings.load(str(tmp_path), "train", 3, background=1.0, space="ndc")
+    np.testing.assert_allclose(half.images.numpy(), on_white.reshape(7, 2, 2, 3, 2, 3).mean((2, 4)), atol=1e-6)
+    np.testing.assert_allclose(half.alphas.numpy(), x[..., 3].reshape(7, 2, 2, 3, 2).mean((2, 4)), atol=1e-6)
+
+
+def test_full_size_images_are_downsampled_one_at_a_time(tmp_path):
+    """images/ alone, read at a small width: each image is averaged down as it is read, the split
+    never held at full size (75 of a phone's 4032x3024 photographs would take 15 GB as floats)."""
+    write_llff(tmp_path, n=16, h=300, w=400)
+    tracemalloc.start()
+    try:
+        v = scene_settings.load(str(tmp_path), "train", 20, space="ndc")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    frame = 300 * 400 * 4 * 4  # one image as float32 RGBA; the 12 training views at full size are 12 of these
+    assert peak < 3 * frame, peak
+    names = sorted(os.listdir(tmp_path / "images"))  # img_0, img_1, img_10, ...: the rows' order
+    want = np.stack([png(tmp_path / "images" / names[k]) for k in llff.splits(16)["train"]])
+    np.testing.assert_allclose(v.images.numpy(), want.reshape(12, 15, 20, 20, 20, 3).mean((2, 4)), atol=1e-6)
+    torch.testing.assert_close(v.camera.focal, torch.full((12, 2), 5.0 / 20))

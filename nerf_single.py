@@ -1282,7 +1282,8 @@ def log_progress(run, losses, loss, lr, rays_s, background, first):
             f"or another --scene_space (now {run.cfg.scene_space})")  # fmt: skip
     if at(run.cfg.collapse_check) and train_psnr < background + 1.0:
         level = f"train PSNR {train_psnr:.2f} dB at iteration {run.it}, the background-only level ({background:.2f} dB)"
-        log(f"warning: {level}: the scene may have collapsed to empty space; try a longer --precrop_iters or a new --seed")
+        log(f"warning: {level}: the scene may have collapsed to empty space; try a longer --precrop_iters or a new "
+            f"--seed")  # fmt: skip
 
 
 def log_holdout(run, result):

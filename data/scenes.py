@@ -33,6 +33,7 @@ across the azimuths they cover where they do not; `render --path` chooses.
 
 import collections
 import dataclasses
+import math
 import os
 
 import numpy as np
@@ -51,7 +52,8 @@ Camera = collections.namedtuple("Camera", "height width focal center dist ndc", 
 # poses [N, 4, 4] (OpenGL axes: the camera looks down -z), the Camera, and z-depths [N, H, W] (0 where alpha is) or None
 Views = collections.namedtuple("Views", "images alphas poses camera depths", defaults=(None,))
 
-FORWARD_ANGLE = 30.0  # degrees: a capture faces forward when every view direction is within this of their mean
+FORWARD_ANGLE = 30.0  # degrees: a capture faces forward when every view direction is within this of their mean ...
+NDC_REACH = 2.5  # ... and every view's rays reach within this of the mean camera's cube at infinity (ndc_spread)
 CAPTURE_BOX = 2.0  # the box around a capture's object: its cameras at radius 1, and the surroundings nearest them
 NEAR, FAR = 0.05, 1000.0  # where samples start and end in a capture without depth bounds (cameras at radius 1)
 
@@ -120,6 +122,21 @@ def views_of(scene_dir, factor=0, spherical=False):
     return found["poses"], found["bounds"], tan
 
 
+def ndc_spread(poses, tan):
+    """How far beyond the mean camera's frustum the views see, at infinity: the largest |x'| or |y'| the rays
+    through their image corners reach there, x' = -(d_x / d_z) / (the views' median half-width at depth 1),
+    in the mean camera's axes (normalised poses: it looks down -z); inf for a ray that does not go forward.
+    NDC maps the half-space in front of the mean camera into its cube [-1, 1]^3 along x' and y': a view turned
+    from it stretches x' and y' (a corner's reach grows as the tangent of its angle) across space that its
+    samples, even in disparity, spend little on; beyond the half-space nothing is mapped at all."""
+    signs = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]])
+    d = np.concatenate([signs * tan[:, None], -np.ones((len(tan), 4, 1))], -1)  # [N, 4, 3] in the camera
+    d = np.einsum("nij,nkj->nki", poses[:, :3, :3], d)
+    if not (d[..., 2] < 0).all():
+        return math.inf
+    return float((np.abs(d[..., :2] / d[..., 2:]) / np.median(tan, 0)).max())
+
+
 def in_box(poses, bounds, tan, half):
     """Whether every point a view sees between its depth bounds lies in the box +-half: a view's frustum cut at
     its bounds is convex and so is the box, so it lies inside where its 8 corners do (the rays through the
@@ -146,15 +163,18 @@ def settings(scene_dir, factor=0, space="auto", res=0):
         return dict(layout=scene, factor=factor, scene_space="box", near=2.0, far=6.0, bound=1.5, testskip=8,
                     white_bkgd=None, says=says)  # fmt: skip
     factor = factor or (llff.factor_for(scene_dir, res) if scene == "llff" else 0)
-    poses, bounds = cameras(scene_dir, factor)
+    poses, bounds, tan = views_of(scene_dir, factor)
     angle = float(llff.view_angles(poses).max())
-    forward = angle <= FORWARD_ANGLE and bounds is not None
+    spread = ndc_spread(poses, tan) if tan is not None else math.inf
+    forward = angle <= FORWARD_ANGLE and spread <= NDC_REACH and bounds is not None
     space = "ndc" if space == "auto" and forward else space
     if space == "ndc" and (bounds is None or angle >= 90):
         why = "it has no depth bounds" if bounds is None else f"a view looks {angle:.0f} degrees from the mean"
         raise DataError(f"scene_space ndc: {scene_dir} cannot go in NDC: {why}")
     choice = colmap.model_choice(scene_dir) if scene == "colmap" else ""
     why = f"{scene} capture{choice}, views within {angle:.0f} degrees of their mean"
+    if angle <= FORWARD_ANGLE and spread > NDC_REACH:
+        why += f" but seeing {spread:.3g}x beyond the mean camera's frustum (NDC holds {NDC_REACH:g}x)"
     if space == "ndc":
         found = dict(near=0.0, far=1.0, bound=1.0, says=f"{why}: forward-facing, in NDC")
     else:

@@ -45,6 +45,31 @@ def test_a_forward_facing_capture_takes_ndc_and_one_that_walks_around_a_box(forw
         scenes.resolve(ns.Config(scene_dir=blender, scene_space="ndc"))
 
 
+def test_a_capture_whose_views_turn_beyond_what_ndc_holds_is_contracted(forward, tmp_path):
+    """The forward-facing scene's cameras turned alternately left and right about their vertical axis: by 25 degrees
+    every view is still within FORWARD_ANGLE of the mean, but its far image edge sees tan(25 + 19.8 deg) /
+    tan(19.8 deg) = 2.76 times the mean camera's half-width at infinity, beyond NDC_REACH: contracted (NDC
+    before); by 15 degrees, 1.93 times: NDC."""
+    scene, _ = forward
+    spaces = {}
+    for turn in (25.0, 15.0):
+        turned = shutil.copytree(scene, tmp_path / f"turned{turn:g}")
+        rows = np.load(turned / "poses_bounds.npy")
+        for k, row in enumerate(rows):
+            a = np.radians(turn if k % 2 else -turn)
+            R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])  # OpenGL: x right, y up
+            m = row[:15].reshape(3, 5)
+            m[:, :3] = np.stack([-R[:, 1], R[:, 0], R[:, 2]], 1)  # LLFF's columns: down, right, back
+            rows[k, :15] = m.ravel()
+        np.save(turned / "poses_bounds.npy", rows)
+        poses, _, tan = scenes.views_of(str(turned))
+        assert llff.view_angles(poses).max() == pytest.approx(turn, abs=0.01)
+        expected = np.tan(np.radians(turn) + builtin.CAMERA_ANGLE_X / 2) / np.tan(builtin.CAMERA_ANGLE_X / 2)
+        assert scenes.ndc_spread(poses, tan) == pytest.approx(expected, rel=1e-6)
+        spaces[turn] = scenes.settings(str(turned))["scene_space"]
+    assert spaces == {25.0: "contract", 15.0: "ndc"}, spaces
+
+
 def test_the_ndc_box_holds_every_training_ray_of_the_forward_facing_scene_from_near_to_infinity(forward):
     """Views turned from the mean camera see beyond the NDC cube +-1 (the built-in scene's reach 1.49 in x', y'):
     the occupancy sampler's box holds every training ray whole, t' from 0 to 1, so that every pixel's surface lies

@@ -239,12 +239,12 @@ def sync(device):  # GPU time is read from the clock only once the queued work i
 # ----------------------------------------------------------------------------- rays
 def pixel_rays(i, j, focal, center, c2w, dist=None):
     """Rays r(t) = o + t d through pixel centres (column i, row j), each of its camera: focal (fx, fy),
-    center (cx, cy) in pixels ([..., 2] or one pair), c2w [..., 4, 4], and where a lens bends them the
-    distortion dist [..., 5] (undistort). OpenGL camera axes: d is 1 deep along -z."""
+    center (cx, cy) in pixels ([..., 2] or one pair), c2w [..., 4, 4], and where a lens bends them its
+    coefficients dist [..., 5] or, a fisheye's, [..., 4] (data/lens.py). OpenGL camera axes: d is 1 deep along -z."""
     focal, center = (torch.as_tensor(v, dtype=torch.float32, device=c2w.device) for v in (focal, center))
     x, y = (i + 0.5 - center[..., 0]) / focal[..., 0], (j + 0.5 - center[..., 1]) / focal[..., 1]
     if dist is not None:
-        x, y = undistort(x, y, dist)
+        x, y, _ = undistort(x, y, dist)  # found at every pixel: the readers refuse a lens where it is not
     dirs = torch.stack([x, -y, -torch.ones_like(x)], -1)
     rays_d = (c2w[..., :3, :3] @ dirs[..., None])[..., 0]
     return c2w[..., :3, 3].expand_as(rays_d), rays_d

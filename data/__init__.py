@@ -4,8 +4,9 @@
 
 Each reader's load gives a split's views alike, as torch tensors: images [N, H, W, 3], alphas
 [N, H, W], camera-to-world poses [N, 4, 4] (OpenGL axes), the cameras (height, width, intrinsics
-[N, 4]: fx, fy, cx, cy in pixels, distortion [N, 5] (k1, k2, p1, p2, k3) or None, and for a capture
-the scene's NDC projection scale (2 fx / width, 2 fy / height) or None) and depths [N, H, W] or None.
+[N, 4]: fx, fy, cx, cy in pixels, the lens (data/lens.py: (k1, k2, p1, p2, k3) [N, 5], a fisheye's
+(k1, k2, k3, k4) [N, 4]) or None, and for a capture the scene's NDC projection scale (2 fx / width,
+2 fy / height) or None) and depths [N, H, W] or None.
 Every reader reports bad input as a DataError naming the file: one line, exit code 2.
 """
 

@@ -13,13 +13,18 @@ A file_path without an extension is tried as .png, .jpg and .jpeg, in that order
                   and camera_angle_y (the full angles across and down, in radians) give them
                   (a frame with any of the four has its own focal length)
   cx, cy, w, h    the principal point (default: the centre) and the images' size (checked)
-  k1 k2 k3 p1 p2  OpenCV's radial-tangential distortion (colmap.distort), missing terms 0; a lens
-                  that folds the image is refused (colmap.check_lens), as is a k4 (nerfstudio's
-                  r^8 term)
-  camera_model    the terms a lens may have: OPENCV (or none given) all of them, PINHOLE and
-                  SIMPLE_PINHOLE none, SIMPLE_RADIAL k1, RADIAL k1 and k2; the SIMPLE_ models and
-                  RADIAL have one focal length. Other models (OPENCV_FISHEYE, EQUIRECTANGULAR)
-                  are refused: undistort the images to a PINHOLE camera first.
+  k1 k2 k3 p1 p2  OpenCV's radial-tangential distortion (data/lens.py), missing terms 0
+  is_fisheye      true: the equidistant fisheye (data/lens.py) with k1 k2 k3 k4, as instant-ngp's
+                  colmap2nerf.py writes COLMAP's fisheyes (p1 p2 then 0); a camera_model beside it
+                  must agree
+  camera_model    the terms a lens may have: OPENCV (or none given) k1 k2 k3 p1 p2, PINHOLE and
+                  SIMPLE_PINHOLE none, SIMPLE_RADIAL k1, RADIAL k1 and k2, OPENCV_FISHEYE (or
+                  none given, with is_fisheye) the fisheye's k1 k2 k3 k4; the SIMPLE_ models and
+                  RADIAL have one focal length. Other models (EQUIRECTANGULAR) are refused:
+                  undistort the images to a PINHOLE camera first.
+A lens that folds the image or that data/lens.py does not undo everywhere on it, and a fisheye that
+sees 90 degrees from its axis or more, are refused (colmap.check_lens), as is a split of fisheyes
+beside other cameras.
 
 A folder holding transforms.json and no transforms_<split>.json is a capture (is_capture), as
 nerfstudio's ns-process-data and instant-ngp's colmap2nerf.py write one: a single file without
@@ -55,19 +60,21 @@ import torch
 if __package__ in (None, ""):  # run as a script: the project root holds the data package
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from data import DataError, colmap, layout, llff, read_rgba, resize, script  # noqa: E402
+from data.lens import FISHEYE, RADTAN, bends, is_fisheye  # noqa: E402
 
 SPLITS = ("train", "val", "test")
 CAPTURE = "transforms.json"
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
-DIST_TERMS = ("k1", "k2", "p1", "p2", "k3")  # a dist row's order
+LENS_TERMS = ("k1", "k2", "k3", "k4", "p1", "p2")  # every term a lens may name
 FOCAL_KEYS = ("fl_x", "fl_y", "camera_angle_x", "camera_angle_y")
 # camera_model: (the distortion terms it has, whether it has one focal length)
 CAMERA_MODELS = {
-    "OPENCV": (DIST_TERMS, False),
+    "OPENCV": (RADTAN, False),
     "PINHOLE": ((), False),
     "SIMPLE_PINHOLE": ((), True),
     "SIMPLE_RADIAL": (("k1",), True),
     "RADIAL": (("k1", "k2"), True),
+    "OPENCV_FISHEYE": (FISHEYE, False),
 }
 
 
@@ -137,9 +144,10 @@ def focal_from_angle(angle, size, where, key):
 
 def lens(meta, frame, path, k, width, height):
     """Frame k's camera for its width x height image, from the keys the module lists (a frame's
-    own values before the file's top level): (fx, fy, cx, cy) in pixels and (k1, k2, p1, p2, k3),
-    checked, and its camera_model (None where not given). That the distortion does not fold the
-    image is the caller's to check (colmap.check_lens), once a lens."""
+    own values before the file's top level): (fx, fy, cx, cy) in pixels, its lens (data/lens.py: (k1, k2,
+    p1, p2, k3), or a fisheye's (k1, k2, k3, k4)), checked, and its camera model (OPENCV or
+    OPENCV_FISHEYE where not given). That the lens does not fold the image is the caller's to check
+    (colmap.check_lens), once a lens."""
 
     def at(*keys):  # where the value of keys is written
         return f"{path}: frame {k}" if any(key in frame for key in keys) else path
@@ -167,28 +175,34 @@ def lens(meta, frame, path, k, width, height):
     cx, cy = get("cx", width / 2), get("cy", height / 2)
     if not (math.isfinite(cx) and math.isfinite(cy)):
         raise DataError(f"{at('cx', 'cy')}: the principal point must be finite, got cx={cx} cy={cy}")
-    dist = tuple(get(term, 0.0) for term in DIST_TERMS)
-    if get("k4", 0.0):  # nerfstudio's r^8 term, which OpenCV's five-term model lacks
-        raise DataError(f"{at('k4')}: k4={get('k4'):g}: a radial term of order 8 is not supported (k1, k2, k3 are)")
-    for term, v in zip(DIST_TERMS, dist):
+    model = frame.get("camera_model", meta.get("camera_model"))
+    if model is not None and (not isinstance(model, str) or model not in CAMERA_MODELS):
+        raise DataError(
+            f"{at('camera_model')}: camera_model {json.dumps(model)} is not supported (supported: "
+            f"{', '.join(CAMERA_MODELS)}): undistort the images to a PINHOLE camera first"
+        )
+    fisheye = frame.get("is_fisheye", meta.get("is_fisheye"))
+    if fisheye is not None and not isinstance(fisheye, bool):
+        raise DataError(f"{at('is_fisheye')}: is_fisheye is {json.dumps(fisheye)}, not true or false")
+    if fisheye is not None and model is not None and fisheye != (model == "OPENCV_FISHEYE"):
+        raise DataError(
+            f"{at('is_fisheye', 'camera_model')}: is_fisheye is {json.dumps(fisheye)}, but camera_model is {model}"
+        )
+    model = model or ("OPENCV_FISHEYE" if fisheye else "OPENCV")
+    terms, one_focal = CAMERA_MODELS[model]
+    for term in LENS_TERMS:
+        v = get(term, 0.0)
         if not math.isfinite(v):
             raise DataError(f"{at(term)}: the distortion {term} must be finite, got {v}")
-    model = frame.get("camera_model", meta.get("camera_model"))
-    if model is not None:
-        if not isinstance(model, str) or model not in CAMERA_MODELS:
+        if v and term not in terms:
+            hint = "; a fisheye's needs is_fisheye or camera_model OPENCV_FISHEYE" if term == "k4" else ""
             raise DataError(
-                f"{at('camera_model')}: camera_model {json.dumps(model)} is not supported (supported: "
-                f"{', '.join(CAMERA_MODELS)}): undistort the images to a PINHOLE camera first"
+                f"{at(term)}: {term}={v:g}, but a {model} camera has no {term} (its distortion: "
+                f"{', '.join(terms) or 'none'}{hint})"
             )
-        terms, one_focal = CAMERA_MODELS[model]
-        for term, v in zip(DIST_TERMS, dist):
-            if v and term not in terms:
-                raise DataError(
-                    f"{at(term)}: {term}={v:g}, but a {model} camera has no {term} "
-                    f"(its distortion: {', '.join(terms) or 'none'})"
-                )
-        if one_focal and fx != fy:
-            raise DataError(f"{where}: a {model} camera has one focal length, but fx={fx:g} and fy={fy:g}")
+    dist = tuple(get(term, 0.0) for term in (FISHEYE if model == "OPENCV_FISHEYE" else RADTAN))
+    if one_focal and fx != fy:
+        raise DataError(f"{where}: a {model} camera has one focal length, but fx={fx:g} and fy={fy:g}")
     return (fx, fy, cx, cy), dist, model
 
 
@@ -263,7 +277,7 @@ def read_split(scene_dir, split, skip=1):
     (is_capture; the module says how its frames are split). Returns rgba [N, H, W, 4] (straight
     alpha), poses float32 [N, 4, 4] (OpenGL camera-to-world; a capture's normalised by
     spherify_capture over all its frames), intrinsics float64 [N, 4] (fx, fy, cx, cy in pixels),
-    dist float64 [N, 5] (k1, k2, p1, p2, k3), depths [N, H, W] where every frame of a Blender
+    dist float64 [N, 5] or, fisheyes, [N, 4] (lens), depths [N, H, W] where every frame of a Blender
     scene's split names a depth_file_path (.npy z-depth), else None; capture (bool), and ngp:
     instant-ngp's scale, offset and aabb_scale as the file gives them (ngp_box; not applied)."""
     if split not in SPLITS:
@@ -292,7 +306,7 @@ def read_split(scene_dir, split, skip=1):
         frames = meta["frames"]
         ids, poses = range(0, len(frames), skip), []
     box = ngp_box(meta, path)
-    rgba, intrinsics, dist, depths, checked = [], [], [], [], set()
+    rgba, intrinsics, dist, models, depths, checked = [], [], [], [], [], set()
     with_depth = not capture and all(isinstance(frames[k], dict) and "depth_file_path" in frames[k] for k in ids)
     for k in ids:
         fname = frame_file(scene_dir, path, k, frames[k])
@@ -307,10 +321,14 @@ def read_split(scene_dir, split, skip=1):
             poses.append(read_pose(path, k, frames[k]))
         pinhole, d, model = lens(meta, frames[k], path, k, img.shape[1], img.shape[0])
         if (pinhole, d, img.shape) not in checked:  # most frames share a lens: check it once
-            colmap.check_lens(
-                pinhole, img.shape[1], img.shape[0], d, f"{path}: frame {k}", "its camera", model or "OPENCV"
-            )
+            colmap.check_lens(pinhole, img.shape[1], img.shape[0], d, f"{path}: frame {k}", "its camera", model)
             checked.add((pinhole, d, img.shape))
+        if dist and len(d) != len(dist[0]):
+            raise DataError(
+                f"{path}: frame {k}'s camera is {model}, but frame {ids[0]}'s is {models[0]}: a split's frames "
+                f"are all fisheyes or none"
+            )
+        models.append(model)
         intrinsics.append(pinhole)
         dist.append(d)
         if with_depth:
@@ -353,8 +371,8 @@ def load(scene_dir, split, res, background, skip=1):
     untouched, so a 400x400 copy is not halved again), and the intrinsics scaled with the
     image (the angle holds at any size). Depth is averaged where the surface covers the
     pixel, as rendering weighs it. Returns images [N, H, W, 3], alphas [N, H, W], poses
-    [N, 4, 4], cameras (height, width, intrinsics [N, 4], dist [N, 5] or None where no view is
-    distorted, no NDC) and depths [N, H, W] or None. res 0 reads a Blender scene at HALF_RES wide,
+    [N, 4, 4], cameras (height, width, intrinsics [N, 4], dist [N, 5] or [N, 4], or None where the views
+    are pinholes (bends), no NDC) and depths [N, H, W] or None. res 0 reads a Blender scene at HALF_RES wide,
     or the images' width where they are narrower, and a capture at its images' width."""
     scene = read_split(scene_dir, split, skip)
     rgba = torch.from_numpy(scene["rgba"])
@@ -369,7 +387,7 @@ def load(scene_dir, split, res, background, skip=1):
         raise DataError(f"{e} in {scene_dir}") from None
     alpha = x[..., 3].contiguous()
     depths = (x[..., 4] / alpha.clamp(min=1e-6) * (alpha > 0)).contiguous() if x.shape[-1] > 4 else None
-    dist = torch.from_numpy(scene["dist"]) if scene["dist"].any() else None
+    dist = torch.from_numpy(scene["dist"]) if bends(scene["dist"]) else None
     cameras = (x.shape[1], x.shape[2], intrinsics, dist, None)
     return x[..., :3].contiguous(), alpha, torch.from_numpy(scene["poses"]), cameras, depths
 
@@ -395,7 +413,7 @@ def main(argv=None):
         print(
             f"{split}: {n} views of {w}x{h}, focal {fx:.2f} x {fy:.2f} px, principal point ({cx:g}, {cy:g})"
             + ("" if (s["intrinsics"] == s["intrinsics"][0]).all() else " (the first view's; they differ)")
-            + (", distorted" if s["dist"].any() else "")
+            + (", fisheye" if is_fisheye(s["dist"]) else ", distorted" if s["dist"].any() else "")
             + (", with depth" if s["depths"] is not None else "")
         )
     return 0

@@ -22,10 +22,12 @@ A point3D_id of -1 marks a 2D point without a 3D point. Other files of newer mod
 frames) are not read. Each of the three files is read from .bin where there is one, else .txt.
 
 Camera models: SIMPLE_PINHOLE (f, cx, cy), PINHOLE (fx, fy, cx, cy), SIMPLE_RADIAL (f, cx, cy, k),
-RADIAL (f, cx, cy, k1, k2), OPENCV (fx, fy, cx, cy, k1, k2, p1, p2); the distortion of all of them
-is OpenCV's radial-tangential model (k1, k2, p1, p2, k3) with the missing terms 0 (`distort`,
-`undistort`). COLMAP's pixel centres lie at +0.5, as nerf_single.py's rays assume, so the
-intrinsics are used as they are.
+RADIAL (f, cx, cy, k1, k2), OPENCV (fx, fy, cx, cy, k1, k2, p1, p2), whose distortion is OpenCV's
+radial-tangential lens (k1, k2, p1, p2, k3) with the missing terms 0; and the fisheyes
+SIMPLE_RADIAL_FISHEYE (f, cx, cy, k), RADIAL_FISHEYE (f, cx, cy, k1, k2), OPENCV_FISHEYE (fx, fy,
+cx, cy, k1, k2, k3, k4): the equidistant lens (k1, k2, k3, k4), missing terms 0 (data/lens.py has
+both). One capture's cameras are all fisheyes or none (a split's lenses are one model). COLMAP's
+pixel centres lie at +0.5, as nerf_single.py's rays assume, so the intrinsics are used as they are.
 
 Axes: COLMAP stores world-to-camera (R from the unit quaternion qw qx qy qz, t) with camera
 axes x right, y down, z forward. `poses` inverts it to camera-to-world and negates the y and z
@@ -40,8 +42,8 @@ it is an error.
 Checks, each a DataError naming the file: truncated or overlong .bin files, .txt lines with the
 wrong number of fields or non-numbers (with the line number), unsupported camera models,
 non-positive sizes or focal lengths, non-finite numbers, quaternions of norm 0, images whose
-camera is missing, images missing from images/, and distortions that fold the image (see
-`check_distortion`).
+camera is missing, images missing from images/, lenses that fold the image or that
+data/lens.py cannot undistort everywhere on it (see `check_lens`), fisheyes beside other cameras.
 """
 
 import argparse
@@ -56,7 +58,7 @@ import torch.nn.functional as F
 
 if __package__ in (None, ""):  # run as a script: the project root holds the data package
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from data import DataError, llff, read_rgba, script  # noqa: E402
+from data import DataError, lens, llff, read_rgba, script  # noqa: E402
 
 # name: (binary model id, parameter names)
 MODELS = {
@@ -65,103 +67,45 @@ MODELS = {
     "SIMPLE_RADIAL": (2, ("f", "cx", "cy", "k")),
     "RADIAL": (3, ("f", "cx", "cy", "k1", "k2")),
     "OPENCV": (4, ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2")),
+    "OPENCV_FISHEYE": (5, ("fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4")),
+    "SIMPLE_RADIAL_FISHEYE": (8, ("f", "cx", "cy", "k")),
+    "RADIAL_FISHEYE": (9, ("f", "cx", "cy", "k1", "k2")),
 }
+FISHEYES = ("OPENCV_FISHEYE", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE")
 MODEL_NAMES = {mid: name for name, (mid, _) in MODELS.items()}
 # COLMAP's other models, named in the error that refuses them
 OTHER_MODELS = {
-    5: "OPENCV_FISHEYE",
     6: "FULL_OPENCV",
     7: "FOV",
-    8: "SIMPLE_RADIAL_FISHEYE",
-    9: "RADIAL_FISHEYE",
     10: "THIN_PRISM_FISHEYE",
     11: "RAD_TAN_THIN_PRISM_FISHEYE",
 }
 SUPPORTED = ", ".join(MODELS)
 NO_POINT = -1  # point3D_id of a 2D point without a 3D point
+CHECK_GRID = 256  # check_lens undoes a lens at the pixel edges of a grid this many steps across and down at most
 
 
 # ----------------------------------------------------------------------------- cameras
 def intrinsics(camera):
     """(fx, fy, cx, cy) in pixels of a camera dict."""
     model, p = camera["model"], [float(v) for v in camera["params"]]
-    if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
+    if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE"):
         return p[0], p[0], p[1], p[2]
-    if model in ("PINHOLE", "OPENCV"):
+    if model in ("PINHOLE", "OPENCV", "OPENCV_FISHEYE"):
         return p[0], p[1], p[2], p[3]
     raise DataError(f"camera model {model!r} is not supported (supported: {SUPPORTED})")
 
 
 def distortion(camera):
-    """(k1, k2, p1, p2, k3) of a camera dict, 0 where its model has no such term."""
+    """A camera dict's lens (data/lens.py): (k1, k2, p1, p2, k3), or a fisheye's (k1, k2, k3, k4), 0 where
+    its model has no such term."""
     model, p = camera["model"], [float(v) for v in camera["params"]]
     k = {"SIMPLE_PINHOLE": (), "PINHOLE": (), "SIMPLE_RADIAL": p[3:4], "RADIAL": p[3:5], "OPENCV": p[4:8]}
+    k.update(SIMPLE_RADIAL_FISHEYE=p[3:4], RADIAL_FISHEYE=p[3:5], OPENCV_FISHEYE=p[4:8])
     if model not in k:
         raise DataError(f"camera model {model!r} is not supported (supported: {SUPPORTED})")
-    return tuple(k[model]) + (0.0,) * (5 - len(k[model]))
-
-
-def distort(x, y, k):
-    """OpenCV's radial-tangential distortion of normalised image coordinates (x, y) (float64
-    arrays), k = (k1, k2, p1, p2, k3): (x, y) r(r2) + tangential terms, r2 = x^2 + y^2."""
-    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-    k1, k2, p1, p2, k3 = (float(v) for v in k)
-    if not (k1 or k2 or p1 or p2 or k3):
-        return x.copy(), y.copy()  # the identity bit for bit (x * 1 + 0 would turn -0.0 into 0.0)
-    r2 = x * x + y * y
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xy = x * y
-    return (x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x * x), y * radial + 2.0 * p2 * xy + p1 * (r2 + 2.0 * y * y))
-
-
-def distort_jacobian(x, y, k):
-    """The 2x2 Jacobian of `distort` at (x, y): (dxd/dx, dxd/dy, dyd/dx, dyd/dy)."""
-    k1, k2, p1, p2, k3 = (float(v) for v in k)
-    r2 = x * x + y * y
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
-    return (
-        radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x,
-        2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y,
-        2.0 * x * y * dradial + 2.0 * p2 * y + 2.0 * p1 * x,
-        radial + 2.0 * y * y * dradial + 2.0 * p2 * x + 6.0 * p1 * y,
-    )
-
-
-def undistort(xd, yd, k, tol=1e-12, max_iters=100):
-    """The (x, y) that `distort` maps to (xd, yd): Newton's method with the 2x2 Jacobian from
-    (xd, yd), until no Newton step exceeds tol (quadratic convergence then leaves ~1e-16).
-    A step that would increase the residual is halved until it does not: near a flat stretch
-    of the lens polynomial a full step can overshoot onto another branch of the inverse.
-    Points where it does not converge (a folding distortion, see check_distortion) keep their
-    last iterate: distort them again to see the residual."""
-    xd, yd = np.asarray(xd, np.float64), np.asarray(yd, np.float64)
-    if not any(float(v) for v in k):
-        return xd.copy(), yd.copy()
-    x, y = xd.copy(), yd.copy()
-    fx, fy = distort(x, y, k)
-    fx, fy = fx - xd, fy - yd
-    for _ in range(max_iters):
-        a, b, c, d = distort_jacobian(x, y, k)
-        det = a * d - b * c
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            dx, dy = (d * fx - b * fy) / det, (a * fy - c * fx) / det
-        ok = np.isfinite(dx) & np.isfinite(dy)
-        dx, dy = np.where(ok, dx, 0.0), np.where(ok, dy, 0.0)
-        err, t = fx * fx + fy * fy, np.ones_like(dx)
-        for _ in range(40):
-            nx, ny = x - t * dx, y - t * dy
-            gx, gy = distort(nx, ny, k)
-            gx, gy = gx - xd, gy - yd
-            worse = ~(gx * gx + gy * gy <= err)
-            if not worse.any():
-                break
-            t = np.where(worse, 0.5 * t, t)
-        keep = ~worse  # still worse after 40 halvings: stay put
-        x, y, fx, fy = (np.where(keep, new, old) for new, old in ((nx, x), (ny, y), (gx, fx), (gy, fy)))
-        if np.maximum(np.abs(dx), np.abs(dy)).max(initial=0.0) <= tol:
-            break
-    return x, y
+    terms = lens.FISHEYE if model in FISHEYES else lens.RADTAN
+    return tuple(k[model]) + (0.0,) * (len(terms) - len(k[model]))
 
 
 def check_distortion(camera, where):
@@ -171,71 +115,92 @@ def check_distortion(camera, where):
 
 
 def check_lens(pinhole, w, h, k, where, who, model):
-    """A DataError (naming `where`, and the camera as `who` with its `model`) unless distortion k
-    (k1, k2, p1, p2, k3) of a w x h image with intrinsics pinhole (fx, fy, cx, cy) maps the
-    undistorted image one to one onto the image, with a positive Jacobian:
-    - radial part, exactly: r_d(r) = r (1 + k1 r^2 + k2 r^4 + k3 r^6) must be strictly increasing
-      on [0, r*], r* the undistorted radius that reaches the farthest image corner's normalised
-      radius r_c (r_d(r*) = r_c). The first root r0 of r_d'(r) (a cubic in r^2) must come after
-      it: r_d(r0) > r_c. Beyond r0, outside the field of view, the polynomial is not asked about.
-    - the full map, conservatively: the four corners must undistort (Newton converges) and the
-      Jacobian determinant of distort must be > 0 on a 201 x 201 grid over the disc of radius
-      max(r*, |undistorted corners|) in undistorted normalised coordinates, a disc holding the
-      whole undistorted image."""
-    if not any(k):
+    """A DataError (naming `where`, and the camera as `who` with its `model`) unless lens k (data/lens.py:
+    (k1, k2, p1, p2, k3), or a fisheye's (k1, k2, k3, k4)) of a w x h image with intrinsics pinhole (fx, fy,
+    cx, cy) maps the undistorted image one to one onto the image, with a positive Jacobian, and
+    lens.undistort finds the ray of every point of a grid over the image:
+    - the radial part, exactly: g(s) = s (1 + c1 s^2 + c2 s^4 + ...) must be strictly increasing on
+      [0, s*], s* where it reaches the farthest image corner's normalised radius r_c (g(s*) = r_c): for
+      the radial-tangential lens s is the undistorted radius and c = (k1, k2, k3), for the fisheye the
+      angle theta from the optical axis and c = (k1, k2, k3, k4). The first root s0 of g'(s) (a
+      polynomial in s^2) must come after it: g(s0) > r_c. Beyond s0, outside the field of view, the
+      polynomial is not asked about.
+    - a fisheye's theta* below 90 degrees: rays are made 1 deep along the viewing axis (t is depth, as
+      near, far and NDC take it), which a ray at 90 degrees or more from it cannot be.
+    - lens.undistort converges (its residual test) at the pixel edges of the image, CHECK_GRID + 1 of
+      them across and down at most, corners included. Refused rather than left out: a lens that the
+      solver cannot invert at some pixels is one whose rays there nobody has checked, and the one line
+      says what to do (undistort the images first) where dropped pixels would go on in silence.
+    - the radial-tangential lens's full map, conservatively: the Jacobian determinant of the lens must
+      be > 0 on a 201 x 201 grid over the disc of radius max(r*, |undistorted image points|) in
+      undistorted normalised coordinates, a disc holding the whole undistorted image (a fisheye's is
+      radial: its determinant g'(theta) g(theta) / (r_u (1 + r_u^2)) > 0 where g grows)."""
+    fisheye = len(k) == len(lens.FISHEYE)
+    if not (fisheye or any(k)):
         return
-    k1, k2, p1, p2, k3 = k
     fx, fy, cx, cy = pinhole
-    xc = np.array([0.0, w, 0.0, w]) - cx
-    yc = np.array([0.0, 0.0, h, h]) - cy
-    xc, yc = xc / fx, yc / fy  # the image corners (pixel edges) in normalised coordinates
-    r_c = float(np.hypot(xc, yc).max())
-    r_d = lambda r: r * (1.0 + k1 * r**2 + k2 * r**4 + k3 * r**6)
-    roots = np.roots([7.0 * k3, 5.0 * k2, 3.0 * k1, 1.0]) if (k1 or k2 or k3) else np.array([])
-    s = [z.real for z in np.atleast_1d(roots) if abs(z.imag) <= 1e-9 * max(1.0, abs(z)) and z.real > 0]
-    r0 = math.sqrt(min(s)) if s else math.inf
-    if r0 < math.inf and not r_d(r0) > r_c:
+    c = k if fisheye else (k[0], k[1], k[4])
+    s, terms = (
+        ("theta", "k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8") if fisheye else ("r", "k1 r^2 + k2 r^4 + k3 r^6")
+    )
+    named = f"{who} ({model}, " + " ".join(f"k{n + 1}={v:g}" for n, v in enumerate(c)) + ")"
+    whole = f"{who} ({model}, k={tuple(map(float, k))})"
+    u, v = np.linspace(0.0, w, min(w, CHECK_GRID) + 1), np.linspace(0.0, h, min(h, CHECK_GRID) + 1)
+    xd, yd = np.meshgrid((u - cx) / fx, (v - cy) / fy)  # the pixel edges in normalised coordinates
+    r_c = float(np.hypot(xd, yd).max())  # at a corner
+    g = lambda s: s * (1.0 + sum(cn * s ** (2 * n + 2) for n, cn in enumerate(c)))
+    dg = lambda s: 1.0 + sum((2 * n + 3) * cn * s ** (2 * n + 2) for n, cn in enumerate(c))
+    roots = np.roots([(2 * n + 3) * cn for n, cn in reversed(list(enumerate(c)))] + [1.0])
+    real = [z.real for z in np.atleast_1d(roots) if abs(z.imag) <= 1e-9 * max(1.0, abs(z)) and z.real > 0]
+    s0 = math.sqrt(min(real)) if real else math.inf
+    if s0 < math.inf and not g(s0) > r_c:
         raise DataError(
-            f"{where}: {who} ({model}, k1={k1:g} k2={k2:g} k3={k3:g}) "
-            f"folds the image: its radial distortion r(1 + k1 r^2 + k2 r^4 + k3 r^6) stops growing at "
-            f"r={r0:.4g} (distorted radius {r_d(r0):.4g}) before the farthest corner's radius {r_c:.4g}, "
+            f"{where}: {named} folds the image: its radial distortion {s}(1 + {terms}) stops growing at "
+            f"{s}={s0:.4g} (distorted radius {g(s0):.4g}) before the farthest corner's radius {r_c:.4g}, "
             f"so part of the image has no unique undistorted position"
         )
-    lo, hi = 0.0, r0 if r0 < math.inf else max(1.0, r_c)
-    for _ in range(64):  # with no root r_d' > 0 throughout, so r_d grows without bound
-        if r_d(hi) >= r_c:
+    lo, hi = 0.0, s0 if s0 < math.inf else max(1.0, r_c)
+    for _ in range(64):  # with no root g' > 0 throughout, so g grows without bound
+        if g(hi) >= r_c:
             break
         hi *= 2.0
-    for _ in range(200):  # bisection for r*: r_d increases on [0, r0)
+    for _ in range(200):  # bisection for s*: g increases on [0, s0)
         mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if r_d(mid) < r_c else (lo, mid)
-    r_star = hi
-    rr = np.linspace(0.0, r_star, 10001)  # the root finding checked on a fine grid
-    if not (r_d(hi) >= r_c and (1.0 + 3.0 * k1 * rr**2 + 5.0 * k2 * rr**4 + 7.0 * k3 * rr**6 > 0).all()):
+        lo, hi = (mid, hi) if g(mid) < r_c else (lo, mid)
+    s_star = hi
+    if not (g(hi) >= r_c and (dg(np.linspace(0.0, s_star, 10001)) > 0).all()):  # the root finding checked
         raise DataError(
-            f"{where}: {who} ({model}, k1={k1:g} k2={k2:g} k3={k3:g}) "
-            f"folds the image: its radial distortion does not grow steadily up to the farthest "
-            f"corner's radius {r_c:.4g}"
+            f"{where}: {named} folds the image: its radial distortion does not grow steadily up to the "
+            f"farthest corner's radius {r_c:.4g}"
         )
-    xu, yu = undistort(xc, yc, k)
-    res = np.hypot(*(a - b for a, b in zip(distort(xu, yu, k), (xc, yc))))
-    if not (np.isfinite(res).all() and res.max() <= 1e-9):
+    if fisheye and s_star >= math.pi / 2:
         raise DataError(
-            f"{where}: {who} ({model}, k={tuple(map(float, k))}) folds "
-            f"the image: an image corner has no undistorted position (Newton's method does not converge)"
+            f"{where}: {named} sees {math.degrees(s_star):.1f} degrees from its axis at the farthest corner: rays "
+            f"are made 1 deep along the axis, which one at 90 degrees or more cannot be: crop the images to less"
         )
-    big_r = max(r_star, float(np.hypot(xu, yu).max()))
-    g = np.linspace(-big_r, big_r, 201)
-    gx, gy = np.meshgrid(g, g)
-    inside = gx**2 + gy**2 <= big_r**2
-    a, b, c, d = distort_jacobian(gx[inside], gy[inside], k)
-    det = a * d - b * c
+    coefficients = torch.tensor(k, dtype=torch.float64)
+    xu, yu, ok = (t.numpy() for t in lens.undistort(torch.from_numpy(xd), torch.from_numpy(yd), coefficients))
+    if not ok.all():
+        j, i = np.argwhere(~ok)[0]
+        raise DataError(
+            f"{where}: {whole} folds the image, or bends it more than Newton's method undoes: the undistorted "
+            f"position of {int((~ok).sum())} of {ok.size} points of the image is not found (the first at pixel "
+            f"({u[i]:g}, {v[j]:g})): undistort the images to a PINHOLE camera first (COLMAP's image_undistorter)"
+        )
+    if fisheye:
+        return
+    big_r = max(s_star, float(np.hypot(xu, yu).max()))
+    grid = torch.linspace(-big_r, big_r, 201, dtype=torch.float64)
+    gx, gy = torch.meshgrid(grid, grid, indexing="xy")
+    inside = gx * gx + gy * gy <= big_r**2
+    gx, gy = gx[inside], gy[inside]
+    jxx, jxy, jyy = lens.radtan(gx, gy, coefficients)[2]
+    det = jxx * jyy - jxy * jxy
     if not (det > 0).all():
-        j = int(np.argmin(det))
+        j = int(det.argmin())
         raise DataError(
-            f"{where}: {who} ({model}, k={tuple(map(float, k))}) folds "
-            f"the image: the distortion's Jacobian determinant is {det[j]:.3g} <= 0 at the normalised "
-            f"point ({gx[inside][j]:.3g}, {gy[inside][j]:.3g}) within the image's extent "
+            f"{where}: {whole} folds the image: the distortion's Jacobian determinant is {det[j].item():.3g} <= 0 "
+            f"at the normalised point ({gx[j].item():.3g}, {gy[j].item():.3g}) within the image's extent "
             f"(undistorted radius {big_r:.3g})"
         )
 
@@ -636,10 +601,10 @@ def find_model(scene_dir):
 def read(scene_dir):
     """The whole scene, images ordered by name: poses [N, 4, 4] (OpenGL camera-to-world,
     COLMAP's world, not normalised), bounds [N, 2] (near, far), intrinsics [N, 4] (fx, fy, cx,
-    cy), distortion [N, 5] (k1, k2, p1, p2, k3), sizes [N, 2] int64 (height, width), names (as
-    the model gives them), files (image paths), image_ids, camera_ids, model (the model folder),
-    n_points. Pixels are not read: that each image is its camera's size is the caller's to check
-    (read_image does)."""
+    cy), distortion [N, 5] (k1, k2, p1, p2, k3) or, fisheyes, [N, 4] (k1, k2, k3, k4), sizes [N, 2]
+    int64 (height, width), names (as the model gives them), files (image paths), image_ids, camera_ids,
+    model (the model folder), n_points. Pixels are not read: that each image is its camera's size is the
+    caller's to check (read_image does)."""
     folder = find_model(scene_dir)
     cameras, images, points = read_model(folder)
     _, img_path, pts_path = model_files(folder)
@@ -659,6 +624,13 @@ def read(scene_dir):
     if len(set(files)) != len(files):
         raise DataError(f"{img_path} names one image file twice")
     cams = [cameras[images[iid]["camera_id"]] for iid in ids]
+    fish = [c["model"] in FISHEYES for c in cams]
+    if any(fish) and not all(fish):
+        a, b = (images[ids[fish.index(f)]]["camera_id"] for f in (True, False))
+        raise DataError(
+            f"{model_files(folder)[0]}: camera {a} is a fisheye ({cameras[a]['model']}) and camera {b} is not "
+            f"({cameras[b]['model']}): one capture's cameras are all fisheyes or none"
+        )
     return {
         "poses": poses(images, ids, img_path),
         "bounds": bounds(images, points, ids, pts_path),
@@ -682,7 +654,7 @@ def cameras(scene_dir, spherical=False):
     for cameras that look around an object): poses [N, 4, 4] (OpenGL camera-to-world) and bounds
     [N, 2], float64; scale and c2w_avg (the similarity before spherify: a point x of COLMAP's world
     is inv(c2w_avg) @ (scale * x) after it); names and files; intrinsics [N, 4] (fx, fy, cx, cy in
-    pixels of the model's image sizes), dist [N, 5] (k1, k2, p1, p2, k3) and sizes [N, 2] (height,
+    pixels of the model's image sizes), dist [N, 5] or [N, 4] (read's distortion) and sizes [N, 2] (height,
     width); ndc, the scene's NDC projection scale (2 fx / width, 2 fy / height): the median over
     the views, one projection for a capture whose views may each have their own camera."""
     scene = read(scene_dir)
@@ -736,8 +708,8 @@ def load(scene_dir, split, res=0, skip=1, spherical=False):
     view's width), in the form every reader's load gives (data/__init__.py): images [N, H, W, 3]
     from images/<name> (alpha dropped, alphas ones: photographs have no transparency), each
     area-averaged to res x H, H the narrowest view's height at that width, with its intrinsics;
-    poses float32 (cameras' normalisation); dist [N, 5] or None where no view of the split is
-    distorted; cameras' ndc; no depths. Views whose heights at the common width differ by more than
+    poses float32 (cameras' normalisation); dist [N, 5] or [N, 4], or None where the split's views are
+    pinholes (lens.bends); cameras' ndc; no depths. Views whose heights at the common width differ by more than
     a pixel (several aspect ratios) are refused. Only the split's images are decoded."""
     if split not in llff.SPLITS:
         raise ValueError(f"split must be one of {llff.SPLITS}, got {split!r}")
@@ -775,7 +747,7 @@ def load(scene_dir, split, res=0, skip=1, spherical=False):
         torch.cat(images),
         torch.ones(len(idx), height, width),
         torch.from_numpy(cams["poses"][idx].astype(np.float32)),
-        (height, width, torch.cat(intrinsics), torch.from_numpy(dist) if dist.any() else None, cams["ndc"]),
+        (height, width, torch.cat(intrinsics), torch.from_numpy(dist) if lens.bends(dist) else None, cams["ndc"]),
         None,
     )
 

@@ -39,8 +39,8 @@ from data import DataError, blender, colmap, layout, llff
 from data.builtin import prepare as builtin
 
 # the cameras of a split's views: their image size; per view (fx, fy) [N, 2] and (cx, cy) [N, 2] in pixels and the lens
-# distortion (k1, k2, p1, p2, k3) [N, 5] or None; and a capture's NDC projection scale (2 fx / W, 2 fy / H) or None.
-# One view's Camera (view_camera) holds that view's [2], [2] and [5].
+# (data/lens.py: (k1, k2, p1, p2, k3) [N, 5], a fisheye's (k1, k2, k3, k4) [N, 4]) or None; and a capture's NDC
+# projection scale (2 fx / W, 2 fy / H) or None. One view's Camera (view_camera) holds that view's [2], [2] and lens.
 Camera = collections.namedtuple("Camera", "height width focal center dist ndc", defaults=(None, None))
 
 # one split of a scene: images [N, H, W, 3] composited on the background, alphas [N, H, W], camera-to-world
@@ -52,7 +52,8 @@ CAPTURE_BOX = 2.0  # the box around a capture's object: its cameras at radius 1,
 NEAR, FAR = 0.05, 1000.0  # where samples start and end in a capture without depth bounds (cameras at radius 1)
 
 
-BUILTIN = {"builtin": "blender", "builtin-forward": "forward", "builtin-colmap": "colmap", "builtin-around": "around"}
+BUILTIN = {"builtin": "blender", "builtin-forward": "forward", "builtin-colmap": "colmap", "builtin-around": "around",
+           "builtin-around-fisheye": "around-fisheye", "builtin-around-pinhole": "around-pinhole"}  # fmt: skip
 
 
 def folder(scene_dir, res=0, data_dir="data"):

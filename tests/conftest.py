@@ -61,6 +61,24 @@ if torch.cuda.is_available():
     PRECISIONS.append(pytest.param(("cuda", torch.float16), id="cuda-fp16"))
 
 
+def distort(x, y, k):
+    """Where lens k puts the point (x, y) of the plane z = 1 (float64 arrays), from its equations, written apart
+    from data/lens.py: k = (k1, k2, p1, p2, k3) OpenCV's radial-tangential lens, r^2 = x^2 + y^2; k = (k1, k2, k3,
+    k4) the equidistant fisheye (OpenCV's fisheye module, COLMAP's *_FISHEYE): the angle theta = atan r from the
+    axis put at the radius theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if len(k) == 4:
+        r = np.hypot(x, y)
+        theta = np.arctan(r)
+        theta_d = theta * (1 + k[0] * theta**2 + k[1] * theta**4 + k[2] * theta**6 + k[3] * theta**8)
+        s = np.divide(theta_d, r, out=np.ones_like(r), where=r > 0)
+        return x * s, y * s
+    k1, k2, p1, p2, k3 = k
+    r2 = x * x + y * y
+    radial = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
+    return x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x), y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+
+
 def write_scene(root, n=4, H=8, W=8, camera_angle_x=0.8, seed=0, splits=("train", "val", "test")):
     """A tiny Blender-format scene of random RGBA images on cameras of radius 4 around the
     origin. Returns {split: [uint8 RGBA arrays]} for checking what the loader made of them."""

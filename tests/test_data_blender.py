@@ -380,13 +380,46 @@ def test_capture_distortion_and_camera_models(tmp_path):
         blender.load(str(tmp_path), "train", 0, 1.0)
     edit_capture(tmp_path, lambda m: m["frames"][k].update(k1=0, k3=0))
     assert blender.load(str(tmp_path), "train", 0, 1.0)[3][3] is None  # every term 0: no distortion
-    for model in ("OPENCV_FISHEYE", "EQUIRECTANGULAR"):
-        edit_capture(tmp_path, camera_model=model)
-        with pytest.raises(DataError, match=rf'{re.escape(path)}: camera_model "{model}" is not supported'):
-            blender.load(str(tmp_path), "test", 0, 1.0)
+    edit_capture(tmp_path, camera_model="EQUIRECTANGULAR")
+    with pytest.raises(DataError, match=rf'{re.escape(path)}: camera_model "EQUIRECTANGULAR" is not supported'):
+        blender.load(str(tmp_path), "test", 0, 1.0)
     edit_capture(tmp_path, lambda m: m.update(camera_model="SIMPLE_RADIAL", k1=0.01))
     with pytest.raises(DataError, match="a SIMPLE_RADIAL camera has one focal length, but fx=7 and fy=7.5"):
         blender.load(str(tmp_path), "test", 0, 1.0)
+
+
+def test_capture_fisheyes_as_instant_ngp_and_nerfstudio_write_them(tmp_path):
+    """instant-ngp's colmap2nerf.py writes COLMAP's fisheyes as k1 k2 (k3 k4) with is_fisheye true and no
+    camera_model, nerfstudio's ns-process-data as camera_model OPENCV_FISHEYE: both read as the equidistant
+    lens (k1, k2, k3, k4), not as the radial-tangential lens their k1 k2 would be alone; what contradicts them
+    is refused."""
+    _, frames = write_capture(tmp_path)
+    path = re.escape(os.path.join(str(tmp_path), "transforms.json"))
+    edit_capture(tmp_path, is_fisheye=True, k1=-0.02, k2=0.003, p1=0.0, p2=0.0)  # colmap2nerf's RADIAL_FISHEYE
+    dist = blender.load(str(tmp_path), "train", 0, 1.0)[3][3]
+    assert dist.dtype == torch.float64 and dist.tolist() == [[-0.02, 0.003, 0.0, 0.0]] * 7
+    edit_capture(tmp_path, is_fisheye=None, camera_model="OPENCV_FISHEYE", k3=-0.0004, k4=0.00003)
+    assert blender.load(str(tmp_path), "train", 0, 1.0)[3][3].tolist() == [[-0.02, 0.003, -0.0004, 0.00003]] * 7
+    edit_capture(tmp_path, k1=0.0, k2=0.0, k3=0.0, k4=0.0)  # an equidistant lens still, not a pinhole
+    assert blender.load(str(tmp_path), "train", 0, 1.0)[3][3].tolist() == [[0.0] * 4] * 7
+    for changes, words in [
+        (dict(is_fisheye=True, camera_model="OPENCV"), "is_fisheye is true, but camera_model is OPENCV"),
+        (dict(is_fisheye=False, camera_model="OPENCV_FISHEYE"), "is_fisheye is false, but camera_model is "
+         "OPENCV_FISHEYE"),
+        (dict(is_fisheye="yes", camera_model=None), 'is_fisheye is "yes", not true or false'),
+        (dict(is_fisheye=True, p1=0.001), "p1=0.001, but a OPENCV_FISHEYE camera has no p1"),
+        (dict(is_fisheye=None, p1=0.0, k4=0.001), "k4=0.001, but a OPENCV camera has no k4 (its distortion: k1, k2, "
+         "p1, p2, k3; a fisheye's needs is_fisheye or camera_model OPENCV_FISHEYE)"),
+    ]:  # fmt: skip
+        edit_capture(tmp_path, **changes)
+        with pytest.raises(DataError, match=rf"{path}: {re.escape(words)}"):
+            blender.load(str(tmp_path), "train", 0, 1.0)
+    k = {f["file_path"][:11]: n for n, f in enumerate(frames)}["images/f_02"]  # a training view
+    edit_capture(tmp_path, lambda m: m["frames"][k].update(is_fisheye=True), k4=None)
+    with pytest.raises(
+        DataError, match=rf"{path}: frame \d+'s camera is .*: a split's frames are all fisheyes or none"
+    ):
+        blender.load(str(tmp_path), "train", 0, 1.0)
 
 
 def test_capture_reads_instant_ngp_scale_offset_and_aabb_scale_but_does_not_apply_them(tmp_path):

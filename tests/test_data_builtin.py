@@ -2,14 +2,17 @@
 too), written once and atomically."""
 
 import json
+import math
 import os
 
+import imageio.v2 as imageio
 import numpy as np
 import pytest
 import torch
 
 import nerf_single as ns
 from conftest import load_blender
+from data import blender
 from data.builtin import prepare as builtin
 
 
@@ -87,6 +90,36 @@ def test_rays_of_a_non_square_off_centre_scene_hit_the_shapes_at_the_gt_depth(tm
     want = torch.where(cover > 0, (d4 * a4).sum((1, 3)) / cover.clamp(min=1), torch.zeros_like(cover))
     torch.testing.assert_close(half.depths[0], want)
     torch.testing.assert_close(half.alphas[0], cover / 4)
+
+
+def test_the_fisheye_walk_is_seen_through_its_lens_and_its_twin_through_a_pinhole(tmp_path):
+    """The walk-around capture through its 150-degree fisheye, read as the program reads it: each pixel's ray
+    (data/lens.py) is the closed form's, at the angle from the axis of the pixel's radius in focal lengths (75
+    degrees at the corners), and cast into the scene it sees the colour written there, as the pinhole twin's
+    rays of the same focal length do through a pinhole; the fisheye's images seen through a pinhole do not."""
+    for fisheye in (True, False):
+        root = builtin.write_around_capture(str(tmp_path / str(fisheye)), 32, n_views=6, fisheye=fisheye)
+        h, w, intrinsics, dist, _ = blender.load(root, "train", 0, 1.0)[3]
+        (fx, fy, cx, cy), lens = intrinsics[0].tolist(), None if dist is None else dist[0]
+        assert (h, w, fx, fy, cx, cy) == (24, 32, 20 / math.radians(75), 20 / math.radians(75), 16, 12)
+        assert (lens is not None) == fisheye and (not fisheye or lens.tolist() == [0.0] * 4)
+        _, d = ns.get_rays(h, w, (fx, fy), torch.eye(4), (cx, cy), lens)  # camera space: the axis is -z
+        j, i = torch.meshgrid(torch.arange(h) + 0.5, torch.arange(w) + 0.5, indexing="ij")
+        r_d = torch.hypot((i - cx) / fx, (j - cy) / fy).double()
+        angle = torch.atan2(d[..., :2].norm(dim=-1), -d[..., 2]).double()
+        assert (angle - (r_d if fisheye else torch.atan(r_d))).abs().max() < 1e-6
+        if fisheye:
+            assert r_d.max() == pytest.approx(math.radians(75) * math.hypot(31, 23) / math.hypot(32, 24))
+        meta = json.load(open(os.path.join(root, "transforms.json")))
+        for frame in meta["frames"]:
+            c2w = torch.tensor(frame["transform_matrix"], dtype=torch.float64)
+            image = imageio.imread(os.path.join(root, frame["file_path"] + ".png")) / 255
+            seen = {}
+            for name, through in (("lens", lens), ("pinhole", None)):
+                rays = ns.get_rays(h, w, (fx, fy), c2w.float(), (cx, cy), through)
+                rgb = builtin.cast_around(*(r.reshape(-1, 3).double() for r in rays))[1].reshape(h, w, 3).numpy()
+                seen[name] = (np.abs(rgb - image) <= 1 / 255).all(-1).mean()
+            assert seen["lens"] > 0.98 and (not fisheye or seen["pinhole"] < 0.5), seen  # fp32 rays: a few edges move
 
 
 def test_builtin_is_written_once_and_atomically(tmp_path, monkeypatch):

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import JUICEBOX, needs_juicebox
-from data import DataError, colmap, llff
+from conftest import JUICEBOX, distort, needs_juicebox
+from data import DataError, colmap, lens, llff
 from data.builtin import prepare
 
 # id: (model, width, height, params): every supported model, ids not contiguous
@@ -231,6 +231,13 @@ def test_bounds_against_depths_computed_here():
 
 
 # ----------------------------------------------------------------------------- distortion
+def undistort(xd, yd, k):
+    """data/lens.py's undistort on float64 arrays, every point found."""
+    xu, yu, ok = lens.undistort(torch.from_numpy(xd), torch.from_numpy(yd), torch.tensor(k, dtype=torch.float64))
+    assert ok.all()
+    return xu.numpy(), yu.numpy()
+
+
 def test_distort_undistort_inverse_over_each_image():
     for model, w, h, params in CAMERAS.values():
         cam = dict(model=model, width=w, height=h, params=np.array(params))
@@ -238,10 +245,10 @@ def test_distort_undistort_inverse_over_each_image():
         k = colmap.distortion(cam)
         u, v = np.meshgrid(np.linspace(0, w, 41), np.linspace(0, h, 29))  # pixel edges: the corners included
         xd, yd = (u - cx) / fx, (v - cy) / fy
-        x, y = colmap.undistort(xd, yd, k)
-        x2, y2 = colmap.distort(x, y, k)
+        x, y = undistort(xd, yd, k)
+        x2, y2 = distort(x, y, k)
         assert max(np.abs(x2 - xd).max(), np.abs(y2 - yd).max()) <= 1e-10, model
-        xa, ya = colmap.undistort(*colmap.distort(xd, yd, k), k)
+        xa, ya = undistort(*distort(xd, yd, k), k)
         assert max(np.abs(xa - xd).max(), np.abs(ya - yd).max()) <= 1e-10, model
         if any(k):
             assert np.abs(x - xd).max() > 1e-4, model  # the distortion does something
@@ -254,24 +261,21 @@ def test_distort_undistort_inverse_over_each_image():
         (0, 0, 0, -0.01, 0),
         (-0.2, 0.03, 0.004, -0.003, -0.005),
     ]:
-        x, y = colmap.undistort(xd, yd, k)
-        x2, y2 = colmap.distort(x, y, k)
+        x, y = undistort(xd, yd, k)
+        x2, y2 = distort(x, y, k)
         assert max(np.abs(x2 - xd).max(), np.abs(y2 - yd).max()) <= 1e-10, k
 
 
 def test_distort_formula_and_zero_is_identity():
-    k1, k2, p1, p2, k3 = 0.1, -0.02, 0.003, -0.004, 0.005
-    x, y = 0.3, -0.2
-    r2 = x * x + y * y
-    radial = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
-    want = (x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x), y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
-    np.testing.assert_allclose(colmap.distort(np.array(x), np.array(y), (k1, k2, p1, p2, k3)), want, rtol=1e-15)
+    k = (0.1, -0.02, 0.003, -0.004, 0.005)
+    x, y = torch.tensor(0.3, dtype=torch.float64), torch.tensor(-0.2, dtype=torch.float64)
+    got = lens.distort(x, y, torch.tensor(k, dtype=torch.float64))
+    np.testing.assert_allclose([v.item() for v in got], distort(0.3, -0.2, k), rtol=1e-15)
     rng = np.random.default_rng(2)
     x, y = rng.normal(size=100), rng.normal(size=100)
     x[:3], y[:3] = -0.0, [0.0, -0.0, 1e-310]
-    for fn in (colmap.distort, colmap.undistort):
-        a, b = fn(x, y, (0.0, 0.0, 0.0, 0.0, 0.0))
-        assert a.tobytes() == x.tobytes() and b.tobytes() == y.tobytes()
+    a, b = undistort(x, y, (0.0, 0.0, 0.0, 0.0, 0.0))
+    assert a.tobytes() == x.tobytes() and b.tobytes() == y.tobytes()
 
 
 def folding_camera(**kw):
@@ -292,12 +296,57 @@ def test_folding_distortions_are_refused_and_strong_ones_kept():
     fold = dict(model="OPENCV", width=40, height=30, params=np.array([20.0, 20.0, 20.0, 15.0, 0, 0, 0.6, 0.0]))
     with pytest.raises(DataError, match=r"camera \?.*folds the image"):
         colmap.check_distortion(fold, "w")
-    # r (1 - 0.1 r^2 + 0.005 r^4) grows throughout, but so slowly near r = 2.4 that p1 = -p2 = 0.01 folds it
+    # r (1 - 0.1 r^2 + 0.005 r^4) grows throughout, but so slowly near r = 2.4 that p1 = -p2 = 0.01 folds it over
+    # the corner (39, 0): Newton's method finds no undistorted point there where the lens is one to one
     flat = dict(fold, params=np.array([20.0, 20.0, 20.0, 15.0, -0.1, 0.005, 0.01, -0.01]))
-    with pytest.raises(DataError, match=r"camera \?.*folds the image: the distortion's Jacobian determinant"):
+    said = r"bends it more than Newton's method undoes: the undistorted position of 1 of 1271 points of the image"
+    with pytest.raises(
+        DataError, match=rf"camera \?.*folds the image, or {said} is not found \(the first at pixel \(39, 0\)"
+    ):
         colmap.check_distortion(flat, "w")
+    # on an image 10 px high every pixel edge is undone, but the fold lies within the disc that holds the image
+    wide = dict(model="OPENCV", width=40, height=10, params=np.array([20.0, 20.0, 20.0, 5.0, -0.1, 0.01, -0.03, -0.04]))
+    with pytest.raises(DataError, match=r"camera \?.*folds the image: the distortion's Jacobian determinant"):
+        colmap.check_distortion(wide, "w")
     colmap.check_distortion(dict(flat, params=np.array([20.0, 20.0, 20.0, 15.0, -0.1, 0.005, 0, 0])), "w")
     colmap.check_distortion(dict(fold, params=np.array([20.0, 20.0, 20.0, 15.0, -0.05, 0, 0.005, -0.005])), "w")
+
+
+# id: (model, width, height, params): COLMAP's fisheyes, for the cameras of CAMERAS; 1 and 2 become fisheyes of no
+# distortion (an equidistant lens still)
+FISHEYES = {
+    1: ("OPENCV_FISHEYE", 40, 30, [35.0, 35.0, 20.0, 15.0, 0.0, 0.0, 0.0, 0.0]),
+    2: ("OPENCV_FISHEYE", 32, 24, [30.5, 29.25, 16.5, 11.75, 0.0, 0.0, 0.0, 0.0]),
+    3: ("SIMPLE_RADIAL_FISHEYE", 48, 32, [22.0, 24.25, 16.0, -0.02]),
+    5: ("RADIAL_FISHEYE", 36, 36, [20.0, 18.0, 17.5, 0.01, -0.003]),
+    8: ("OPENCV_FISHEYE", 44, 28, [21.0, 20.5, 22.5, 13.5, -0.01, 0.002, -0.0003, 0.00004]),
+}
+
+
+def test_fisheye_models_read_as_the_equidistant_lens_and_not_beside_others(tmp_path):
+    """COLMAP's SIMPLE_RADIAL_FISHEYE, RADIAL_FISHEYE and OPENCV_FISHEYE, in text and binary, read as
+    data/lens.py's fisheye (k1, k2, k3, k4), the terms a model lacks 0, with their focal lengths; one camera
+    that is not a fisheye among them is refused (a split's lenses are one model)."""
+    model = known_model()
+    for cid, (m, w, h, p) in FISHEYES.items():
+        model[0][cid] = dict(model=m, width=w, height=h, params=np.array(p))
+    expected_k = {1: (35, 35, 20, 15), 2: (30.5, 29.25, 16.5, 11.75), 3: (22, 22, 24.25, 16), 5: (20, 20, 18, 17.5),
+                  8: (21, 20.5, 22.5, 13.5)}  # fmt: skip
+    expected_d = {1: (0,) * 4, 2: (0,) * 4, 3: (-0.02, 0, 0, 0), 5: (0.01, -0.003, 0, 0),
+                  8: (-0.01, 0.002, -0.0003, 0.00004)}  # fmt: skip
+    for binary in (False, True):
+        s = colmap.read(os.path.dirname(os.path.dirname(write_scene(str(tmp_path / str(binary)), binary, model))))
+        cids = s["camera_ids"].tolist()
+        assert np.array_equal(s["intrinsics"], np.array([expected_k[c] for c in cids], np.float64))
+        assert np.array_equal(s["distortion"], np.array([expected_d[c] for c in cids], np.float64))
+    model[0][1] = dict(model="SIMPLE_PINHOLE", width=40, height=30, params=np.array([35.0, 20.0, 15.0]))
+    folder = write_scene(str(tmp_path / "mixed"), False, model)
+    with pytest.raises(
+        DataError,
+        match=rf"{re.escape(os.path.join(folder, 'cameras.txt'))}: camera 3 is a fisheye \(SIMPLE_RADIAL_FISHEYE\) and "
+        r"camera 1 is not \(SIMPLE_PINHOLE\): one capture's cameras are all fisheyes or none",
+    ):
+        colmap.read(str(tmp_path / "mixed"))
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -380,13 +429,11 @@ def test_txt_lines_with_the_wrong_field_count(tmp_path):
 def test_unsupported_model(tmp_path):
     folder = write_scene(str(tmp_path), False)
     path = os.path.join(folder, "cameras.txt")
-    text = (
-        open(path).read().replace("PINHOLE 32 24 30.5 29.25 16.5 11.75", "OPENCV_FISHEYE 32 24 30.5 29.25 16.5 11.75")
-    )
+    text = open(path).read().replace("PINHOLE 32 24 30.5 29.25 16.5 11.75", "FULL_OPENCV 32 24 30.5 29.25 16.5 11.75")
     with open(path, "w") as f:
         f.write(text)
     with pytest.raises(
-        DataError, match=rf"{re.escape(path)}: camera 2 has camera model 'OPENCV_FISHEYE', which is not supported"
+        DataError, match=rf"{re.escape(path)}: camera 2 has camera model 'FULL_OPENCV', which is not supported"
     ):
         colmap.read_model(folder)
     folder = write_scene(str(tmp_path / "bin"), True)
@@ -590,7 +637,7 @@ def test_builtin_images_are_rendered_through_the_lens(tmp_path):
         j, i = np.meshgrid(np.arange(width) + 0.5, np.arange(width) + 0.5, indexing="ij")
         xd, yd = ((i - cx) / fx).ravel(), ((j - cy) / fy).ravel()
         colours = []
-        for x, y in (colmap.undistort(xd, yd, D[view]), (xd, yd)):  # through the lens, and a pinhole's
+        for x, y in (undistort(xd, yd, D[view]), (xd, yd)):  # through the lens, and a pinhole's
             d = torch.from_numpy(np.stack([x, -y, -np.ones_like(x)], -1)) @ c2w[view, :3, :3].T
             _, rgb, hit = prepare.cast(c2w[view, :3, 3].expand_as(d), d, boxes=prepare.BOXES + prepare.BACKDROP)
             colours.append(rgb.numpy())

@@ -10,8 +10,7 @@ import pytest
 import torch
 
 import nerf_single as ns
-from conftest import LEGO, needs_lego
-from data import colmap
+from conftest import LEGO, distort, needs_lego
 from data.blender import pose_spherical
 from data.lens import undistort
 
@@ -132,24 +131,26 @@ def test_ndc_rays_are_the_projection_of_their_world_rays():
         assert off_ray.max() < 1e-9
 
 
-LENSES = {  # COLMAP's models with distortion, as (k1, k2, p1, p2, k3)
+LENSES = {  # COLMAP's models with distortion, as (k1, k2, p1, p2, k3), and its fisheyes, as (k1, k2, k3, k4)
     "SIMPLE_RADIAL": (-0.15, 0.0, 0.0, 0.0, 0.0),
     "RADIAL": (-0.15, 0.02, 0.0, 0.0, 0.0),
     "OPENCV": (-0.15, 0.02, 0.002, -0.003, 0.0),
     "FULL_OPENCV, k3": (-0.15, 0.02, 0.002, -0.003, 0.005),
+    "SIMPLE_RADIAL_FISHEYE": (-0.03, 0.0, 0.0, 0.0),
+    "OPENCV_FISHEYE": (-0.02, 0.003, -0.0004, 0.00003),
 }
 
 
 @pytest.mark.parametrize("model", LENSES)
 def test_undistortion_inverts_the_lens_to_a_ten_thousandth_of_a_pixel(model):
     """Every pixel of a 64 x 60 image, corners included: the undistorted point, distorted again by
-    COLMAP's forward model (data/colmap.py, numpy, written apart), lands within 1e-4 px of the pixel."""
+    the lens's forward model (conftest.distort, numpy, written apart), lands within 1e-4 px of the pixel."""
     k, (fx, fy, cx, cy) = LENSES[model], (52.0, 50.0, 33.0, 29.0)
     v, u = np.meshgrid(np.linspace(0, 60, 61), np.linspace(0, 64, 65), indexing="ij")
     xd, yd = (u - cx) / fx, (v - cy) / fy
-    xu, yu = undistort(torch.from_numpy(xd), torch.from_numpy(yd), torch.tensor(k))
-    x, y = colmap.distort(xu.numpy(), yu.numpy(), np.array(k))
-    assert max(np.abs(x - xd).max() * fx, np.abs(y - yd).max() * fy) < 1e-4
+    xu, yu, ok = undistort(torch.from_numpy(xd), torch.from_numpy(yd), torch.tensor(k))
+    x, y = distort(xu.numpy(), yu.numpy(), k)
+    assert ok.all() and max(np.abs(x - xd).max() * fx, np.abs(y - yd).max() * fy) < 1e-4
     assert np.abs(xu.numpy() - xd).max() * fx > 1.0  # the lens moves the corners by pixels
 
 

@@ -154,6 +154,19 @@ def test_a_capture_through_a_lens_learns_as_a_pinhole_capture_does(lens_scenes, 
     assert abs(psnr["lens"] - psnr["pinhole"]) < 0.5 and min(psnr.values()) > 18.0, psnr
 
 
+def test_a_fisheye_capture_learns_as_its_pinhole_twin_does(tmp_path):
+    """The walk-around capture through its 150-degree fisheye and through a pinhole of the same focal length
+    (which sees less around it), 32 px wide, 250 iterations each: test PSNRs within 1 dB of each other (0.09 to
+    0.31 dB apart over seeds 0, 1, 2), both learning the scene. At this size and length the fisheye's images
+    taken for a pinhole's score as well: that the rays are the lens's is tests/test_data_builtin.py's."""
+    psnr = {}
+    for name, fisheye in (("fisheye", True), ("pinhole", False)):
+        scene = builtin.write_around_capture(str(tmp_path / name), LENS_WIDTH, fisheye=fisheye)
+        run = ns.train(lens_config(scene, tmp_path / "out" / name))
+        psnr[name] = ns.run_eval(os.path.join(run, "latest.pt"))["psnr"]
+    assert abs(psnr["fisheye"] - psnr["pinhole"]) < 1.0 and min(psnr.values()) > 17.0, psnr
+
+
 def to_nerfstudio(colmap_scene, out):
     """The capture of a COLMAP folder as nerfstudio's ns-process-data writes it: one transforms.json, a frame
     each with its own fl_x fl_y cx cy w h k1 k2 k3 p1 p2 (OPENCV), OpenGL camera-to-world, file_path images/..."""

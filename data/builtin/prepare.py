@@ -30,6 +30,13 @@ images are rendered through, the model in sparse/0/ and points3D seen by the vie
 The walk-around scene (write_around_scene) is a capture that circles its object with the world
 behind it: the shapes on a floor that runs out to 9, inside a textured dome of radius 40, seen
 by cameras walked once around them at a phone's height, 64 x 48 through a wide lens.
+
+    python data/builtin/prepare.py --kind around-fisheye --res 64   # data/builtin/around-fisheye-64
+
+The same walk as a capture in one transforms.json (write_around_capture), seen through an
+equidistant fisheye of AROUND_FISHEYE diagonal (OPENCV_FISHEYE, k1..k4 = 0), and its twin
+(--kind around-pinhole): the same cameras through a pinhole of the same focal length, which has
+the fisheye's angle a pixel at the centre and sees less around it.
 """
 
 import argparse
@@ -45,7 +52,7 @@ import torch
 
 if __package__ in (None, ""):  # run as a script: the project root holds the data package
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
-from data import colmap  # noqa: E402
+from data import colmap, lens  # noqa: E402
 
 # every shape lies within radius 1.9 of the origin: seen from radius 4, each hit is inside
 # the default near = 2, far = 6
@@ -78,6 +85,7 @@ AROUND_RADIUS, AROUND_HEIGHT = 3.2, 0.9  # the cameras' distance from the vertic
 AROUND_FOV = 1.05  # radians across the width: a phone's wide lens (about 60 degrees)
 AROUND_FLOOR = ((-9.0, -9.0, -1.3), (9.0, 9.0, -0.96), "ground")  # just under the tiles, out to 9
 AROUND_DOME = 40.0  # the dome's radius: 12 times the cameras' distance from the shapes
+AROUND_FISHEYE = math.radians(150.0)  # the fisheye's field of view across its diagonal
 AROUND_FAR = 10.0  # beyond this from the origin a hit is the background: the dome, the floor's corners (cast_around)
 
 
@@ -394,6 +402,37 @@ def write_around_scene(root, width=64, n_views=48, seed=0):
     return root
 
 
+def write_around_capture(root, width=64, n_views=48, seed=0, fisheye=True):
+    """Write the walk-around scene to root as a capture in one transforms.json (data/blender.py reads it):
+    around_cameras(n_views, seed), width x 3/4 width images through an equidistant fisheye of AROUND_FISHEYE
+    across the diagonal (camera_model OPENCV_FISHEYE, k1..k4 = 0), or through a pinhole of the same focal
+    length (PINHOLE). The fisheye's rays are its closed form, not data/lens.py's: a pixel at distance r_d
+    from the principal point, in focal lengths, sees the angle theta = r_d from the axis, its direction
+    (sin theta (x_d, -y_d) / r_d, -cos theta) in camera space (OpenGL axes)."""
+    height = round(width * 3 / 4)
+    f = 0.5 * math.hypot(width, height) / (AROUND_FISHEYE / 2)
+    c2ws, names = around_cameras(n_views, seed), view_names(n_views)
+    os.makedirs(os.path.join(root, "images"), exist_ok=True)
+    frames = []
+    for name, c2w in zip(names, c2ws):
+        rays_o, rays_d = pinhole_rays(c2w, width, height, f, (width / 2, height / 2))
+        if fisheye:  # the pinhole's direction (x_d, -y_d, -1) in camera space gives the pixel's (x_d, y_d)
+            cam = rays_d @ c2w[:3, :3]
+            theta = cam[:, :2].norm(dim=-1)
+            s = torch.where(theta > 0, torch.sin(theta) / theta, 1.0)
+            rays_d = torch.stack([cam[:, 0] * s, cam[:, 1] * s, -torch.cos(theta)], -1) @ c2w[:3, :3].T
+        _, rgb, hit, _ = cast_around(rays_o, rays_d)
+        if not hit.all():
+            raise RuntimeError("a ray of the walk-around scene leaves the dome: AROUND_DOME moved?")
+        img = (rgb.reshape(height, width, 3).numpy() * 255 + 0.5).astype(np.uint8)
+        imageio.imwrite(os.path.join(root, "images", name + ".png"), img)
+        frames.append({"file_path": f"images/{name}", "transform_matrix": c2w.tolist()})
+    meta = dict(camera_model="OPENCV_FISHEYE" if fisheye else "PINHOLE", fl_x=f, fl_y=f, cx=width / 2, cy=height / 2)
+    with open(os.path.join(root, "transforms.json"), "w") as fh:
+        json.dump(dict(meta, w=width, h=height, frames=frames), fh, indent=1)
+    return root
+
+
 def lens_cameras(width=64, n_views=24, seed=0, distortion=True):
     """The COLMAP scene's lenses, drawn from `seed`, one a view of width x width images: intrinsics
     float64 [n_views, 4] (fx, fy, cx, cy in pixels): lego's focal times 0.9..1.1 across, that times
@@ -413,14 +452,15 @@ def lens_rays(c2w, width, height, intrinsics, k, pixels=None):
     """Rays [P, 3] (origins, directions) that land on pixels [P, 2] (x right, y down, in pixels;
     default: every pixel's centre, column i + 0.5 and row j + 0.5, row by row) of a camera with
     intrinsics (fx, fy, cx, cy) and OpenCV's lens distortion k (k1, k2, p1, p2, k3): a pixel's
-    distorted normalised coordinates ((u - cx) / fx, (v - cy) / fy) undistorted (colmap.undistort)
+    distorted normalised coordinates ((u - cx) / fx, (v - cy) / fy) undistorted (lens.undistort)
     to (x, y), direction (x, -y, -1) in camera space (OpenGL axes). k zero: pinhole_rays' rays."""
     if pixels is None:
         j, i = np.meshgrid(np.arange(height) + 0.5, np.arange(width) + 0.5, indexing="ij")
         pixels = np.stack([i.ravel(), j.ravel()], -1)
     fx, fy, cx, cy = (float(v) for v in intrinsics)
-    x, y = colmap.undistort((pixels[:, 0] - cx) / fx, (pixels[:, 1] - cy) / fy, k)
-    rays_d = torch.from_numpy(np.stack([x, -y, -np.ones_like(x)], -1)) @ c2w[:3, :3].T
+    xd, yd = (torch.from_numpy(v) for v in ((pixels[:, 0] - cx) / fx, (pixels[:, 1] - cy) / fy))
+    x, y, _ = lens.undistort(xd, yd, torch.from_numpy(np.asarray(k, np.float64)))
+    rays_d = torch.stack([x, -y, -torch.ones_like(x)], -1) @ c2w[:3, :3].T
     return c2w[:3, 3].expand_as(rays_d), rays_d
 
 
@@ -431,7 +471,8 @@ def lens_project(c2w, intrinsics, k, points):
     cam = (points - c2w[:3, 3].numpy()) @ c2w[:3, :3].numpy()  # camera space, OpenGL axes
     depth = -cam[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        xd, yd = colmap.distort(cam[:, 0] / depth, -cam[:, 1] / depth, k)
+        xu, yu = (torch.from_numpy(v) for v in (cam[:, 0] / depth, -cam[:, 1] / depth))
+    xd, yd = (v.numpy() for v in lens.distort(xu, yu, torch.from_numpy(np.asarray(k, np.float64))))
     return np.stack([fx * xd + cx, fy * yd + cy], -1), depth
 
 
@@ -501,7 +542,8 @@ def write_colmap_scene(root, width=64, n_views=24, seed=0, binary=True, distorti
 
 
 # kind: how prepare's message names it
-KINDS = {"blender": "", "forward": "forward-facing ", "colmap": "COLMAP ", "around": "walk-around "}
+KINDS = {"blender": "", "forward": "forward-facing ", "colmap": "COLMAP ", "around": "walk-around ",
+         "around-fisheye": "walk-around fisheye ", "around-pinhole": "walk-around pinhole "}  # fmt: skip
 
 
 def prepare(res, data_dir="data", kind="blender"):
@@ -509,8 +551,10 @@ def prepare(res, data_dir="data", kind="blender"):
     data_dir/builtin/<res>, "forward" (write_forward_scene, LLFF layout) in
     data_dir/builtin/forward-<res>, "colmap" (write_colmap_scene: binary model, distorted) in
     data_dir/builtin/colmap-<res>, "around" (write_around_scene, LLFF layout) in
-    data_dir/builtin/around-<res>. Written into a temporary folder that is then renamed, so a
-    crash never leaves a scene that looks complete. Returns its folder."""
+    data_dir/builtin/around-<res>, "around-fisheye" and "around-pinhole" (write_around_capture, one
+    transforms.json) in data_dir/builtin/around-fisheye-<res> and around-pinhole-<res>. Written into a
+    temporary folder that is then renamed, so a crash never leaves a scene that looks complete. Returns
+    its folder."""
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {', '.join(map(repr, KINDS))}, got {kind!r}")
     root = os.path.join(data_dir, "builtin", str(res) if kind == "blender" else f"{kind}-{res}")
@@ -518,8 +562,11 @@ def prepare(res, data_dir="data", kind="blender"):
         tmp = f"{root}.tmp{os.getpid()}"
         print(f"writing the built-in {KINDS[kind]}scene to {root}")
         try:
-            write = dict(blender=write_scene, forward=write_forward_scene, colmap=write_colmap_scene)
-            dict(write, around=write_around_scene)[kind](tmp, res)
+            pinhole = lambda root, res: write_around_capture(root, res, fisheye=False)
+            write = {"blender": write_scene, "forward": write_forward_scene, "colmap": write_colmap_scene,
+                     "around": write_around_scene, "around-fisheye": write_around_capture,
+                     "around-pinhole": pinhole}  # fmt: skip
+            write[kind](tmp, res)
             os.rename(tmp, root)
         except OSError:
             if not os.path.isdir(root):  # another process may have renamed its copy first
@@ -539,7 +586,8 @@ def main(argv=None):
         default="blender",
         help="blender: the 360-degree Blender scene; forward: forward-facing, in the LLFF layout; colmap: the "
         "forward-facing scene as a COLMAP capture (a lens a view, distorted); around: a walk around the shapes, "
-        "a floor and a dome far beyond them, in the LLFF layout",
+        "a floor and a dome far beyond them, in the LLFF layout; around-fisheye, around-pinhole: the walk as a "
+        "capture in one transforms.json, through a 150-degree fisheye or a pinhole of its focal length",
     )
     args = p.parse_args(argv)
     if not 1 <= args.res <= 4096:

@@ -1278,7 +1278,7 @@ def log_progress(run, losses, loss, lr, rays_s, background, first):
     if at(run.cfg.stall_check) and first is not None and train_psnr < first + STALL_DB:
         rose = f"train PSNR {train_psnr:.2f} dB at iteration {run.it}, {train_psnr - first:+.2f} dB on the first"
         rose += f" {FIRST_ITERS} iterations' ({first:.2f} dB)"
-        log(f"warning: {rose}: it is learning nothing; try a lower --lr (now {run.cfg.lr:g}), a new --seed, "
+        log(f"warning: {rose}: it is learning nothing; try another --lr (now {run.cfg.lr:g}), a new --seed, "
             f"or another --scene_space (now {run.cfg.scene_space})")  # fmt: skip
     if at(run.cfg.collapse_check) and train_psnr < background + 1.0:
         level = f"train PSNR {train_psnr:.2f} dB at iteration {run.it}, the background-only level ({background:.2f} dB)"

@@ -326,7 +326,7 @@ def test_a_run_that_learns_nothing_says_so_once_with_what_to_try(tmp_path, capsy
     now, gain, first = map(float, said.groups())  # the first 20: the mean of the log lines at 10 and 20
     assert len(warnings) == 1 and now == psnrs[2] and first == pytest.approx((psnrs[0] + psnrs[1]) / 2, abs=0.01)
     assert gain == pytest.approx(now - first, abs=0.01) and gain < ns.STALL_DB
-    assert "learning nothing; try a lower --lr (now 1e-09), a new --seed, or another --scene_space (now box)" in out
+    assert "learning nothing; try another --lr (now 1e-09), a new --seed, or another --scene_space (now box)" in out
     learns = dataclasses.replace(cfg, lr=5e-3, run_name="learns")
     ns.train(learns)
     out = capsys.readouterr().out

@@ -38,9 +38,8 @@ import os
 
 import numpy as np
 import torch
-from PIL import Image
 
-from data import DataError, blender, colmap, layout, llff
+from data import DataError, blender, colmap, image_size, layout, llff
 from data.builtin import prepare as builtin
 
 # the cameras of a split's views: their image size; per view (fx, fy) [N, 2] and (cx, cy) [N, 2] in pixels and the lens
@@ -86,8 +85,9 @@ def cameras(scene_dir, factor=0, spherical=False):
 
 def widest(scene_dir, factor=0):
     """The widest a scene's views can be read (images are never upsampled): an LLFF capture's largest images
-    (images_<factor>/'s, downscaled, where factor is given), a COLMAP capture's narrowest camera, the first
-    training frame of a transforms file."""
+    (images_<factor>/'s, downscaled, where factor is given), a COLMAP capture's narrowest camera, a transforms
+    file's narrowest frame (of a Blender scene's training split; the readers read frames of several sizes at
+    the narrowest's width)."""
     scene = kind(scene_dir)
     if scene == "llff":
         folder, have, want = llff.source(scene_dir, factor or min(llff.image_folders(scene_dir), default=1))
@@ -100,8 +100,7 @@ def widest(scene_dir, factor=0):
         if scene == "nerfstudio"
         else blender.read_transforms(scene_dir, "train")
     )
-    with Image.open(blender.frame_file(scene_dir, path, 0, meta["frames"][0])) as im:
-        return im.size[0]
+    return min(image_size(blender.frame_file(scene_dir, path, k, frame))[0] for k, frame in enumerate(meta["frames"]))
 
 
 def views_of(scene_dir, factor=0, spherical=False):

@@ -18,7 +18,7 @@ import torch
 
 import nerf_single as ns
 from conftest import cli_flags, load_blender, snapshot, tiny_config, user_error, write_scene
-from data import DataError, blender, llff
+from data import DataError, blender, llff, scenes
 
 
 def test_loader_composites_on_white_and_keeps_size(tmp_path):
@@ -550,6 +550,17 @@ def test_capture_of_full_size_photographs_is_downsampled_a_frame_at_a_time(tmp_p
     torch.testing.assert_close(rgb, full[0].reshape(12, 15, 20, 20, 20, 3).mean((2, 4)), rtol=0, atol=1e-6)
     assert (h, w) == (15, 20) and torch.all(alphas == 1)
     np.testing.assert_allclose(intrinsics.numpy(), full[3][2].numpy() / 20, rtol=1e-12)
+
+
+def test_the_widest_a_capture_is_read_is_its_narrowest_frame(tmp_path):
+    """scenes.widest, which caps a preset's res: the narrowest frame's width, though the file's first frame
+    (frame 1) is twice as wide."""
+    images, _ = write_capture(tmp_path, W=8, H=6)
+    imageio.imwrite(tmp_path / "images" / "f_01.png", images[1].repeat(2, 0).repeat(2, 1))
+    big = dict(fl_x=14.0, fl_y=15.0, cx=8.5, cy=5.5, w=16, h=12)
+    edit_capture(tmp_path, lambda m: [f.update(big) for f in m["frames"] if f["file_path"][9:11] == "01"])
+    assert json.load(open(tmp_path / "transforms.json"))["frames"][0]["file_path"].startswith("images/f_01")
+    assert scenes.widest(str(tmp_path)) == 8
 
 
 def test_capture_frames_of_different_sizes_are_averaged_to_the_narrowest(tmp_path):

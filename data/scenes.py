@@ -93,8 +93,10 @@ def widest(scene_dir, factor=0):
         folder, have, want = llff.source(scene_dir, factor or min(llff.image_folders(scene_dir), default=1))
         width = llff.image_sizes(folder, llff.cameras(scene_dir, have)["names"][:1])[0]
         return round(width * have / want)
-    if scene == "colmap":
-        return int(colmap.cameras(scene_dir)["sizes"][:, 1].min())
+    if scene == "colmap":  # the cameras its images use, from the model's cameras and images alone (no points)
+        cam_path, img_path, _ = colmap.model_files(colmap.find_model(scene_dir))
+        cams, used = colmap.read_cameras(cam_path), {im["camera_id"] for im in colmap.read_images(img_path).values()}
+        return min((int(cam["width"]) for cid, cam in cams.items() if cid in used), default=0)
     meta, path = (
         (blender.read_json(os.path.join(scene_dir, blender.CAPTURE)), os.path.join(scene_dir, blender.CAPTURE))
         if scene == "nerfstudio"

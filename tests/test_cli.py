@@ -148,7 +148,8 @@ def test_a_preset_sets_its_fields_under_the_ones_given(monkeypatch):
 
 def test_a_preset_reads_a_capture_narrower_than_its_res_at_the_images_width(monkeypatch, tmp_path, capsys):
     """capture-cpu's 240 px on a forward-facing capture 24 px wide (and cpu's 100 on a Blender scene 8 px wide)
-    takes the images' own width; a --res given is the user's: one that would upsample is still refused."""
+    takes the images' own width (a COLMAP capture's too); a --res given is the user's: one that would upsample is
+    still refused."""
     seen = []
     monkeypatch.setattr(ns, "train", lambda cfg, resume=None: seen.append(cfg))
     capture = builtin.prepare(24, str(tmp_path), "forward")
@@ -156,6 +157,8 @@ def test_a_preset_reads_a_capture_narrower_than_its_res_at_the_images_width(monk
     assert ns.main(["--preset", "capture-cpu", "--scene_dir", capture]) == 0 and seen[-1].res == 24
     assert ns.main(["--preset", "capture-cpu", "--scene_dir", capture, "--factor", "2"]) == 0 and seen[-1].res == 12
     assert ns.main(["--preset", "cpu", "--scene_dir", str(tmp_path / "blender")]) == 0 and seen[-1].res == 8
+    lenses = builtin.prepare(24, str(tmp_path), "colmap")  # a lens a view, every camera 24 px wide
+    assert ns.main(["--preset", "capture-cpu", "--scene_dir", lenses]) == 0 and seen[-1].res == 24
     assert ns.main(["--preset", "capture-cpu", "--scene_dir", capture, "--res", "16"]) == 0 and seen[-1].res == 16
     monkeypatch.undo()
     assert ns.main(["--preset", "capture-cpu", "--scene_dir", capture, "--res", "240", "--out_dir", str(tmp_path)]) == 2

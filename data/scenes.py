@@ -124,6 +124,14 @@ def views_of(scene_dir, factor=0, spherical=False):
     return found["poses"], found["bounds"], tan
 
 
+def corner_rays(poses, tan):
+    """The directions [N, 4, 3] in world axes of the rays through each view's image corners, 1 deep along its
+    -z: poses [N, 4, 4], tan [N, 2] (views_of's half-width and half-height at depth 1)."""
+    signs = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]])
+    d = np.concatenate([signs * tan[:, None], -np.ones((len(tan), 4, 1))], -1)  # [N, 4, 3] in the camera
+    return np.einsum("nij,nkj->nki", poses[:, :3, :3], d)
+
+
 def ndc_spread(poses, tan):
     """How far beyond the mean camera's frustum the views see, at infinity: the largest |x'| or |y'| the rays
     through their image corners reach there, x' = -(d_x / d_z) / (the views' median half-width at depth 1),
@@ -131,9 +139,7 @@ def ndc_spread(poses, tan):
     NDC maps the half-space in front of the mean camera into its cube [-1, 1]^3 along x' and y': a view turned
     from it stretches x' and y' (a corner's reach grows as the tangent of its angle) across space that its
     samples, even in disparity, spend little on; beyond the half-space nothing is mapped at all."""
-    signs = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]])
-    d = np.concatenate([signs * tan[:, None], -np.ones((len(tan), 4, 1))], -1)  # [N, 4, 3] in the camera
-    d = np.einsum("nij,nkj->nki", poses[:, :3, :3], d)
+    d = corner_rays(poses, tan)
     if not (d[..., 2] < 0).all():
         return math.inf
     return float((np.abs(d[..., :2] / d[..., 2:]) / np.median(tan, 0)).max())
@@ -142,10 +148,8 @@ def ndc_spread(poses, tan):
 def in_box(poses, bounds, tan, half):
     """Whether every point a view sees between its depth bounds lies in the box +-half: a view's frustum cut at
     its bounds is convex and so is the box, so it lies inside where its 8 corners do (the rays through the
-    image's corners, 1 deep along -z, at t = near and far)."""
-    signs = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]])
-    d = np.concatenate([signs * tan[:, None], -np.ones((len(tan), 4, 1))], -1)  # [N, 4, 3] in the camera
-    d = np.einsum("nij,nkj->nki", poses[:, :3, :3], d)
+    image's corners at t = near and far)."""
+    d = corner_rays(poses, tan)
     ends = poses[:, None, None, :3, 3] + bounds[:, :, None, None] * d[:, None]  # [N, near | far, 4, 3]
     return bool(np.abs(ends).max() <= half)
 

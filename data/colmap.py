@@ -588,13 +588,16 @@ def bounds(images, points, ids=None, where="points3D"):
 
 def models(scene_dir):
     """{folder: the number of images it registers} of the models in scene_dir/sparse/<n>/ (COLMAP's mapper
-    writes one a part of the scene it could not join to the rest), else of scene_dir/sparse itself."""
+    writes one a part of the scene it could not join to the rest), else of scene_dir/sparse itself; None
+    for a model that is the only one (nothing to choose: its images are not read to be counted)."""
     if not os.path.isdir(scene_dir):
         raise DataError(f"scene directory {scene_dir!r} not found")
     sparse = os.path.join(scene_dir, "sparse")
     numbered = sorted((int(n), n) for n in os.listdir(sparse) if n.isdigit()) if os.path.isdir(sparse) else []
     for folders in ([os.path.join(sparse, n) for _, n in numbered], [sparse]):
         found = [f for f in folders if any(os.path.isfile(os.path.join(f, f"cameras.{ext}")) for ext in ("bin", "txt"))]
+        if len(found) == 1:
+            return {found[0]: None}
         if found:
             return {f: len(read_images(model_files(f)[1])) for f in found}
     return {}

@@ -288,6 +288,13 @@ def capture_poses(scene_dir):
     return spherify_capture(np.stack([read_pose(path, k, frames[k]) for k in order]), path), order
 
 
+def frame_sizes(scene_dir, path, frames, keys):
+    """The files of frames[k] for k in keys, and their images' (width, height) from the headers alone:
+    dicts by k."""
+    files = {k: frame_file(scene_dir, path, k, frames[k]) for k in keys}
+    return files, {k: image_size(f) for k, f in files.items()}
+
+
 def read_split(scene_dir, split, skip=1, res=None):
     """Every skip-th frame of a split: of transforms_<split>.json, or of a capture's transforms.json
     (is_capture; the module says how its frames are split), each area-downsampled to width `res` as it
@@ -329,8 +336,7 @@ def read_split(scene_dir, split, skip=1, res=None):
     # one size for every view: the narrowest frame's width (of all a capture's frames, so that its
     # splits agree, as a COLMAP capture's do), the others of the same shape averaged down to it
     sized = order if capture else ids
-    files = {k: frame_file(scene_dir, path, k, frames[k]) for k in sized}
-    sizes = {k: image_size(files[k]) for k in sized}
+    files, sizes = frame_sizes(scene_dir, path, frames, sized)
     narrow = min(sized, key=lambda k: sizes[k][0])
     w0 = sizes[narrow][0]
     width = w0 if res is None else res or (w0 if capture else min(HALF_RES, w0))

@@ -39,7 +39,7 @@ import os
 import numpy as np
 import torch
 
-from data import DataError, blender, colmap, image_size, layout, llff
+from data import DataError, blender, colmap, layout, llff
 from data.builtin import prepare as builtin
 
 # the cameras of a split's views: their image size; per view (fx, fy) [N, 2] and (cx, cy) [N, 2] in pixels and the lens
@@ -102,7 +102,9 @@ def widest(scene_dir, factor=0):
         if scene == "nerfstudio"
         else blender.read_transforms(scene_dir, "train")
     )
-    return min(image_size(blender.frame_file(scene_dir, path, k, frame))[0] for k, frame in enumerate(meta["frames"]))
+    return min(
+        w for w, _ in blender.frame_sizes(scene_dir, path, meta["frames"], range(len(meta["frames"])))[1].values()
+    )
 
 
 def views_of(scene_dir, factor=0, spherical=False):

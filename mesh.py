@@ -57,6 +57,7 @@ import numpy as np
 import torch
 
 import nerf_single as ns
+import runtime
 from data import DataError, scenes
 
 # ----------------------------------------------------------------------------- the table
@@ -237,7 +238,7 @@ def write_ply(path, verts, faces, colors=None):
             f.write(vertex.tobytes())
             f.write(face.tobytes())
 
-    ns.write_atomic(str(path), write)
+    runtime.write_atomic(str(path), write)
 
 
 # ----------------------------------------------------------------------------- from a checkpoint
@@ -430,7 +431,7 @@ def main(argv=None):
                 f"no surface at density {args.threshold:g}: the sampled density runs from {low:.4g} to {high:.4g}; "
                 f"choose a --threshold within it"
             )
-    except (ns.UserError, DataError, MeshError) as e:
+    except (runtime.UserError, DataError, MeshError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     try:

@@ -1,6 +1,13 @@
 """mini-NeRF: NeRF (Mildenhall et al., 2020, "Representing Scenes as Neural Radiance Fields
 for View Synthesis") in one file of PyTorch.
 
+Reading order: Config, then the paper's path, which `--sampler uniform` trains: rays (get_rays,
+ndc_rays), positional_encoding, the NeRF MLP, volume_render (Eq. 3), sample_pdf (section 5.2) and
+render_rays. Then what models only what a scene needs: the occupancy grid, whose sampler (the default)
+queries the networks only where the scene is, and contracted space for captures that see all around.
+Then the data, and the loop: train_step (Eq. 6), EMA, evaluate, train, eval, render. What keeps a
+run alive (processes under torchrun, failures, signals, files written whole) is in runtime.py.
+
     python nerf_single.py --preset demo         # the built-in scene on a CPU: train, then test
     python data/nerf_synthetic/prepare.py lego  # download lego into data/nerf_synthetic/lego
     python nerf_single.py [--preset cpu]        # lego at 400x400 (a GPU), or 100x100 in 10 minutes on a CPU
@@ -14,30 +21,25 @@ import collections
 import contextlib
 import copy
 import functools
-import gc
 import inspect
 import json
 import math
 import os
-import pathlib
 import re
 import shutil
 import signal
 import sys
-import threading
 import time
-import traceback
 from dataclasses import asdict, dataclass, fields, replace
 
 import imageio.v2 as imageio
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch import distributed as dist
 from torch import nn
-from torch.nn.parallel import DistributedDataParallel as DDP
 from tqdm import tqdm
 
+import runtime
 from data import DataError, scenes
 from data.lens import undistort
 from data.scenes import view_camera
@@ -155,22 +157,16 @@ def preset_config(name, overrides):
     return cfg
 
 
-class UserError(Exception):
-    """Bad input from the user: reported as one line, exit code 2, no traceback."""
-
-    code = 2
-
-
 def check_config(cfg):
     """Every field's type and range, and how fields relate: a bad setting is one line naming it."""
     for f in fields(Config):
         v, (lo, hi) = getattr(cfg, f.name), LIMITS.get(f.name, (None, None))
         if not (type(v) is f.type or f.type is float and type(v) is int):
-            raise UserError(f"{f.name} must be {f.type.__name__}, got {v!r}")
+            raise runtime.UserError(f"{f.name} must be {f.type.__name__}, got {v!r}")
         if lo is not None and not (lo <= v and (hi is None or v <= hi)):
-            raise UserError(f"{f.name} must be in [{lo}, {'...' if hi is None else hi}], got {v}")
+            raise runtime.UserError(f"{f.name} must be in [{lo}, {'...' if hi is None else hi}], got {v}")
         if v not in CHOICES.get(f.name, (v,)):
-            raise UserError(f"{f.name} must be {' or '.join(CHOICES[f.name])}, got {v!r}")
+            raise runtime.UserError(f"{f.name} must be {' or '.join(CHOICES[f.name])}, got {v!r}")
     near_far = 0 <= cfg.near and (cfg.far == 0 or cfg.near < cfg.far < math.inf)
     for ok, msg in [
         (near_far, f"need 0 <= near < far, got {cfg.near}, {cfg.far}"),
@@ -183,77 +179,7 @@ def check_config(cfg):
         (0 <= cfg.T_min < 1, f"T_min must be in [0, 1), got {cfg.T_min}"),
     ]:
         if not ok:
-            raise UserError(msg)
-
-
-# ----------------------------------------------------------------------------- device and precision
-def pick_device(name):
-    """cuda, then mps, then cpu for "auto"; under torchrun, the GPU of the local rank, or the CPU."""
-    available = {"cuda": torch.cuda.is_available(), "mps": torch.backends.mps.is_available(), "cpu": True}
-    if name != "auto" and not available[name]:
-        raise UserError(f"device {name!r} was asked for but is not available here")
-    device = torch.device(name if name != "auto" else next(k for k, ok in available.items() if ok))
-    if dist.is_initialized() and device.type == "mps":
-        raise UserError("torchrun runs one process a CUDA GPU, or CPU processes: use --device cpu with MPS")
-    if dist.is_initialized() and device.type == "cuda":
-        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
-        torch.cuda.set_device(device)
-    return device
-
-
-PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
-PRECISION_NAMES = {dtype: name for name, dtype in PRECISIONS.items()}
-BF16_GAIN = 1.25  # auto trains a CPU in bf16 only where its products run at least this much faster than in fp32
-
-
-def pick_precision(name, device, width=256):
-    """The MLP's autocast dtype (None: fp32), and why; encoding, rendering, sampling and the loss stay fp32.
-    auto: fp16 on CUDA (with the GradScaler), bf16 on MPS, and on a CPU bf16 only where it is native (AVX-512
-    BF16, AMX, Arm's BF16): elsewhere it is emulated, several times slower than fp32. Native where PyTorch reads
-    it in the CPU's flags (x86) or where bf16 measures faster (bf16_speedup: any CPU, whatever it reports)."""
-    if name != "auto":
-        return PRECISIONS[name], "as asked"
-    if device.type in ("cuda", "mps"):
-        return (torch.float16 if device.type == "cuda" else torch.bfloat16), f"auto on {device.type}"
-    native, gain = native_bf16(), bf16_speedup(width)
-    faster = f"{gain:.1f}x faster" if gain >= 1 else f"{1 / gain:.1f}x slower"
-    why = f"auto: bf16 measured {faster} than fp32 on this CPU{', which has native bf16' if native else ''}"
-    return (torch.bfloat16 if native or gain >= BF16_GAIN else None), why
-
-
-def native_bf16():  # AVX-512 BF16 or AMX, as PyTorch reads an x86 CPU's flags (its private helpers, where it has them)
-    return any(getattr(torch.cpu, f, lambda: False)() for f in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"))
-
-
-@functools.lru_cache
-def bf16_speedup(width, points=1024, rounds=3, clock=time.perf_counter):
-    """fp32's time over bf16 autocast's for one of the MLP's layers (width x width, forward and backward) on
-    `points` points: on one thread, the two in turns, the best of `rounds` of each after a warm-up, once a
-    process. A busy machine slows some of the tries, and two threads wait on the slower; the best of each on
-    one thread is what the core computes (a fraction of a second where bf16 is emulated)."""
-    g = torch.Generator().manual_seed(0)  # the run's own random state is not touched
-    x, w = torch.randn(points, width, generator=g), torch.randn(width, width, generator=g).requires_grad_()
-    times, threads = {None: [], torch.bfloat16: []}, torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        for _ in range(rounds + 1):
-            for dtype, tries in times.items():
-                t0 = clock()
-                with torch.autocast("cpu", dtype=dtype or torch.float32, enabled=dtype is not None):
-                    F.linear(x, w).float().sum().backward()
-                tries.append(clock() - t0)
-    finally:
-        torch.set_num_threads(threads)
-    return min(times[None][1:]) / min(times[torch.bfloat16][1:])
-
-
-def autocast(device, dtype):
-    return torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None)
-
-
-def sync(device):  # GPU time is read from the clock only once the queued work is done
-    if device.type in ("cuda", "mps"):
-        getattr(torch, device.type).synchronize()
+            raise runtime.UserError(msg)
 
 
 # ----------------------------------------------------------------------------- rays
@@ -276,6 +202,10 @@ def get_rays(height, width, focal, c2w, center=None, dist=None):
     rows, cols = (torch.arange(n, dtype=torch.float32, device=c2w.device) for n in (height, width))
     j, i = torch.meshgrid(rows, cols, indexing="ij")
     return pixel_rays(i, j, focal, (width / 2, height / 2) if center is None else center, c2w, dist)
+
+
+def unit(rays_d):  # the directions d the network sees a ray's samples along (NDC rays keep their world ones)
+    return rays_d / rays_d.norm(dim=-1, keepdim=True)
 
 
 def ndc_rays(rays_o, rays_d, scale, near=1.0):
@@ -315,17 +245,16 @@ class NeRF(nn.Module):
     concatenated again after layer `skip`; sigma from the trunk alone, so it does not depend
     on the view; the colour from the trunk's features and gamma(d) through one layer of W/2."""
 
-    def __init__(self, cfg, W):
+    def __init__(self, L_pos, L_dir, D, W, skip):
         super().__init__()
-        self.L_pos, self.L_dir, self.skip = cfg.L_pos, cfg.L_dir, cfg.skip
-        pos_ch, dir_ch = 3 + 6 * cfg.L_pos, 3 + 6 * cfg.L_dir
-        widths_in = [pos_ch] + [W + (pos_ch if i == cfg.skip + 1 else 0) for i in range(1, cfg.D)]
-        self.pts_layers = nn.ModuleList(nn.Linear(w_in, W) for w_in in widths_in)
+        self.L_pos, self.L_dir, self.skip = L_pos, L_dir, skip
+        pos_ch, dir_ch = 3 + 6 * L_pos, 3 + 6 * L_dir
+        widths_in = [pos_ch] + [W + (pos_ch if i == skip + 1 else 0) for i in range(1, D)]
+        self.pts_layers = nn.ModuleList(nn.Linear(width_in, W) for width_in in widths_in)
         self.sigma_layer, self.feature_layer = nn.Linear(W, 1), nn.Linear(W, W)  # sigma, and the trunk's features
         self.dir_layer, self.rgb_layer = nn.Linear(W + dir_ch, W // 2), nn.Linear(W // 2, 3)  # with gamma(d): colour
         # the original code's (Keras's) initialisation: PyTorch's shrinks the signal layer by layer until the biases
-        # alone set sigma's sign, below 0 at every point (a ReLU dead from birth) in 12 of the cpu preset's 40 networks
-        # of seeds 0-19; this one in 1 (tests/test_mlp.py)
+        # alone set sigma's sign, below 0 at every point, a ReLU dead from birth (docs/results.md, tests/test_mlp.py)
         for layer in self.modules():
             if isinstance(layer, nn.Linear):
                 nn.init.xavier_uniform_(layer.weight)
@@ -352,7 +281,8 @@ class NeRF(nn.Module):
 
 
 def make_model(cfg):
-    return nn.ModuleDict({"coarse": NeRF(cfg, cfg.W_coarse or cfg.W), "fine": NeRF(cfg, cfg.W)})
+    nerf = functools.partial(NeRF, cfg.L_pos, cfg.L_dir, cfg.D, skip=cfg.skip)
+    return nn.ModuleDict({"coarse": nerf(W=cfg.W_coarse or cfg.W), "fine": nerf(W=cfg.W)})
 
 
 # ----------------------------------------------------------------------------- volume rendering
@@ -429,8 +359,8 @@ def interp(x, xp, fp):
 # the knots (s_knots, t_knots) [R, K]; deltas are measured on the length clock w_knots [R, K] (None: s itself), whose
 # last interval ends at s_end [R, 1] (None: at infinity, the paper's). viewdirs [R, 3]: the unit directions the rays
 # are seen along (None: rays_d's; NDC rays keep their world ones); radius: the network sees contract(x, radius);
-# cells [R, K - 1]: the grid's cell of each interval between knots, where training notes what its rays saw.
-SEGMENT_FIELDS = "rays_o rays_d s_near s_far s_knots t_knots s_end viewdirs w_knots radius cells"
+# cell_ids [R, K - 1]: the grid's cell of each interval between knots, where training notes what its rays saw.
+SEGMENT_FIELDS = "rays_o rays_d s_near s_far s_knots t_knots s_end viewdirs w_knots radius cell_ids"
 Segments = collections.namedtuple("Segments", SEGMENT_FIELDS, defaults=(None,) * 7)
 
 
@@ -453,7 +383,7 @@ def render_rays(coarse, fine, seg, N_coarse, N_fine, perturb=True, white_bkgd=Tr
     """Hierarchical volume sampling (section 5.2) on the rays of `seg`: the coarse network on
     N_coarse stratified samples, N_fine more from its weights by sample_pdf, the fine network on
     both sets. `query(net, pts, viewdirs, delta)`: query_all, or the occupancy grid's."""
-    viewdirs = seg.rays_d / seg.rays_d.norm(dim=-1, keepdim=True) if seg.viewdirs is None else seg.viewdirs
+    viewdirs = unit(seg.rays_d) if seg.viewdirs is None else seg.viewdirs
 
     def shade(net, s):
         t = s if seg.t_knots is None else interp(s, seg.s_knots, seg.t_knots)
@@ -463,13 +393,13 @@ def render_rays(coarse, fine, seg, N_coarse, N_fine, perturb=True, white_bkgd=Tr
         return *volume_render(query(net, pts, viewdirs, delta), t, delta, white_bkgd), t
 
     s_c = stratified(seg.s_near, seg.s_far, len(seg.rays_o), N_coarse, perturb, seg.rays_o.device)
-    rgb_c, _, w_c, _ = shade(coarse, s_c)
+    rgb_c, _, weights_c, _ = shade(coarse, s_c)
     # the PDF on the intervals between coarse midpoints, by the inner samples' weights; detached: no gradient through it
     s_mid = 0.5 * (s_c[:, 1:] + s_c[:, :-1])
-    s_f = sample_pdf(s_mid, w_c[:, 1:-1].detach(), N_fine, det=not perturb)
-    rgb, depth, w, t = shade(fine, torch.sort(torch.cat([s_c, s_f], -1), -1).values)
-    acc, acc_c = w.sum(-1), w_c.sum(-1)
-    return {"rgb_c": rgb_c, "rgb": rgb, "depth": depth, "acc": acc, "acc_c": acc_c, "z_vals": t, "weights": w}
+    s_f = sample_pdf(s_mid, weights_c[:, 1:-1].detach(), N_fine, det=not perturb)
+    rgb, depth, weights, t = shade(fine, torch.sort(torch.cat([s_c, s_f], -1), -1).values)
+    acc, acc_c = weights.sum(-1), weights_c.sum(-1)
+    return {"rgb_c": rgb_c, "rgb": rgb, "depth": depth, "acc": acc, "acc_c": acc_c, "z_vals": t, "weights": weights}
 
 
 # ----------------------------------------------------------------------------- occupancy grid: model only what is there
@@ -485,25 +415,40 @@ def ray_box(rays_o, rays_d, bound):
     return t_lo.amax(-1), t_hi.amin(-1)
 
 
-def occupied_segments(rays_o, rays_d, viewdirs, t, s, w, grid=None, cells=None, see=False, radius=None):
+def occupied_clock(occupied, knots):
+    """The occupied length up to each of the knots [R, K] (a clock that stands still across the empty intervals
+    between them; `occupied` [R, K - 1], 0 or 1)."""
+    return F.pad(torch.cumsum(occupied * knots.diff(dim=-1), -1), (1, 0))
+
+
+def occupied_segments(rays_o, rays_d, viewdirs, t, s, w, grid=None, cell_ids=None, radius=None):
     """The rays [R] that cross occupied space (indices [R']) and their Segments, from their knots [R, K] in t, on the
     sampling clock s and the length clock w (both still over empty intervals), and the grid's cells of the intervals
-    between them; see (training): the others see each cell they cross with T = 1. The last interval is infinite
-    while the grid is full (so a ray's last sample may take the colour it lacks while the geometry forms: +0.8 dB at
-    iteration 1250, docs/results.md), then ends past the last."""
+    between them (cell_ids [R, K - 1]); and the cells of the other rays' (None without cell_ids), which they cross with
+    T = 1. The last interval is infinite while the grid is full (so a ray's last sample may take the colour it lacks
+    while the geometry forms, docs/results.md), then ends past the last."""
     kept = s[:, -1] > 0
-    if see and grid is not None:
-        grid.see(cells[~kept])
     idx = kept.nonzero()[:, 0]
     end = None if grid is None or grid.full() else w[idx, -1:]
     lengths = None if radius is None else w[idx]  # in a box the sampling clock is the length clock
     seg = Segments(rays_o[idx], rays_d[idx], 0.0, s[idx, -1:], s[idx], t[idx], end, viewdirs[idx], lengths, radius)
-    seg = seg if cells is None else seg._replace(cells=cells[idx])
-    return idx, seg
+    if cell_ids is None:
+        return idx, seg, None
+    return idx, seg._replace(cell_ids=cell_ids[idx]), cell_ids[~kept]
+
+
+def sight(cell_ids, t_knots, z_vals, weights, missed=None):
+    """What training rays saw, for OccupancyGrid.see: the cells they crossed (flat indices) and the T they entered
+    each with. Rays [R] that cross the cells cell_ids [R, K - 1] between their knots t_knots [R, K] enter each with
+    the T_i of the first of their samples z_vals [R, N] past its entry, 1 - sum_{j<i} weights_j (past all of them
+    1 - acc); the rays that crossed only empty space, through the cells `missed` [R', K - 1], with T = 1."""
+    T = (1 - F.pad(torch.cumsum(weights, -1), (1, 0))).gather(-1, torch.searchsorted(z_vals, t_knots)[:, :-1])
+    missed = cell_ids[:0] if missed is None else missed
+    return torch.cat([missed.flatten(), cell_ids.flatten()]), torch.cat([T.new_ones(missed.numel()), T.flatten()])
 
 
 CULL = 8  # rendering marches the occupancy grid this many times coarser first (a 16^3 grid at 128^3)
-PAD = 1024  # CPU kernels are built per shape: a batch of a new size each step made training 1.5x slower
+PAD = 1024  # CPU kernels are built per shape: a batch of a new size each step is slower (docs/results.md)
 
 
 def packed(net, pts, viewdirs, flat, N):
@@ -528,7 +473,7 @@ class OccupancyGrid:
         self.seen = (reach if ball else torch.ones_like(reach)).float()
         self.occupied = self.seen > 0
 
-    def cell(self, pts):  # an axis at a time, in int32 (512^3 fits): 3.5x faster than all of [..., 3] in int64
+    def cell(self, pts):  # an axis at a time, in int32 (512^3 fits): the march's hot spot (docs/results.md §17)
         scale, flat = self.cells / (2 * self.bound), 0
         for x in pts.unbind(-1):
             flat = flat * self.cells + ((x + self.bound) * scale).floor().clamp(0, self.cells - 1).int()
@@ -537,7 +482,7 @@ class OccupancyGrid:
     def lookup(self, pts):
         return self.occupied[self.cell(pts)] & (pts.abs() <= self.bound).all(-1)
 
-    def full(self):  # every cell occupied (read as bytes: 10x faster than a bool tensor's all(), once a step)
+    def full(self):  # every cell occupied (read as bytes: a bool tensor's all() is slow, and it runs every step)
         return bool(self.occupied.view(torch.uint8).min())
 
     def march(self, rays_o, rays_d, near, far):
@@ -554,74 +499,67 @@ class OccupancyGrid:
         window = faces.unfold(0, width, 1)[first.clamp(0, self.cells + 1 - width).long()]  # [R, 3, width]
         d = torch.where(rays_d == 0, torch.ones_like(rays_d), rays_d)[..., None]  # along a face's plane: crosses none
         t = ((window - rays_o[..., None]) / d).masked_fill(rays_d[..., None] == 0, 0.0)
-        t = torch.cat([near, far, t.flatten(1).clamp(near, far)], -1).sort(dim=-1, stable=True).values  # 1.3x faster
+        t = torch.cat([near, far, t.flatten(1).clamp(near, far)], -1).sort(dim=-1, stable=True).values  # stable: faster
         mid = 0.5 * (t[:, 1:] + t[:, :-1])
         pts = (rays_o.T[..., None] + rays_d.T[..., None] * mid).movedim(0, -1)  # [R, K - 1, 3] stored as cell reads it
-        cells = self.cell(pts)
-        return t, F.pad(torch.cumsum(self.occupied[cells] * t.diff(dim=-1), -1), (1, 0)), cells
+        cell_ids = self.cell(pts)
+        return t, occupied_clock(self.occupied[cell_ids], t), cell_ids
 
-    def coarse(self, factor):
+    def coarser(self, factor):
         """The grid `factor` times coarser (cells divisible by it), a cell occupied where any of its own is."""
         n = self.cells // factor
         grid = OccupancyGrid(self.bound, n, self.occupied.device)
         grid.occupied = self.occupied.view(n, factor, n, factor, n, factor).any(5).any(3).any(1).flatten()
         return grid
 
-    def segments(self, rays_o, rays_d, viewdirs, near, far, see=False):
+    def segments(self, rays_o, rays_d, viewdirs, near, far, training=False):
         """occupied_segments of rays [R] on march's clock s: samples land in occupied space only, and intervals on s
-        leave out the empty stretches. Rendering (not see) marches the grid CULL times coarser first (if CULL divides
-        its cells): only rays that cross its occupied cells march this one, and only from the first of them to the end
-        of the last, where the clock changes (on lego's test views 59% of the rays that enter the box, over about a
-        third of its chord: rendering 1.4x faster, the same images to the bit, docs/results.md §18). Training marches
-        every ray through the whole box: `see` needs each cell it crosses."""
+        leave out the empty stretches. Rendering marches the grid CULL times coarser first (if CULL divides its
+        cells): only rays that cross its occupied cells march this one, and only from the first of them to the end of
+        the last, where the clock changes (the same images to the bit, faster: docs/results.md §18). Training marches
+        every ray through the whole box: its sight needs each cell a ray crosses."""
         t_in, t_out = ray_box(rays_o, rays_d, self.bound)
         t_in, t_out = t_in.clamp(min=near), t_out.clamp(max=far)
         idx = (t_in < t_out).nonzero()[:, 0]
         t_in, t_out = t_in[idx, None], t_out[idx, None]
-        if not see and self.cells % CULL == 0:
-            t, s, _ = self.coarse(CULL).march(rays_o[idx], rays_d[idx], t_in, t_out)
+        if not training and self.cells % CULL == 0:
+            t, s, _ = self.coarser(CULL).march(rays_o[idx], rays_d[idx], t_in, t_out)
             occupied = s.diff(dim=-1) > 0
             hit = occupied.any(-1)
             first = torch.where(occupied, t[:, :-1], math.inf).amin(-1, keepdim=True)[hit]
             last = torch.where(occupied, t[:, 1:], -math.inf).amax(-1, keepdim=True)[hit]
             idx, t_out = idx[hit], t_out[hit]
             t, s, _ = self.march(rays_o[idx], rays_d[idx], first, last)
-            t, s, cells = torch.cat([t, t_out], -1), torch.cat([s, s[:, -1:]], -1), None  # empty on to the exit
+            t, s, cell_ids = torch.cat([t, t_out], -1), torch.cat([s, s[:, -1:]], -1), None  # empty on to the exit
         else:
-            t, s, cells = self.march(rays_o[idx], rays_d[idx], t_in, t_out)
-        kept, seg = occupied_segments(rays_o[idx], rays_d[idx], viewdirs[idx], t, s, s, self, cells, see)
-        return idx[kept], seg
+            t, s, cell_ids = self.march(rays_o[idx], rays_d[idx], t_in, t_out)
+        kept, seg, missed = occupied_segments(rays_o[idx], rays_d[idx], viewdirs[idx], t, s, s, self, cell_ids)
+        return idx[kept], seg, missed
 
-    def query(self, net, pts, viewdirs, delta, T_min=0.0, step=None):
-        """The network at the occupied samples, packed, `step` a ray at a time (None: all), front
+    def query(self, net, pts, viewdirs, delta, T_min=0.0, span=None):
+        """The network at the occupied samples, packed, `span` samples of each ray at a time (None: all), front
         to back: a ray stops once T_i < T_min (rendering's early termination; training's is 0)."""
         R, N = pts.shape[:2]
-        step, raw = step or N, pts.new_zeros(R, N, 4)  # samples not queried: sigma 0, no contribution
+        span, raw = span or N, pts.new_zeros(R, N, 4)  # samples not queried: sigma 0, no contribution
         occupied, log_T, log_T_min = self.lookup(pts), pts.new_zeros(R), math.log(T_min) if T_min > 0 else -math.inf
-        for k in range(0, N, step):
-            m = occupied[:, k : k + step] & (log_T > log_T_min)[:, None]
+        for k in range(0, N, span):
+            m = occupied[:, k : k + span] & (log_T > log_T_min)[:, None]
             flat = m.flatten().nonzero()[:, 0]  # the network runs even on none: every weight gets its gradient
-            sub = pts[:, k : k + step].reshape(-1, 3)
+            sub = pts[:, k : k + span].reshape(-1, 3)
             raw[flat // m.shape[1], k + flat % m.shape[1]] = packed(net, sub, viewdirs, flat, m.shape[1]).float()
             if T_min > 0:
-                log_T = log_T - (F.relu(raw[:, k : k + step, 3]) * delta[:, k : k + step]).sum(-1)
+                log_T = log_T - (F.relu(raw[:, k : k + span, 3]) * delta[:, k : k + span]).sum(-1)
         return raw
 
     @torch.no_grad()
-    def see(self, cells, t_knots=None, z_vals=None, weights=None):
-        """Note in the cells [R, K - 1] that rays cross (between their knots t_knots [R, K]) the T they enter them with:
-        at the first of their samples z_vals [R, N] past the entry T_i = 1 - sum_{j<i} weights_j (past all 1 - acc;
-        without samples 1)."""
-        if z_vals is None:  # T = 1, the most a record holds (T <= 1): the maximum is 1, written 1.3x faster
-            self.seen.index_fill_(0, cells.flatten(), 1.0)
-            return
-        T = (1 - F.pad(torch.cumsum(weights, -1), (1, 0))).gather(-1, torch.searchsorted(z_vals, t_knots)[:, :-1])
-        self.seen.scatter_reduce_(0, cells.flatten(), T.flatten(), "amax")
+    def see(self, cell_ids, T):
+        """Note in the cells cell_ids [n] (flat indices) the T [n] that training rays entered them with (sight)."""
+        self.seen.scatter_reduce_(0, cell_ids, T, "amax")
 
     @torch.no_grad()
     def measure(self, density_fn, ids, chunk=16384):
         """sigma at one uniformly random point in each cell of `ids` (flat indices) [len(ids)], `chunk` points a pass
-        (on the CPU 16,384 at a pass took 1.4x less time than 65,536 at W 128, for the same sigma)."""
+        (smaller passes are faster on a CPU, for the same sigma: docs/results.md §19)."""
         n = self.cells
         ijk = torch.stack([ids // n**2, ids // n % n, ids % n], -1)
         pts = (ijk + torch.rand(ijk.shape, device=ijk.device)) * (2 * self.bound / n) - self.bound
@@ -651,6 +589,26 @@ class OccupancyGrid:
             getattr(self, k).copy_(state[k])
 
 
+SWEEPS, SWEEP_EVERY = 4, 16  # the warm-up's full sweeps of the grid, one each this many updates
+
+
+def cells_to_measure(grid, it, cfg):
+    """The cells (flat indices) the grid measures after iteration `it`, every occ_every from occ_warmup on (None
+    between): all of them at the first update and every SWEEP_EVERY-th up to SWEEPS of them (while the geometry
+    forms, a cell judged empty has no gradient to come back by), else 1/64 of them plus as many occupied
+    (docs/results.md chose this on lego's val views), drawn from (seed, it): every process picks the same cells."""
+    first = cfg.occ_warmup or cfg.occ_every
+    if it < first or (it - first) % cfg.occ_every:
+        return None
+    n, device = grid.cells**3, grid.density.device
+    if (it - first) // cfg.occ_every in range(0, SWEEPS * SWEEP_EVERY, SWEEP_EVERY):
+        return torch.arange(n, device=device)
+    g = torch.Generator(device).manual_seed(cfg.seed * 1_000_003 + it)
+    occ, k = grid.occupied.nonzero()[:, 0], max(1, n // 64)
+    uniform = torch.randint(n, (k,), device=device, generator=g)
+    return torch.cat([uniform, occ[torch.randint(len(occ), (k,), device=device, generator=g)] if len(occ) else occ])
+
+
 # ----------------------------------------------------------------------------- unbounded scenes: space contracted
 def contract(x, radius):
     """mip-NeRF 360's contraction (Barron et al., 2022, Eq. 10) of points x [..., 3]: x where |x| <= r, else
@@ -669,7 +627,7 @@ def ray_clock(t, t_r, inverse=False):
     return torch.where(t <= t_r, t, t_r * (2 - t_r / t.clamp(min=t_r)))
 
 
-def contracted_segments(rays_o, rays_d, viewdirs, near, far, radius, knots, grid=None, see=False):
+def contracted_segments(rays_o, rays_d, viewdirs, near, far, radius, knots, grid=None):
     """As grid.segments, for a contracted scene: `knots` knots even on ray_clock from near to far, so that samples
     spread evenly inside the ball and in disparity beyond it (about half of them there, as mip-NeRF 360's); an
     interval is occupied where the grid over the contracted cube holds its midpoint (all are without a grid). The
@@ -681,10 +639,12 @@ def contracted_segments(rays_o, rays_d, viewdirs, near, far, radius, knots, grid
     s = s_near + (s_far - s_near) * torch.linspace(0.0, 1.0, knots, device=rays_o.device)
     t = ray_clock(s, t_r, inverse=True)
     mid = rays_o[:, None] + rays_d[:, None] * (0.5 * (t[:, 1:] + t[:, :-1]))[..., None]
-    cells = None if grid is None else grid.cell(contract(mid, radius))  # contracted: within 2 radii, the grid's bound
-    occ = 1.0 if grid is None else grid.occupied[cells]
-    s, w = (F.pad(torch.cumsum(occ * x.diff(dim=-1), -1), (1, 0)) for x in (s, t))
-    return occupied_segments(rays_o, rays_d, viewdirs, t, s, w, grid, cells, see, radius)
+    cell_ids = (
+        None if grid is None else grid.cell(contract(mid, radius))
+    )  # contracted: within 2 radii, the grid's bound
+    occupied = 1.0 if grid is None else grid.occupied[cell_ids]
+    s, w = occupied_clock(occupied, s), occupied_clock(occupied, t)
+    return occupied_segments(rays_o, rays_d, viewdirs, t, s, w, grid, cell_ids, radius)
 
 
 def make_grid(cfg, device):  # the occupancy sampler's grid, over the contracted cube in a contracted scene
@@ -693,31 +653,40 @@ def make_grid(cfg, device):  # the occupancy sampler's grid, over the contracted
 
 
 # ----------------------------------------------------------------------------- rendering batches and images
-RENDER_STEP = 8  # rendering queries a ray's samples this many at a time, front to back, to stop it once opaque
+RENDER_SPAN = 8  # rendering queries a ray's samples this many at a time, front to back, to stop it once opaque
+# what render_batch needs of a run's Config (sampling): samples per ray, the stretch [near, far] of each ray, the
+# white background, rendering's early stop, the grid's cells per side, and in a contracted scene the ball's radius
+Sampling = collections.namedtuple("Sampling", "N_coarse N_fine near far white_bkgd T_min occ_res radius")
 
 
-def render_batch(model, rays_o, rays_d, cfg, grid=None, training=False, viewdirs=None):
-    """The configured sampler on rays [R, 3] (seen along viewdirs: None, their own directions):
-    training's random samples, or rendering's with early stops."""
-    kw = dict(N_coarse=cfg.N_coarse, N_fine=cfg.N_fine, perturb=training, white_bkgd=cfg.white_bkgd)
-    viewdirs = rays_d / rays_d.norm(dim=-1, keepdim=True) if viewdirs is None else viewdirs
-    if cfg.scene_space == "contract":  # the grid, if any, over the contracted cube: the radius is half its side
-        knots = 2 * (cfg.occ_res if grid is None else grid.cells) + 1  # intervals of about half a cell's clock
-        ray_args = rays_o, rays_d, viewdirs, cfg.near, cfg.far, cfg.bound / 2, knots
-        idx, seg = contracted_segments(*ray_args, grid, see=training)
+def sampling(cfg):
+    radius = cfg.bound / 2 if cfg.scene_space == "contract" else None  # the contracted cube is twice the ball
+    return Sampling(cfg.N_coarse, cfg.N_fine, cfg.near, cfg.far, cfg.white_bkgd, cfg.T_min, cfg.occ_res, radius)
+
+
+def render_batch(model, rays_o, rays_d, viewdirs, how, grid=None, training=False):
+    """The sampler of `how` (Sampling) on rays [R, 3] seen along viewdirs: training's random samples (and the
+    rays' sight, for the grid), or rendering's with early stops."""
+    kw = dict(N_coarse=how.N_coarse, N_fine=how.N_fine, perturb=training, white_bkgd=how.white_bkgd)
+    if how.radius is not None:  # the grid, if any, over the contracted cube
+        knots = 2 * (how.occ_res if grid is None else grid.cells) + 1  # intervals of about half a cell's clock
+        ray_args = rays_o, rays_d, viewdirs, how.near, how.far, how.radius, knots
+        idx, seg, missed = contracted_segments(*ray_args, grid)
     elif grid is None:
-        seg = Segments(rays_o, rays_d, cfg.near, cfg.far, viewdirs=viewdirs)
+        seg = Segments(rays_o, rays_d, how.near, how.far, viewdirs=viewdirs)
         return render_rays(model["coarse"], model["fine"], seg, **kw)
     else:
-        idx, seg = grid.segments(rays_o, rays_d, viewdirs, cfg.near, cfg.far, see=training)
-    stops = {} if training else dict(T_min=cfg.T_min, step=RENDER_STEP)  # rendering's early stops
+        idx, seg, missed = grid.segments(rays_o, rays_d, viewdirs, how.near, how.far, training)
+    stops = {} if training else dict(T_min=how.T_min, span=RENDER_SPAN)  # rendering's early stops
     query = query_all if grid is None else lambda *args: grid.query(*args, **stops)
     out = render_rays(model["coarse"], model["fine"], seg, query=query, **kw)
-    if training and grid is not None:
-        grid.see(seg.cells, seg.t_knots, out.pop("z_vals"), out.pop("weights"))
-    bg = scenes.background(cfg)  # the colour of the rays not rendered; their depth and acc are 0
+    z_vals, weights = out.pop("z_vals"), out.pop("weights")
+    bg = 1.0 if how.white_bkgd else 0.0  # the colour of the rays not rendered; their depth and acc are 0
     unrendered = lambda v: v.new_full((len(rays_o), *v.shape[1:]), bg if v.ndim == 2 else 0.0)
-    return {k: unrendered(v).index_put((idx,), v) for k, v in out.items() if k not in ("z_vals", "weights")}
+    out = {k: unrendered(v).index_put((idx,), v) for k, v in out.items()}
+    if training and grid is not None:
+        out["sight"] = sight(seg.cell_ids, seg.t_knots, z_vals, weights, missed)
+    return out
 
 
 @torch.no_grad()
@@ -726,11 +695,11 @@ def render_image(model, camera, c2w, cfg, dtype, grid=None):
     rays = get_rays(camera.height, camera.width, camera.focal, c2w, camera.center, camera.dist)
     rays_o, rays_d = (r.reshape(-1, 3) for r in rays)
     rays_o, rays_d, viewdirs = scene_rays(rays_o, rays_d, camera, cfg)
-    parts = []
+    parts, how = [], sampling(cfg)
     with autocast(rays_o.device, dtype):
         for k in range(0, len(rays_o), cfg.chunk):
             part = slice(k, k + cfg.chunk)
-            out = render_batch(model, rays_o[part], rays_d[part], cfg, grid, viewdirs=viewdirs[part])
+            out = render_batch(model, rays_o[part], rays_d[part], viewdirs[part], how, grid)
             parts.append(torch.cat([out["rgb"], out["depth"][:, None], out["acc"][:, None]], -1).float().cpu())
     image = torch.cat(parts).reshape(camera.height, camera.width, 5)
     return image[..., :3].clamp(0, 1), image[..., 3], image[..., 4]
@@ -740,7 +709,7 @@ def render_image(model, camera, c2w, cfg, dtype, grid=None):
 def scene_rays(rays_o, rays_d, camera, cfg):
     """Rays in the scene's space, and the unit directions they are seen along (the world rays': NDC keeps
     them): NDC rays for a forward-facing scene, the world rays otherwise."""
-    viewdirs = rays_d / rays_d.norm(dim=-1, keepdim=True)
+    viewdirs = unit(rays_d)
     if cfg.scene_space == "ndc":
         rays_o, rays_d = ndc_rays(rays_o, rays_d, camera.ndc)
     return rays_o, rays_d, viewdirs
@@ -774,85 +743,74 @@ def sample_batch(views, n, device, crop_frac=None):
     return rays_o, rays_d, views.images[img, j, i].float(), views.alphas[img, j, i].float()
 
 
-# ----------------------------------------------------------------------------- processes (torchrun)
-def distributed():
-    """(rank, processes) of this process among those torchrun started; (0, 1) without it."""
-    return (dist.get_rank(), dist.get_world_size()) if dist.is_initialized() else (0, 1)
+# ----------------------------------------------------------------------------- device and precision
+def pick_device(name):
+    """cuda, then mps, then cpu for "auto"; under torchrun, the GPU of the local rank, or the CPU."""
+    available = {"cuda": torch.cuda.is_available(), "mps": torch.backends.mps.is_available(), "cpu": True}
+    if name != "auto" and not available[name]:
+        raise runtime.UserError(f"device {name!r} was asked for but is not available here")
+    device = torch.device(name if name != "auto" else next(k for k, ok in available.items() if ok))
+    if runtime.under_torchrun() and device.type == "mps":
+        raise runtime.UserError("torchrun runs one process a CUDA GPU, or CPU processes: use --device cpu with MPS")
+    if runtime.under_torchrun() and device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+        torch.cuda.set_device(device)
+    return device
 
 
-def agree(values, device):
-    """Each value's largest over all processes (ints), so that all take the same decision."""
-    values = torch.tensor(values, dtype=torch.float32, device=device)
-    if dist.is_initialized():
-        dist.all_reduce(values, op=dist.ReduceOp.MAX)
-    return [int(v) for v in values.tolist()]
+PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+PRECISION_NAMES = {dtype: name for name, dtype in PRECISIONS.items()}
+BF16_GAIN = 1.25  # auto trains a CPU in bf16 only where its products run at least this much faster than in fp32
 
 
-class Failed(Exception):
-    """An exception of process `rank` that every process learnt of at the same point, so that all can
-    take part in what follows (a checkpoint). `error` is the exception itself, on its own process."""
-
-    def __init__(self, rank, cause, kind, error=None):
-        super().__init__(cause)
-        self.rank, self.cause, self.kind, self.error = rank, cause, kind, error
-
-
-def failure(error):
-    """What the other processes learn of this one's exception (None: it has none): its rank, the
-    cause in a line, and its kind."""
-    if error is None:
-        return None
-    kind = "out of memory" if out_of_memory(error) else "not finite" if isinstance(error, NonFiniteWeights) else "error"
-    return distributed()[0], f"{type(error).__name__}: {first_line(error)}", kind
+def pick_precision(name, device, width=256):
+    """The MLP's autocast dtype (None: fp32), and why; encoding, rendering, sampling and the loss stay fp32.
+    auto: fp16 on CUDA (with the GradScaler), bf16 on MPS, and on a CPU bf16 only where it is native (AVX-512
+    BF16, AMX, Arm's BF16): elsewhere it is emulated, several times slower than fp32. Native where PyTorch reads
+    it in the CPU's flags (x86) or where bf16 measures faster (bf16_speedup: any CPU, whatever it reports)."""
+    if name != "auto":
+        return PRECISIONS[name], "as asked"
+    if device.type in ("cuda", "mps"):
+        return (torch.float16 if device.type == "cuda" else torch.bfloat16), f"auto on {device.type}"
+    native, gain = native_bf16(), bf16_speedup(width)
+    faster = f"{gain:.1f}x faster" if gain >= 1 else f"{1 / gain:.1f}x slower"
+    why = f"auto: bf16 measured {faster} than fp32 on this CPU{', which has native bf16' if native else ''}"
+    return (torch.bfloat16 if native or gain >= BF16_GAIN else None), why
 
 
-def raise_together(failures, error):
-    """On every process, Failed for the first of `failures` (those of all processes, gathered)."""
-    rank, cause, kind = next(f for f in failures if f is not None)
-    raise Failed(rank, cause, kind, error if rank == distributed()[0] else None) from error
+def native_bf16():  # AVX-512 BF16 or AMX, as PyTorch reads an x86 CPU's flags (its private helpers, where it has them)
+    return any(getattr(torch.cpu, f, lambda: False)() for f in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"))
 
 
-def across_ranks(items, fn):
-    """fn of each item, every process doing every world-th one; the results in order, on all. An
-    exception on one process is raised on all (raise_together), once each has done its share."""
-    rank, world = distributed()
+@functools.lru_cache
+def bf16_speedup(width, points=1024, rounds=3, clock=time.perf_counter):
+    """fp32's time over bf16 autocast's for one of the MLP's layers (width x width, forward and backward) on
+    `points` points: on one thread, the two in turns, the best of `rounds` of each after a warm-up, once a
+    process. A busy machine slows some of the tries, and two threads wait on the slower; the best of each on
+    one thread is what the core computes (a fraction of a second where bf16 is emulated)."""
+    g = torch.Generator().manual_seed(0)  # the run's own random state is not touched
+    x, w = torch.randn(points, width, generator=g), torch.randn(width, width, generator=g).requires_grad_()
+    times, threads = {None: [], torch.bfloat16: []}, torch.get_num_threads()
+    torch.set_num_threads(1)
     try:
-        mine, error = [fn(x) for x in items[rank::world]], None
-    except Exception as e:
-        mine, error = None, e
-    parts = [(mine, failure(error))] * world
-    if world > 1:
-        dist.all_gather_object(parts, parts[0])
-    if any(f is not None for _, f in parts):
-        raise_together([f for _, f in parts], error)
-    return [parts[k % world][0][k // world] for k in range(len(items))]
+        for _ in range(rounds + 1):
+            for dtype, tries in times.items():
+                t0 = clock()
+                with torch.autocast("cpu", dtype=dtype or torch.float32, enabled=dtype is not None):
+                    F.linear(x, w).float().sum().backward()
+                tries.append(clock() - t0)
+    finally:
+        torch.set_num_threads(threads)
+    return min(times[None][1:]) / min(times[torch.bfloat16][1:])
 
 
-SWEEPS, SWEEP_EVERY = 4, 16  # the warm-up's full sweeps of the grid, one each this many updates
+def autocast(device, dtype):
+    return torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None)
 
 
-def update_grid(grid, density_fn, it, cfg):
-    """After iteration `it`, every occ_every from occ_warmup on: all cells at the first update and
-    every SWEEP_EVERY-th up to SWEEPS of them (while the geometry forms, a cell judged empty has no
-    gradient to come back by), else 1/64 of them plus as many occupied (docs/results.md chose this on
-    lego's val views). Each process measures every world-th cell, and all hold the summed measurements."""
-    first = cfg.occ_warmup or cfg.occ_every
-    if it < first or (it - first) % cfg.occ_every:
-        return
-    n, device = grid.cells**3, grid.density.device
-    if (it - first) // cfg.occ_every in range(0, SWEEPS * SWEEP_EVERY, SWEEP_EVERY):
-        ids = torch.arange(n, device=device)
-    else:  # drawn from (seed, it): every process picks the same cells
-        g = torch.Generator(device).manual_seed(cfg.seed * 1_000_003 + it)
-        occ, k = grid.occupied.nonzero()[:, 0], max(1, n // 64)
-        uniform = torch.randint(n, (k,), device=device, generator=g)
-        ids = torch.cat([uniform, occ[torch.randint(len(occ), (k,), device=device, generator=g)] if len(occ) else occ])
-    (rank, world), sigma = distributed(), torch.zeros(len(ids), device=device)
-    sigma[rank::world] = grid.measure(density_fn, ids[rank::world])
-    if world > 1:
-        dist.all_reduce(sigma)
-        dist.all_reduce(grid.seen, dist.ReduceOp.MAX)  # what every process's rays saw
-    grid.update(ids, sigma, cfg.occ_decay, cfg.occ_thresh, cfg.occ_sight)
+def sync(device):  # GPU time is read from the clock only once the queued work is done
+    if device.type in ("cuda", "mps"):
+        getattr(torch, device.type).synchronize()
 
 
 # ----------------------------------------------------------------------------- EMA and LR schedule
@@ -878,15 +836,19 @@ class EMA:
         self.shadow.load_state_dict(state["shadow"])
 
 
-def get_lr(i, cfg):
-    """Linear warm-up to cfg.lr, times a decay of 10x every lr_decay thousand iterations (the paper's)."""
-    warmup = min(1.0, (i + 1) / cfg.warmup_iters) if cfg.warmup_iters > 0 else 1.0
-    return cfg.lr * warmup * 0.1 ** (i / (cfg.lr_decay * 1000))
+def get_lr(i, lr, warmup_iters, lr_decay):
+    """Iteration i's: a linear warm-up to lr, times a decay of 10x every lr_decay thousand iterations (the paper's)."""
+    warmup = min(1.0, (i + 1) / warmup_iters) if warmup_iters > 0 else 1.0
+    return lr * warmup * 0.1 ** (i / (lr_decay * 1000))
 
 
 # ----------------------------------------------------------------------------- metrics
+def mse_to_psnr(mse):  # of images in [0, 1]; the floor keeps two equal images finite
+    return -10.0 * math.log10(max(mse, 1e-10))
+
+
 def psnr(img, gt):
-    return (-10.0 * torch.log10(F.mse_loss(img.float(), gt.float()))).item()
+    return mse_to_psnr(F.mse_loss(img.float(), gt.float()).item())
 
 
 def ssim(img, gt):
@@ -905,45 +867,8 @@ def ssim(img, gt):
 
 
 # ----------------------------------------------------------------------------- checkpoints, logs, images, video
-def write_atomic(path, write):
-    """write(tmp) to a temporary beside path (its name holds the process id, never shared, and keeps
-    path's ending, which image and video writers read), synced, then renamed over path: a crash leaves
-    the old file or the new, never half of one."""
-    folder, (stem, ending) = os.path.dirname(path) or ".", os.path.splitext(os.path.basename(path))
-    tmp = os.path.join(folder, f".{stem}.{os.getpid()}.tmp{ending}")
-    try:
-        write(tmp)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    if hasattr(os, "O_DIRECTORY"):  # the rename itself is on disk once the folder is
-        fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
-        os.fsync(fd)
-        os.close(fd)
-
-
-def write_text(path, text):
-    write_atomic(path, lambda tmp: pathlib.Path(tmp).write_text(text))
-
-
-def remove_stale_temporaries(folder):
-    """The temporaries that killed processes left behind (their id no longer runs)."""
-    for name in os.listdir(folder):
-        pid = re.fullmatch(r"\..*\.(\d+)\.tmp(\.\w+)?", name)
-        if pid and int(pid[1]) != os.getpid():
-            try:
-                os.kill(int(pid[1]), 0)
-            except ProcessLookupError:
-                os.remove(os.path.join(folder, name))
-            except PermissionError:  # alive, another user's
-                pass
-
-
 def append_metrics(run, record):
-    if distributed()[0] == 0:  # one log for all processes
+    if runtime.rank() == 0:  # one log for all processes
         with open(os.path.join(run.dir, "metrics.jsonl"), "a") as f:
             f.write(json.dumps({"iter": run.it, "time": run.train_time, **record}) + "\n")
 
@@ -955,31 +880,42 @@ def trim_metrics(folder, it):
         for line in open(path):
             with contextlib.suppress(ValueError, KeyError, TypeError):
                 keep += [line] if json.loads(line)["iter"] <= it else []
-        write_text(path, "".join(keep))
+        runtime.write_text(path, "".join(keep))
 
 
 def load_checkpoint(path, overrides=None):
     """A checkpoint, and its run's own config with any overrides (from the command line), checked."""
     if not os.path.isfile(path):
-        raise UserError(f"checkpoint {path} not found")
+        raise runtime.UserError(f"checkpoint {path} not found")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
         why = f"({type(e).__name__}): is it a truncated or foreign file?"
-        raise UserError(f"checkpoint {path} cannot be read {why}") from None
-    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("config"), dict):
-        raise UserError(f"checkpoint {path} holds no mini-NeRF config: is it another program's?")
+        raise runtime.UserError(f"checkpoint {path} cannot be read {why}") from None
+    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("config"), dict) or "iter" not in ckpt:
+        raise runtime.UserError(f"checkpoint {path} holds no mini-NeRF config: is it another program's?")
     try:
         cfg = Config(**{**ckpt["config"], **(overrides or {})})
     except TypeError as e:  # a field this Config does not have
-        raise UserError(f"checkpoint {path} holds no mini-NeRF config ({e})") from None
+        raise runtime.UserError(f"checkpoint {path} holds no mini-NeRF config ({e})") from None
     check_config(cfg)
     return ckpt, cfg
 
 
-def architecture_error(path, e):
-    first = (str(e).splitlines() or [type(e).__name__])[0]
-    return UserError(f"checkpoint {path} does not match the architecture of its config: {first}")
+def load_parts(path, ckpt, parts):
+    """Each of `parts` (name: an object with load_state_dict, or None: none) from the checkpoint's ckpt[name];
+    one that does not fit its config is the user's error, naming the checkpoint."""
+    for name, part in parts.items():
+        try:
+            if part is not None:
+                part.load_state_dict(ckpt[name])
+        except (KeyError, TypeError, ValueError, RuntimeError) as e:
+            if name == "grid":
+                raise runtime.UserError(f"{path} holds no occupancy grid that fits its config ({e})") from None
+            first = (str(e).splitlines() or [type(e).__name__])[0]
+            raise runtime.UserError(
+                f"checkpoint {path} does not match the architecture of its config: {first}"
+            ) from None
 
 
 Restored = collections.namedtuple("Restored", "cfg model grid iter device dtype")
@@ -988,19 +924,11 @@ Restored = collections.namedtuple("Restored", "cfg model grid iter device dtype"
 def restore(path, overrides=None):
     """What eval and render start from: a run's EMA networks and grid, built from its own config, not today's Config."""
     ckpt, cfg = load_checkpoint(path, overrides)
-    device, model = pick_device(cfg.device), make_model(cfg)
+    device, ema = pick_device(cfg.device), EMA(make_model(cfg), 0.0)
     grid = make_grid(cfg, device)
-    try:
-        model.load_state_dict(ckpt["ema"]["shadow"])
-    except (KeyError, TypeError, RuntimeError) as e:
-        raise architecture_error(path, e) from None
-    try:
-        if grid is not None:
-            grid.load_state_dict(ckpt["grid"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise UserError(f"{path} holds no occupancy grid that fits its config ({e})") from None
+    load_parts(path, ckpt, {"ema": ema, "grid": grid})
     dtype = pick_precision(cfg.precision, device, cfg.W)[0]
-    return Restored(cfg, model.to(device), grid, ckpt["iter"], device, dtype)
+    return Restored(cfg, ema.shadow.to(device), grid, ckpt["iter"], device, dtype)
 
 
 def to_uint8(img):
@@ -1011,59 +939,18 @@ VIDEO_FRAMES, VIDEO_FPS = 24, 24  # the orbit videos made during training (rende
 
 
 def save_video(path, frames, fps):
-    if distributed()[0] == 0:  # the first process writes it
+    if runtime.rank() == 0:  # the first process writes it
         # H.264 in yuv420p needs even sizes: odd ones repeat their last row / column
         height, width = frames[0].shape[:2]
         frames = [np.pad(f, ((0, height % 2), (0, width % 2), (0, 0)), mode="edge") for f in frames]
-        write_atomic(path, lambda tmp: imageio.mimwrite(tmp, frames, fps=fps, quality=8, macro_block_size=1))
+        runtime.write_atomic(path, lambda tmp: imageio.mimwrite(tmp, frames, fps=fps, quality=8, macro_block_size=1))
 
 
 def save_image(path, img):
-    write_atomic(path, lambda tmp: imageio.imwrite(tmp, to_uint8(img)))
-
-
-def log(text):
-    if distributed()[0] == 0:  # one log for all processes
-        tqdm.write(text)  # above the progress bar, if there is one
-        sys.stdout.flush()  # a log file or a cluster job's output shows each line when it is written
-
-
-def new_folder(parent, name):
-    """parent/name, or name_2, name_3, ...: the first that is not there yet, made."""
-    for k in range(1, sys.maxsize):
-        with contextlib.suppress(FileExistsError):
-            os.makedirs(path := os.path.join(parent, name if k == 1 else f"{name}_{k}"))
-            return path
+    runtime.write_atomic(path, lambda tmp: imageio.imwrite(tmp, to_uint8(img)))
 
 
 # ----------------------------------------------------------------------------- train / eval / render
-class RunError(RuntimeError):
-    """Training cannot go on (out of memory, a failing evaluation or video, a full disk): exit 1.
-    `agreed`: every process raised it at the same point (the first alone says it)."""
-
-    code = 1
-
-    def __init__(self, message, agreed=False):
-        super().__init__(message)
-        self.agreed = agreed
-
-
-class NonFiniteError(RunError):
-    """Non-finite numbers in the loss, the gradients or the weights: nothing of them is saved."""
-
-
-class Stopped(Exception):
-    """A signal (SIGINT, SIGTERM, SIGHUP; SIGPIPE for a closed output) stopped training after a step,
-    with a checkpoint: exit 128 + signal."""
-
-    def __init__(self, signum, message):
-        super().__init__(message)
-        self.code = 128 + signum
-
-
-BUG = 3  # the exit code of an exception none of the above: a bug, with its traceback
-
-
 class Run:
     """A training run: settings, data, networks, optimiser, grid and progress (`saved`: the newest checkpoint's
     iteration). `nets` are what the step calls: under torchrun, DDP wrappers that average the gradients."""
@@ -1071,12 +958,12 @@ class Run:
     def __init__(self, cfg, resume=None):
         """A fresh run, or the one of the checkpoint `resume` where it stopped."""
         check_config(cfg)
-        rank, world = distributed()
+        rank, world = runtime.rank(), runtime.world_size()
         if cfg.batch_rays % world:  # the batch of all processes together
-            raise UserError(f"batch_rays must divide by the {world} processes, got {cfg.batch_rays}")
+            raise runtime.UserError(f"batch_rays must divide by the {world} processes, got {cfg.batch_rays}")
         self.device = pick_device(cfg.device)
         self.dtype, self.precision = pick_precision(cfg.precision, self.device, cfg.W)
-        if world > 1 and agree([self.dtype is None], self.device)[0] and self.dtype is not None:  # one for all
+        if world > 1 and runtime.agree([self.dtype is None], self.device)[0] and self.dtype is not None:  # one for all
             self.dtype, self.precision = None, "auto: another process measured bf16 slower"
         box, (cfg, self.scene) = cfg.bound, scenes.resolve(cfg)
         views = scenes.load_views(cfg, scenes.train_split(cfg))
@@ -1093,8 +980,7 @@ class Run:
         self.holdout_views = scenes.load_views(cfg, cfg.holdout, skip=cfg.testskip)
         torch.manual_seed(cfg.seed)
         self.model = make_model(cfg).to(self.device)
-        device_ids = [self.device.index] if self.device.type == "cuda" else None
-        self.nets = self.model if world == 1 else {k: DDP(net, device_ids) for k, net in self.model.items()}
+        self.nets = runtime.parallel(self.model, self.device)
         self.ema = EMA(self.model, cfg.ema_decay)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr, betas=(0.9, 0.999), eps=1e-7)
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.dtype == torch.float16)
@@ -1108,48 +994,48 @@ class Run:
         held = sorted(f for f in os.listdir(self.dir) if f == "latest.pt" or f.startswith("ckpt_"))
         if held and not resume:  # a new run never overwrites one that saved a checkpoint
             again = f"continue it with --resume {os.path.join(self.dir, held[-1])}, or another --run_name"
-            raise UserError(f"{self.dir} already holds a run: {again}")
+            raise runtime.UserError(f"{self.dir} already holds a run: {again}")
         if rank == 0:  # the log after the checkpoint (all of it, for a new run) goes, and dead processes' temporaries
-            remove_stale_temporaries(self.dir)
+            runtime.remove_stale_temporaries(self.dir)
             trim_metrics(self.dir, self.it)
 
     def resume(self, path):
         """Where `path` stopped, in its folder: weights, EMA, optimiser, scaler, grid, random states."""
-        (rank, world), device = distributed(), self.device
+        rank, world, device = runtime.rank(), runtime.world_size(), self.device
         self.dir = os.path.dirname(path) or "."
         self.cfg.out_dir, self.cfg.run_name = os.path.split(os.path.abspath(self.dir))
         state, _ = load_checkpoint(path, asdict(self.cfg))  # with this run's config, checked already
-        try:
-            if self.grid is not None:
-                self.grid.load_state_dict(state["grid"])
-            for part, key in (self.model, "model"), (self.ema, "ema"), (self.opt, "optimizer"), (self.scaler, "scaler"):
-                part.load_state_dict(state[key])
-            self.it, self.train_time, self.saved = state["iter"], state["train_time"], state["iter"]
-            rngs = state["rng"]  # one per process
-            if len(rngs) == world:  # the random states, CPU and device: it draws the rays it would have
-                torch.set_rng_state(rngs[rank]["cpu"])
-                if device.type != "cpu" and device.type in rngs[rank]:
-                    getattr(torch, device.type).set_rng_state(rngs[rank][device.type])
-            else:  # written by another number of processes: new draws
-                torch.manual_seed(self.cfg.seed + rank + self.it)
-        except (KeyError, TypeError, ValueError, RuntimeError) as e:
-            raise architecture_error(path, e) from None
+        load_parts(
+            path, state, dict(grid=self.grid, model=self.model, ema=self.ema, optimizer=self.opt, scaler=self.scaler)
+        )
+        self.it, self.train_time, self.saved = state["iter"], state.get("train_time", 0.0), state["iter"]
+        rngs = state.get("rng", [])  # one per process
+        if len(rngs) == world:  # the random states, CPU and device: it draws the rays it would have
+            torch.set_rng_state(rngs[rank]["cpu"])
+            if device.type != "cpu" and device.type in rngs[rank]:
+                getattr(torch, device.type).set_rng_state(rngs[rank][device.type])
+        else:  # written by another number of processes: new draws
+            torch.manual_seed(self.cfg.seed + rank + self.it)
 
     def save(self):
         """ckpt_<iter>.pt of the whole run, and latest.pt a copy of it, by the first process."""
         if not all(torch.isfinite(p).all() for p in [*self.model.parameters(), *self.ema.shadow.parameters()]):
-            raise NonFiniteError(f"iteration {self.it}: non-finite weights, checkpoint not written; {FINITE}")
-        rng = across_ranks(list(range(distributed()[1])), lambda _: self.rng_state())  # one per process
+            raise runtime.NonFiniteError(
+                f"iteration {self.it}: non-finite weights, checkpoint not written; {runtime.FINITE}"
+            )
+        rng = runtime.gathered(self.rng_state())  # one per process
         path, latest = os.path.join(self.dir, f"ckpt_{self.it:06d}.pt"), os.path.join(self.dir, "latest.pt")
-        if distributed()[0] == 0:
+        if runtime.rank() == 0:
             parts = dict(model=self.model, ema=self.ema, optimizer=self.opt, scaler=self.scaler, grid=self.grid)
             state = {"iter": self.it, "train_time": self.train_time, "config": asdict(self.cfg), "rng": rng}
             state.update({k: part.state_dict() for k, part in parts.items() if part is not None})
             try:
-                write_atomic(path, lambda tmp: torch.save(state, tmp))
-                write_atomic(latest, lambda tmp: shutil.copyfile(path, tmp))
+                runtime.write_atomic(path, lambda tmp: torch.save(state, tmp))
+                runtime.write_atomic(latest, lambda tmp: shutil.copyfile(path, tmp))
             except OSError as e:  # a full disk or a read-only folder: the newest checkpoint is intact
-                raise RunError(f"iteration {self.it}: cannot write {path} ({e.strerror or e}){self.hint()}") from None
+                raise runtime.RunError(
+                    f"iteration {self.it}: cannot write {path} ({e.strerror or e}){self.hint()}"
+                ) from None
         self.saved = self.it
 
     def rng_state(self):  # this process's random states, CPU and device
@@ -1167,23 +1053,21 @@ class Run:
         return f"; {latest} holds iteration {self.saved}: resume with python nerf_single.py train --resume {latest}"
 
 
-FINITE, OVERFLOW = "the last checkpoint on disk is finite", "try --precision fp32 or a lower --lr"
-
-
 def train_step(run, i):
     """Iteration i: one step of Adam on L = |C_c - C|^2 + |C_f - C|^2 (Eq. 6, means over a batch of random rays, each
-    process its share; with random_bkgd, truth and renders on one random colour a ray where the images have alpha).
-    Returns (loss, the fine error on the images' own background, lr)."""
-    cfg, lr = run.cfg, get_lr(i, run.cfg)
+    process its share; with random_bkgd, truth and renders on one random colour a ray where the images have alpha);
+    the grid notes what the rays saw. Returns (loss, the fine error on the images' own background, lr)."""
+    cfg, lr = run.cfg, get_lr(i, run.cfg.lr, run.cfg.warmup_iters, run.cfg.lr_decay)
     for g in run.opt.param_groups:
         g["lr"] = lr
     crop = cfg.precrop_frac if i < cfg.precrop_iters and cfg.precrop_frac < 1 else None
-    rays_o, rays_d, target, alpha = sample_batch(run.train_views, cfg.batch_rays // distributed()[1], run.device, crop)
+    rays_o, rays_d, target, alpha = sample_batch(
+        run.train_views, cfg.batch_rays // runtime.world_size(), run.device, crop
+    )
     rays_o, rays_d, viewdirs = scene_rays(rays_o, rays_d, run.train_views.camera, cfg)
-    error = loss = None
-    try:  # an exception here is this process's alone until the agreement below, before any collective
+    with runtime.together(run.device, not_finite=NonFiniteWeights):  # every process stops at the same point
         with autocast(run.device, run.dtype):
-            out = render_batch(run.nets, rays_o, rays_d, cfg, run.grid, training=True, viewdirs=viewdirs)
+            out = render_batch(run.nets, rays_o, rays_d, viewdirs, sampling(cfg), run.grid, training=True)
         rgb, rgb_c = out["rgb"].float(), out["rgb_c"].float()
         shown = F.mse_loss(rgb.detach(), target)  # on the images' own background, as the held-out views are scored
         if run.random_bkgd:  # truth and renders put on one random colour a ray: density a white background hid costs
@@ -1191,25 +1075,27 @@ def train_step(run, i):
             target = target + (1 - alpha[:, None]) * bg
             rgb, rgb_c = rgb + (1 - out["acc"][:, None]) * bg, rgb_c + (1 - out["acc_c"][:, None]) * bg
         loss = F.mse_loss(rgb_c, target) + F.mse_loss(rgb, target)
-    except Exception as e:
-        error = e
-    # decided together, before the backward's all-reduce: every process stops at the same point
-    failed, nonfinite = agree([error is not None, error is None and not torch.isfinite(loss)], run.device)
-    if failed:
-        raise_together(across_ranks(list(range(distributed()[1])), lambda _: failure(error)), error)
-    if nonfinite:
+    if runtime.agree([not torch.isfinite(loss)], run.device)[0]:  # before the backward's all-reduce
         whose = f"is {loss.item()}" if not torch.isfinite(loss) else "of another process is not finite"
-        why = f"the loss {whose}; the network's output overflowed ({OVERFLOW}); {FINITE}"
-        raise NonFiniteError(f"iteration {i + 1}: {why}", agreed=True)
+        why = f"the loss {whose}; the network's output overflowed ({runtime.OVERFLOW}); {runtime.FINITE}"
+        raise runtime.NonFiniteError(f"iteration {i + 1}: {why}", agreed=True)
+    if run.grid is not None:
+        run.grid.see(*out["sight"])
     run.opt.zero_grad(set_to_none=True)
     run.scaler.scale(loss).backward()
     if not run.scaler.is_enabled():  # with fp16 the GradScaler skips steps with inf gradients and lowers its scale
         grads = [p.grad.norm() for p in run.model.parameters() if p.grad is not None]
         if grads and not torch.isfinite(torch.stack(grads).sum()):
-            raise NonFiniteError(f"iteration {i + 1}: non-finite gradients with a finite loss ({OVERFLOW}); {FINITE}")
+            why = f"non-finite gradients with a finite loss ({runtime.OVERFLOW}); {runtime.FINITE}"
+            raise runtime.NonFiniteError(f"iteration {i + 1}: {why}")
     run.scaler.step(run.opt)
     run.scaler.update()
     return loss, shown, lr
+
+
+def with_depth(cfg, depth, acc, *images):
+    """images [H, W, 3] side by side, then the depth map of the render (scenes.depth_map, in cfg's scene space)."""
+    return torch.cat([*images, scenes.depth_map(depth, acc, cfg.scene_space, cfg.near, cfg.far)], 1)
 
 
 def evaluate(model, views, cfg, dtype, grid=None, image_dir=None):
@@ -1225,11 +1111,10 @@ def evaluate(model, views, cfg, dtype, grid=None, image_dir=None):
         if views.depths is not None and opaque.any():
             view["depth_mae"] = (depth[opaque] - views.depths[k][opaque]).abs().mean().item()
         if image_dir:
-            side = torch.cat([rgb, gt, scenes.depth_map(depth, acc, cfg.scene_space, cfg.near, cfg.far)], 1)
-            save_image(os.path.join(image_dir, f"r_{k * cfg.testskip:03d}.png"), side)
+            save_image(os.path.join(image_dir, f"r_{k * cfg.testskip:03d}.png"), with_depth(cfg, depth, acc, rgb, gt))
         return view
 
-    per_view = across_ranks(list(range(len(views.poses))), score)
+    per_view = runtime.shared(list(range(len(views.poses))), score)
     result = {m: float(np.mean([v[m] for v in per_view])) for m in ("psnr", "ssim")}
     result.update(seconds_per_image=float(np.mean([v["seconds"] for v in per_view])))
     if any("depth_mae" in v for v in per_view):
@@ -1242,16 +1127,16 @@ def result_text(r):
     return f"PSNR {r['psnr']:.2f} dB | SSIM {r['ssim']:.4f}{depth} | {r['seconds_per_image']:.2f} s/image"
 
 
-def film(model, camera, cfg, dtype, n_frames, grid=None, path="auto"):
-    """The video along a path from the scene's own cameras (data/scenes.py's video_path), seen through `camera`
-    (one view's), as uint8 frames: colour | depth map (scenes.depth_map)."""
-    poses = list(scenes.video_path(cfg, n_frames, path).to(next(model.parameters()).device))
+def film(model, camera, cfg, dtype, n_frames, grid=None, camera_path="auto"):
+    """The video along camera_path, made from the scene's own cameras (data/scenes.py's video_path), seen through
+    `camera` (one view's), as uint8 frames: colour | depth map."""
+    poses = list(scenes.video_path(cfg, n_frames, camera_path).to(next(model.parameters()).device))
 
     def frame(c2w):
         rgb, depth, acc = render_image(model, camera, c2w, cfg, dtype, grid)
-        return to_uint8(torch.cat([rgb, scenes.depth_map(depth, acc, cfg.scene_space, cfg.near, cfg.far)], 1))
+        return to_uint8(with_depth(cfg, depth, acc, rgb))
 
-    return across_ranks(poses, frame)
+    return runtime.shared(poses, frame)
 
 
 # stall_check: a run whose train PSNR has risen less than STALL_DB over its first FIRST_ITERS iterations' learns
@@ -1261,7 +1146,7 @@ FIRST_ITERS, STALL_DB = 20, 3.0
 
 def batch_psnr(losses):
     """The train-batch PSNR of a log line: the mean of its iterations' PSNRs."""
-    return float(np.mean([-10.0 * math.log10(max(x, 1e-10)) for x in losses]))
+    return float(np.mean([mse_to_psnr(x) for x in losses]))
 
 
 def log_progress(run, losses, loss, lr, rays_s, background, first):
@@ -1270,26 +1155,28 @@ def log_progress(run, losses, loss, lr, rays_s, background, first):
     collapse_check if it fits only the background."""
     train_psnr = batch_psnr(losses)
     occupied = {"occupied": run.grid.occupied.float().mean().item()} if run.grid is not None else {}
-    cells = f" | {occupied['occupied']:.1%} of cells occupied" if occupied else ""
+    grid_note = f" | {occupied['occupied']:.1%} of cells occupied" if occupied else ""
     speed = f"{run.train_time:.0f}s | {rays_s:.0f} rays/s"
-    log(f"iter {run.it:06d} | loss {loss:.4f} | train-batch psnr {train_psnr:.2f} dB | lr {lr:.2e} | {speed}{cells}")
+    runtime.log(
+        f"iter {run.it:06d} | loss {loss:.4f} | train-batch psnr {train_psnr:.2f} dB | lr {lr:.2e} | {speed}{grid_note}"
+    )
     append_metrics(run, {"loss": loss, "train_psnr": train_psnr, "lr": lr, **occupied})
     at = lambda check: check <= run.it < check + run.cfg.i_print
     if at(run.cfg.stall_check) and first is not None and train_psnr < first + STALL_DB:
         rose = f"train PSNR {train_psnr:.2f} dB at iteration {run.it}, {train_psnr - first:+.2f} dB on the first"
         rose += f" {FIRST_ITERS} iterations' ({first:.2f} dB)"
-        log(f"warning: {rose}: it is learning nothing; try another --lr (now {run.cfg.lr:g}), a new --seed, "
+        runtime.log(f"warning: {rose}: it is learning nothing; try another --lr (now {run.cfg.lr:g}), a new --seed, "
             f"or another --scene_space (now {run.cfg.scene_space})")  # fmt: skip
     if at(run.cfg.collapse_check) and train_psnr < background + 1.0:
         level = f"train PSNR {train_psnr:.2f} dB at iteration {run.it}, the background-only level ({background:.2f} dB)"
-        log(f"warning: {level}: the scene may have collapsed to empty space; try a longer --precrop_iters or a new "
-            f"--seed")  # fmt: skip
+        hint = "the scene may have collapsed to empty space; try a longer --precrop_iters or a new --seed"
+        runtime.log(f"warning: {level}: {hint}")
 
 
 def log_holdout(run, result):
     """The EMA weights' score on the held-out views: a log line, and val_psnr ... (or test_) records."""
     split, n = run.cfg.holdout, len(run.holdout_views.poses)
-    log(f"iter {run.it:06d} | {split.upper()} {result_text(result)} (EMA weights, {n} {split} views)")
+    runtime.log(f"iter {run.it:06d} | {split.upper()} {result_text(result)} (EMA weights, {n} {split} views)")
     scores = {k if k == "seconds_per_image" else f"{split}_{k}": v for k, v in result.items() if k != "views"}
     append_metrics(run, scores)
 
@@ -1301,87 +1188,25 @@ def log_expected_time(run, steps, seconds):
     if left > 3600:
         took = f"{seconds / steps:.2f} s a step on this CPU"
         days = f"{left / 86400:.1f} days" if left > 86400 else f"{left / 3600:.1f} hours"
-        log(f"note: {took}, the rest of the run would take {days}; --preset cpu trains lego in 10 minutes")
+        runtime.log(f"note: {took}, the rest of the run would take {days}; --preset cpu trains lego in 10 minutes")
 
 
-STOP_SIGNALS = [signal.SIGINT, signal.SIGTERM] + [signal.SIGHUP] * hasattr(signal, "SIGHUP")
-
-
-@contextlib.contextmanager
-def stop_signals(stop):
-    """SIGINT, SIGTERM, SIGHUP (a closed terminal): stop after this step (`stop` gets the signal); a second
-    stops at once (not under torchrun)."""
-
-    def ask(signum, frame):
-        if stop and not dist.is_initialized():
-            raise KeyboardInterrupt
-        stop.append(signum)
-        if distributed()[0] == 0:  # os.write: a print could be the one this signal interrupted
-            with contextlib.suppress(OSError):  # a closed terminal takes no more lines
-                os.write(2, f"{signal.Signals(signum).name}: stopping after this step, with a checkpoint\n".encode())
-
-    main = threading.current_thread() is threading.main_thread()  # signals reach the main thread only
-    old = {sig: signal.signal(sig, ask) for sig in STOP_SIGNALS} if main else {}
-    try:
-        yield
-    finally:
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
-
-
-def out_of_memory(e):
-    messages = ("out of memory", "can't allocate memory")
-    return isinstance(e, (torch.OutOfMemoryError, MemoryError)) or any(m in str(e) for m in messages)
-
-
-def lost_peer(e):
-    """A collective failed because another process ended (whose own line says why)."""
-    return dist.is_initialized() and (isinstance(e, dist.DistError) or "by peer" in str(e))
-
-
-@contextlib.contextmanager
-def phase(run, what, lower=None, step=False):
-    """Training's phase `what`: an exception in it stops the run with a RunError, after saving what was
-    not saved yet where every process can take part: always on one process; under torchrun where all
-    learnt of the exception together (Failed), not where the others wait in a collective. In a step
-    (step=True), non-finite density is a NonFiniteError (nothing saved), and an exception other than
-    running out of memory is a bug: raised as it is, with its traceback. `lower`: what bounds its memory."""
-    try:
-        yield
-    except (RunError, Stopped):
-        raise
-    except BrokenPipeError:  # the output was closed (a pipe into head): stop in silence, saved
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        run.save_unsaved()
-        raise Stopped(signal.SIGPIPE, "") from None
-    except Failed as e:  # every process is here
-        where = f" on process {e.rank}" if distributed()[1] > 1 else ""
-        if step and e.kind == "not finite":
-            why = f"the network's density is not finite ({OVERFLOW}); {FINITE}"
-            raise NonFiniteError(f"iteration {run.it + 1}: {what} failed{where}: {why}", agreed=True) from None
-        run.save_unsaved()
-        if step and e.kind == "error" and e.error is not None:
-            raise e.error from None  # this process's bug, with its traceback
-        why = f"out of memory: lower {lower}" if e.kind == "out of memory" else e.cause
-        raise RunError(f"iteration {run.it}: {what} failed{where} ({why}){run.hint()}", agreed=True) from None
-    except Exception as e:
-        if lost_peer(e) or (step and not out_of_memory(e)):
-            raise
-        if distributed()[1] == 1:
-            run.save_unsaved()
-        why = f"out of memory: lower {lower}" if out_of_memory(e) else f"{type(e).__name__}: {first_line(e)}"
-        raise RunError(f"iteration {run.it}: {what} failed ({why}){run.hint()}") from e
-
-
-def first_line(e):
-    return (str(e).splitlines() or [""])[0]
+def update_grid(grid, density_fn, it, cfg):
+    """The grid's update after iteration `it`, if cells_to_measure has cells then: each process measures its share
+    of them, and all update by the summed measurements and by what every process's rays saw."""
+    ids = cells_to_measure(grid, it, cfg)
+    if ids is not None:
+        sigma = torch.zeros(len(ids), device=ids.device)
+        runtime.summed_shares(lambda part: grid.measure(density_fn, part), ids, sigma)
+        runtime.largest(grid.seen)
+        grid.update(ids, sigma, cfg.occ_decay, cfg.occ_thresh, cfg.occ_sight)
 
 
 def timed_step(run, i):
     """Iteration i on the training clock: train_step, the EMA and the grid's schedule."""
     sync(run.device)
     t0 = time.perf_counter()
-    loss, loss_f, lr = train_step(run, i)
+    loss, shown, lr = train_step(run, i)
     run.ema.update(run.model)
     run.it = i + 1
     if run.grid is not None:
@@ -1389,7 +1214,7 @@ def timed_step(run, i):
             update_grid(run.grid, run.model["fine"].density, run.it, run.cfg)
     sync(run.device)
     run.train_time += time.perf_counter() - t0
-    return loss, loss_f, lr
+    return loss, shown, lr
 
 
 def train(cfg, resume=None):
@@ -1399,24 +1224,26 @@ def train(cfg, resume=None):
     background = psnr(torch.full_like(run.train_views.images, scenes.background(cfg)), run.train_views.images)
     views, camera = run.train_views, run.train_views.camera
     start, start_time, losses, stop, first = run.it, run.train_time, [], [], []
-    quiet = not sys.stderr.isatty() or distributed()[0] > 0  # in a log file, the log lines carry the progress
+    quiet = not sys.stderr.isatty() or runtime.rank() > 0  # in a log file, the log lines carry the progress
     bar = tqdm(range(run.it, cfg.n_iters), initial=run.it, total=cfg.n_iters, dynamic_ncols=True, disable=quiet)
-    with stop_signals(stop), bar:
-        with phase(run, "writing the log"):
+    with runtime.stop_signals(stop), bar:
+        with runtime.phase(run, "writing the log"):
             trained = f"{len(views.poses)} {scenes.train_split(cfg)} views {camera.width}x{camera.height}"
             held = f"{trained} | {len(run.holdout_views.poses)}"
             precision = f"{PRECISION_NAMES[run.dtype]} ({run.precision})"
-            log(f"mini-NeRF | {run.device.type} {precision} | {cfg.sampler} sampler | {held} "
+            runtime.log(f"mini-NeRF | {run.device.type} {precision} | {cfg.sampler} sampler | {held} "
                 f"{cfg.holdout} views | run dir {run.dir}")  # fmt: skip
-            log(f"scene: {run.scene}; near {cfg.near:g}, far {cfg.far:g}, box +-{cfg.bound:.3g}")
+            runtime.log(f"scene: {run.scene}; near {cfg.near:g}, far {cfg.far:g}, box +-{cfg.bound:.3g}")
         for i in bar:
-            with phase(run, "a training step", f"--batch_rays (now {cfg.batch_rays})", step=True):
-                loss, loss_f, lr = timed_step(run, i)
-                signum, out_of_time = agree([stop[0] if stop else 0, 0 < cfg.time_budget <= run.train_time], run.device)
-            losses.append(loss_f.item())
+            with runtime.phase(run, "a training step", f"--batch_rays (now {cfg.batch_rays})", step=True):
+                loss, shown, lr = timed_step(run, i)
+                signum, out_of_time = runtime.agree(
+                    [stop[0] if stop else 0, 0 < cfg.time_budget <= run.train_time], run.device
+                )
+            losses.append(shown.item())
             first += losses[-1:] if start == 0 and run.it <= FIRST_ITERS else []
             last = run.it == cfg.n_iters or out_of_time
-            with phase(run, "writing the log"):
+            with runtime.phase(run, "writing the log"):
                 if run.it == start + 10 and run.device.type == "cpu":
                     log_expected_time(run, 10, run.train_time - start_time)
                 if run.it % cfg.i_print == 0 or last:
@@ -1428,20 +1255,20 @@ def train(cfg, resume=None):
             if run.it % cfg.i_save == 0 or last or signum:  # the checkpoint first: nothing after it can lose it
                 run.save()
             if signum:
-                raise Stopped(signum, f"{signal.Signals(signum).name} at iteration {run.it}{run.hint()}")
+                raise runtime.Stopped(signum, f"{signal.Signals(signum).name} at iteration {run.it}{run.hint()}")
             if run.it % cfg.i_test == 0 or last:
-                with phase(run, f"the {cfg.holdout} evaluation", f"--chunk (now {cfg.chunk})"):
+                with runtime.phase(run, f"the {cfg.holdout} evaluation", f"--chunk (now {cfg.chunk})"):
                     result = evaluate(run.ema.shadow, run.holdout_views, cfg, run.dtype, run.grid)
-                with phase(run, "writing the log"):
+                with runtime.phase(run, "writing the log"):
                     log_holdout(run, result)
             if run.it % cfg.i_video == 0 or last:
-                with phase(run, "the video", f"--chunk (now {cfg.chunk})"):
+                with runtime.phase(run, "the video", f"--chunk (now {cfg.chunk})"):
                     camera = view_camera(run.holdout_views.camera, 0)
                     frames = film(run.ema.shadow, camera, cfg, run.dtype, VIDEO_FRAMES, run.grid)
                     save_video(os.path.join(run.dir, f"video_{run.it:06d}.mp4"), frames, VIDEO_FPS)
             if out_of_time:
-                with phase(run, "writing the log"):
-                    log(f"time budget of {cfg.time_budget:.0f}s of training reached at iteration {run.it}")
+                with runtime.phase(run, "writing the log"):
+                    runtime.log(f"time budget of {cfg.time_budget:.0f}s of training reached at iteration {run.it}")
                 break
     return run.dir
 
@@ -1451,36 +1278,35 @@ def run_eval(path, overrides=None):
     an evaluation never overwrites another), with results.json saying the settings it ran with."""
     r = restore(path, overrides)
     views = scenes.load_views(r.cfg, "test", skip=r.cfg.testskip)
-    image_dir = [new_folder(os.path.dirname(path) or ".", f"eval_{r.iter:06d}") if distributed()[0] == 0 else None]
-    if dist.is_initialized():  # the first process makes it, and every process writes its views' images there
-        dist.broadcast_object_list(image_dir, src=0)
-    image_dir = image_dir[0]
+    # the first process makes it, and every process writes its views' images there
+    image_dir = runtime.new_folder(os.path.dirname(path) or ".", f"eval_{r.iter:06d}") if runtime.rank() == 0 else None
+    image_dir = runtime.from_first(image_dir)
     result = evaluate(r.model, views, r.cfg, r.dtype, r.grid, image_dir)
     settings = {k: getattr(r.cfg, k) for k in ("sampler", "res", "testskip", "chunk", "N_coarse", "N_fine", "T_min")}
     result.update(checkpoint=path, iter=r.iter, device=r.device.type, precision=PRECISION_NAMES[r.dtype])
     result.update(settings=settings, overrides=overrides or {})
-    if distributed()[0] == 0:
-        write_text(os.path.join(image_dir, "results.json"), json.dumps(result, indent=1))
-    log(f"test {result_text(result)} | {len(views.poses)} views -> {image_dir}")
+    if runtime.rank() == 0:
+        runtime.write_text(os.path.join(image_dir, "results.json"), json.dumps(result, indent=1))
+    runtime.log(f"test {result_text(result)} | {len(views.poses)} views -> {image_dir}")
     return result
 
 
 def run_render(path, overrides=None, n_frames=120, fps=30, camera_path="auto"):
     if n_frames < 1 or fps < 1:
-        raise UserError(f"--n_frames and --fps must be positive, got {n_frames} and {fps}")
+        raise runtime.UserError(f"--n_frames and --fps must be positive, got {n_frames} and {fps}")
     r = restore(path, overrides)
     # the test cameras' intrinsics and image size at the run's resolution (one view read)
     camera = view_camera(scenes.load_views(r.cfg, "test", skip=sys.maxsize).camera, 0)
     video = os.path.join(os.path.dirname(path) or ".", f"render_{r.iter:06d}.mp4")
     save_video(video, film(r.model, camera, r.cfg, r.dtype, n_frames, r.grid, camera_path), fps)
-    log(f"wrote {video} ({n_frames} frames at {fps} fps)")
+    runtime.log(f"wrote {video} ({n_frames} frames at {fps} fps)")
     return video
 
 
 # ----------------------------------------------------------------------------- command line
 class ArgumentParser(argparse.ArgumentParser):
     def error(self, message):  # one line and exit code 2, like every other user error
-        raise UserError(message)
+        raise runtime.UserError(message)
 
 
 def bool_value(text):
@@ -1519,13 +1345,9 @@ def parse_args(argv):
 
 
 def main(argv=None):
-    """Run a command; the exit code says how it ended. Under torchrun, join the group first (and leave
-    it at the end, unless the caller had joined it)."""
-    joins = "RANK" in os.environ and not dist.is_initialized()
-    if joins:
-        dist.init_process_group("cpu:gloo,cuda:nccl" if dist.is_nccl_available() else "gloo")
-    rank = distributed()[0]
-    try:
+    """Run a command; the exit code says how it ended (runtime.command: under torchrun, in the process group)."""
+
+    def body():
         command, opts, overrides = parse_args(sys.argv[1:] if argv is None else list(argv))
         if command == "eval":
             run_eval(opts["checkpoint"], overrides)
@@ -1533,29 +1355,12 @@ def main(argv=None):
             run_render(opts["checkpoint"], overrides, opts["n_frames"], opts["fps"], opts["path"])
         elif "resume" in opts:  # a resumed run keeps its own config, plus any overrides
             if "preset" in opts:
-                raise UserError("--preset is for a new run: a resumed run keeps the settings of its checkpoint")
+                raise runtime.UserError("--preset is for a new run: a resumed run keeps the settings of its checkpoint")
             train(load_checkpoint(opts["resume"], overrides)[1], opts["resume"])
         else:
             train(preset_config(opts.get("preset"), overrides))
-        return 0
-    except (UserError, DataError, RunError, Stopped) as e:  # DataError: a scene that cannot be read, the user's
-        if rank == 0 or isinstance(e, RunError) and not e.agreed:  # an outcome all agreed on is said once
-            process = f"process {rank}: " if rank else ""
-            what = "stopped" if isinstance(e, Stopped) else "error"
-            what += f": {process}training stopped" if isinstance(e, RunError) else ""
-            if str(e):  # a closed output (SIGPIPE) stops in silence
-                print(f"{what}: {e}", file=sys.stderr)
-        return getattr(e, "code", UserError.code)
-    except Exception as e:
-        if lost_peer(e):  # another process ended and said why: this one follows it
-            print(f"error: process {rank}: training stopped: another process ended ({first_line(e)})", file=sys.stderr)
-            return RunError.code
-        traceback.print_exc()  # a bug: its traceback, and a code of its own
-        return BUG
-    finally:
-        if joins:  # runs held in reference cycles go now, while the group lives: gloo's threads abort at exit
-            gc.collect()
-            dist.destroy_process_group()
+
+    return runtime.command(body, user_errors=(DataError,))  # DataError: a scene that cannot be read, the user's
 
 
 if __name__ == "__main__":

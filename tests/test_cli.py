@@ -177,7 +177,9 @@ def test_the_paper_preset_is_the_papers_training(monkeypatch):
              "res": 800, "near": 2.0, "far": 6.0, "white_bkgd": True, "random_bkgd": False}  # fmt: skip
     cfg = seen[0]
     assert {k: getattr(cfg, k) for k in paper} == paper
-    assert ns.get_lr(0, cfg) == 5e-4 and ns.get_lr(cfg.n_iters, cfg) == pytest.approx(5e-5)  # decays to 5e-5
+    assert ns.get_lr(0, cfg.lr, cfg.warmup_iters, cfg.lr_decay) == 5e-4 and ns.get_lr(
+        cfg.n_iters, cfg.lr, cfg.warmup_iters, cfg.lr_decay
+    ) == pytest.approx(5e-5)  # decays to 5e-5
     model = torch.nn.Linear(2, 2)
     ema = ns.EMA(model, cfg.ema_decay)
     with torch.no_grad():

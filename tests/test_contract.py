@@ -71,7 +71,7 @@ def rays_from_cameras(n, seed=0):
 def test_contracted_segments_spread_samples_evenly_inside_and_in_disparity_beyond():
     o, d = rays_from_cameras(300)
     near, far, radius = 0.05, 200.0, 1.0
-    idx, seg = ns.contracted_segments(o, d, d, near, far, radius, 257)
+    idx, seg, _ = ns.contracted_segments(o, d, d, near, far, radius, 257)
     assert len(idx) == 300  # without a grid every ray is sampled
     torch.testing.assert_close(seg.t_knots[:, 0], torch.full((300,), near))
     # (in float32, t = t_r^2 / (2 t_r - s) near s = 2 t_r is as precise as 2 t_r - s: 1e-3 at 200 radii)
@@ -126,7 +126,7 @@ def test_a_contracted_ray_finds_a_far_wall_at_its_world_depth(with_grid):
         grid.update(torch.arange(n**3), sigma, 1.0, 0.01, 0.05)
         outside = (centres.abs() - grid.bound / n).clamp(min=0).norm(dim=-1) >= grid.bound  # wholly outside the ball
         assert outside.any() and not grid.occupied[outside].any() and 0 < grid.occupied.float().mean() < 0.5
-    idx, seg = ns.contracted_segments(o, d, d, 0.05, 1000.0, radius, 129, grid)
+    idx, seg, _ = ns.contracted_segments(o, d, d, 0.05, 1000.0, radius, 129, grid)
     assert len(idx) == 200
     clock = seg.s_knots[:, -1] / ns.contracted_segments(o, d, d, 0.05, 1000.0, radius, 129)[1].s_knots[:, -1]
     assert (clock < 0.25).all() if with_grid else torch.equal(clock, torch.ones(200))  # the grid skips the rest

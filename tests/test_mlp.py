@@ -12,7 +12,7 @@ import nerf_single as ns
 def small_net(**kw):
     torch.manual_seed(0)
     cfg = ns.Config(**{**dict(W=32, D=4, skip=1, L_pos=3, L_dir=2), **kw})
-    return ns.NeRF(cfg, cfg.W), cfg
+    return ns.NeRF(cfg.L_pos, cfg.L_dir, cfg.D, cfg.W, cfg.skip), cfg
 
 
 def inputs_of(layer, run):

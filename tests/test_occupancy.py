@@ -19,7 +19,8 @@ INF = math.inf
 def render(coarse, fine, rays_o, rays_d, N_coarse, N_fine, grid, training=False, **settings):
     """render_batch with these networks and settings: the occupancy sampler where grid is given."""
     cfg = scene_config(N_coarse=N_coarse, N_fine=N_fine, sampler="occupancy" if grid else "uniform", **settings)
-    return ns.render_batch({"coarse": coarse, "fine": fine}, rays_o, rays_d, cfg, grid, training)
+    viewdirs = ns.unit(rays_d)
+    return ns.render_batch({"coarse": coarse, "fine": fine}, rays_o, rays_d, viewdirs, ns.sampling(cfg), grid, training)
 
 
 @pytest.mark.parametrize(
@@ -339,7 +340,7 @@ def test_march_measures_the_occupied_length_of_each_ray():
 
 def test_packed_evaluates_exactly_the_selected_points_in_padded_batches():
     torch.manual_seed(0)
-    net = ns.NeRF(ns.Config(D=3, skip=0, L_pos=2, L_dir=1), 16)
+    net = ns.NeRF(L_pos=2, L_dir=1, D=3, W=16, skip=0)
     R, N = 37, 11
     pts, viewdirs = torch.randn(R * N, 3), F.normalize(torch.randn(R, 3), dim=-1)
     flat = torch.randperm(R * N)[:300].sort().values
@@ -435,7 +436,9 @@ def test_occupancy_render_agrees_with_the_uniform_render_and_the_closed_form():
     renders, counts = {}, {}
     for name, g in (("uniform", None), ("occupancy", grid)):
         coarse, fine = Field(ball), Field(ball)
-        renders[name] = ns.render_batch({"coarse": coarse, "fine": fine}, rays_o, rays_d, cfg, g)
+        renders[name] = ns.render_batch(
+            {"coarse": coarse, "fine": fine}, rays_o, rays_d, ns.unit(rays_d), ns.sampling(cfg), g
+        )
         counts[name] = coarse.count + fine.count
     dirs = rays_d / rays_d.norm(dim=-1, keepdim=True)
     b2 = (rays_o * rays_o).sum(-1) - (rays_o * dirs).sum(-1) ** 2
@@ -577,7 +580,7 @@ def test_the_coarse_grid_is_occupied_where_any_of_its_cells_is():
     grid = ns.OccupancyGrid(1.5, 16, "cpu")
     grid.occupied = torch.zeros(16**3, dtype=torch.bool)
     grid.occupied[[0, (3 * 16 + 12) * 16 + 5, (15 * 16 + 15) * 16 + 15]] = True
-    coarse = grid.coarse(4)
+    coarse = grid.coarser(4)
     assert (coarse.bound, coarse.cells) == (1.5, 4)
     assert coarse.occupied.nonzero()[:, 0].tolist() == [0, (0 * 4 + 3) * 4 + 1, 63]
 
@@ -592,8 +595,8 @@ def test_rendering_culls_rays_by_the_coarse_grid_and_keeps_the_clock(cells):
     rays_o, rays_d = lego_rays(2000, seed=1)
     rays_d = rays_d * torch.linspace(0.5, 1.5, 2000)[:, None]  # t in units of d
     viewdirs = F.normalize(rays_d, dim=-1)
-    idx_train, train = grid.segments(rays_o, rays_d, viewdirs, 2.0, 6.0, see=True)
-    idx_render, render = grid.segments(rays_o, rays_d, viewdirs, 2.0, 6.0)
+    idx_train, train, _ = grid.segments(rays_o, rays_d, viewdirs, 2.0, 6.0, training=True)
+    idx_render, render, _ = grid.segments(rays_o, rays_d, viewdirs, 2.0, 6.0)
     assert torch.equal(idx_train, idx_render) and 200 < len(idx_render) < 2000
     s = render.s_far * torch.linspace(0, 1, 65)  # rendering's samples from the first to the last
     assert torch.equal(render.s_far, train.s_far)
@@ -631,7 +634,7 @@ def test_measurements_do_not_depend_on_the_chunk():
     """The same points measured 16,384, 100 or 7 at a pass (the last pass short): the same sigma, each at a point
     in its own cell and in the order of the cells asked for."""
     torch.manual_seed(0)
-    net, grid = ns.NeRF(ns.Config(D=3, skip=0, L_pos=2, L_dir=1), 16), ns.OccupancyGrid(1.5, 8, "cpu")
+    net, grid = ns.NeRF(L_pos=2, L_dir=1, D=3, W=16, skip=0), ns.OccupancyGrid(1.5, 8, "cpu")
     ids = torch.randint(8**3, (1000,))
     sigma = {}
     for chunk in (16384, 100, 7):
@@ -651,14 +654,14 @@ def test_see_notes_the_transmittance_each_ray_enters_each_cell_with():
     grid.seen.zero_()
     rays_o, rays_d = torch.tensor([[-3.0, 0.5, 0.5], [-3.0, -0.5, 0.5]]), torch.tensor([[1.0, 0.0, 0.0]] * 2)
     t, _, cells = grid.march(rays_o, rays_d, torch.full((2, 1), 1.0), torch.full((2, 1), 5.0))
-    grid.see(cells[:1], t[:1], z_vals=torch.tensor([[1.5, 2.5, 3.5]]), weights=torch.tensor([[0.2, 0.5, 0.1]]))
+    grid.see(*ns.sight(cells[:1], t[:1], torch.tensor([[1.5, 2.5, 3.5]]), torch.tensor([[0.2, 0.5, 0.1]])))
     row = lambda j: grid.seen.view(4, 4, 4)[:, j, 2]  # noqa: E731
     torch.testing.assert_close(row(2), torch.tensor([1.0, 0.8, 0.3, 0.2]))
     assert grid.seen.count_nonzero() == 4
     grid.seen.view(4, 4, 4)[1, 1, 2] = 0.4  # a record decayed: the ray with T = 1 renews it
-    grid.see(cells[1:])
+    grid.see(*ns.sight(cells[:0], t[:0], torch.zeros(0, 3), torch.zeros(0, 3), missed=cells[1:]))
     assert row(1).tolist() == [1.0] * 4 and grid.seen.count_nonzero() == 8
-    grid.see(cells[:1], t[:1], z_vals=torch.tensor([[1.5, 2.5, 3.5]]), weights=torch.ones(1, 3))
+    grid.see(*ns.sight(cells[:1], t[:1], torch.tensor([[1.5, 2.5, 3.5]]), torch.ones(1, 3)))
     torch.testing.assert_close(row(2), torch.tensor([1.0, 0.8, 0.3, 0.2]))  # the larger stays
 
 
@@ -673,7 +676,7 @@ def test_a_dense_cell_is_occupied_only_if_a_ray_entered_it_lately_with_T_at_leas
     grid.seen.zero_()
     rays_o, rays_d = torch.tensor([[-3.0, 0.5, 0.5]]), torch.tensor([[1.0, 0.0, 0.0]])
     t, _, cells = grid.march(rays_o, rays_d, torch.full((1, 1), 1.0), torch.full((1, 1), 5.0))
-    grid.see(cells, t, z_vals=torch.tensor([[1.5, 2.5, 3.5]]), weights=torch.tensor([[0.2, 0.5, 0.1]]))
+    grid.see(*ns.sight(cells, t, torch.tensor([[1.5, 2.5, 3.5]]), torch.tensor([[0.2, 0.5, 0.1]])))
     grid.density.fill_(100.0)
     grid.update(torch.zeros(0, dtype=torch.long), torch.zeros(0), decay=decay, thresh=0.05, sight=sight)
     assert grid.occupied.view(4, 4, 4)[:, 2, 2].tolist() == kept and grid.occupied.count_nonzero() == sum(kept)
@@ -700,7 +703,8 @@ def test_cells_only_rays_past_an_opaque_surface_reach_leave_the_grid_and_come_ba
 
     def train(sigma_fn, rounds):
         for _ in range(rounds):
-            render(Field(sigma_fn), Field(sigma_fn), rays_o, rays_d, 16, 32, grid, training=True)
+            out = render(Field(sigma_fn), Field(sigma_fn), rays_o, rays_d, 16, 32, grid, training=True)
+            grid.see(*out["sight"])  # as a training step notes what its rays saw
             grid.update(ids, grid.measure(sigma_fn, ids), decay=0.5, thresh=0.05, sight=0.05)
 
     train(half_space(0.0), 1)
@@ -708,8 +712,8 @@ def test_cells_only_rays_past_an_opaque_surface_reach_leave_the_grid_and_come_ba
     train(half_space(0.0), 8)  # the first T = 1 of every cell fades: 0.5^8 < 0.05
     assert layers() == ([False, False, True] + [False] * 3,) * 2
     before = grid.seen.clone()
-    render(Field(half_space(0.0)), Field(half_space(0.0)), rays_o, rays_d, 16, 32, grid)
-    assert torch.equal(grid.seen, before)  # rendering records nothing
+    out = render(Field(half_space(0.0)), Field(half_space(0.0)), rays_o, rays_d, 16, 32, grid)
+    assert torch.equal(grid.seen, before) and "sight" not in out  # rendering records nothing
     train(half_space(-0.5), 16)  # the top layer's density fades; rays cross it unstopped to the next one
     assert layers() == ([False, True] + [False] * 4,) * 2
     grid.density.view(6, 6, 6)[:, :, 1] = 0.0  # the next goes too: no ray crosses an occupied cell ...

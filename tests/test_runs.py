@@ -21,6 +21,7 @@ import pytest
 import torch
 
 import nerf_single as ns
+import runtime
 from conftest import (
     ROOT,
     cli_flags,
@@ -155,11 +156,11 @@ def test_eval_and_render_from_an_occupancy_checkpoint(builtin_root, tmp_path):
     assert "depth_mae" in r
     frames = ns.run_render(path, {}, n_frames=2, fps=5)
     assert frames.endswith("render_000008.mp4") and len(imageio.mimread(frames)) == 2
-    with pytest.raises(ns.UserError, match="occupancy grid"):
+    with pytest.raises(runtime.UserError, match="occupancy grid"):
         ns.run_eval(path, {"occ_res": 4})
     del ckpt["grid"]
     torch.save(ckpt, tmp_path / "nogrid.pt")
-    with pytest.raises(ns.UserError, match="nogrid.pt holds no occupancy grid"):
+    with pytest.raises(runtime.UserError, match="nogrid.pt holds no occupancy grid"):
         ns.run_eval(str(tmp_path / "nogrid.pt"), {})
     # the uniform sampler reads the same weights without a grid: its score is that of its
     # own renders, as the written images show, and not the occupancy sampler's
@@ -422,7 +423,7 @@ def test_a_bug_is_its_traceback_and_exit_code_3_after_the_iterations_are_saved(s
 
     monkeypatch.setattr(ns, "render_batch", buggy)
     cfg = tiny_config(scene, tmp_path / "out", n_iters=10, i_save=100)
-    assert ns.main(["train", *cli_flags(cfg)]) == ns.BUG == 3
+    assert ns.main(["train", *cli_flags(cfg)]) == runtime.BUG == 3
     err = capsys.readouterr().err
     assert "Traceback (most recent call last)" in err and err.strip().endswith("ZeroDivisionError: a bug"), err
     assert torch.load(tmp_path / "out" / "run" / "latest.pt", weights_only=True)["iter"] == 2

@@ -204,7 +204,14 @@ def test_training_draws_a_stratified_sample_in_each_bin_and_rendering_takes_the_
     cfg = scene_config(N_coarse=8, N_fine=4, sampler="uniform")
     torch.manual_seed(0)
     for training in (True, True, False):
-        ns.render_batch({"coarse": Recorder(), "fine": Recorder()}, rays_o, rays_d, cfg, training=training)
+        ns.render_batch(
+            {"coarse": Recorder(), "fine": Recorder()},
+            rays_o,
+            rays_d,
+            ns.unit(rays_d),
+            ns.sampling(cfg),
+            training=training,
+        )
     first, second, rendered = seen[0], seen[2], seen[4]  # the coarse passes
     edges = torch.linspace(2.0, 6.0, 8)
     torch.testing.assert_close(rendered, edges.expand(64, 8))

@@ -82,7 +82,7 @@ def test_the_ndc_box_holds_every_training_ray_of_the_forward_facing_scene_from_n
         camera = scenes.view_camera(views.camera, k)
         rays = ns.get_rays(camera.height, camera.width, camera.focal, views.poses[k], camera.center, camera.dist)
         rays_o, rays_d, viewdirs = ns.scene_rays(*(r.reshape(-1, 3) for r in rays), views.camera, cfg)
-        idx, seg = grid.segments(rays_o, rays_d, viewdirs, cfg.near, cfg.far, see=True)
+        idx, seg, _ = grid.segments(rays_o, rays_d, viewdirs, cfg.near, cfg.far, training=True)
         assert torch.equal(idx, torch.arange(len(rays_o)))  # every ray enters the box ...
         assert (seg.t_knots[:, 0] == 0).all() and (seg.t_knots[:, -1] >= 1 - 1e-6).all()  # ... and leaves it at t' 1
     assert cfg.scene_space == "ndc" and 1.4 < cfg.bound < 1.6

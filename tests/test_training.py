@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 
 import nerf_single as ns
+import runtime
 from conftest import cli_flags, cpu_fp16_autocast, tiny_config, write_scene
 from data.blender import pose_spherical
 from data.scenes import Camera, Views
@@ -88,7 +89,7 @@ def test_the_loss_is_the_coarse_plus_the_fine_error_and_both_networks_learn(run)
     the coarse network's gradient is that of its own term alone."""
     state = torch.get_rng_state()
     rays_o, rays_d, target, _ = ns.sample_batch(run.train_views, run.cfg.batch_rays, run.device)
-    out = ns.render_batch(run.model, rays_o, rays_d, run.cfg, training=True)
+    out = ns.render_batch(run.model, rays_o, rays_d, ns.unit(rays_d), ns.sampling(run.cfg), training=True)
     loss_c, loss_f = F.mse_loss(out["rgb_c"], target), F.mse_loss(out["rgb"], target)
     grads = torch.autograd.grad(loss_c, list(run.model["coarse"].parameters()))
     torch.set_rng_state(state)
@@ -156,11 +157,11 @@ def test_the_optimiser_steps_with_the_scheduled_learning_rate(run):
 
 def test_lr_schedule_warmup_then_exponential_decay():
     cfg = ns.Config(lr=5e-4, warmup_iters=1000, lr_decay=250)
-    assert ns.get_lr(0, cfg) == pytest.approx(5e-4 / 1000 * 0.1 ** (0 / 250_000))
-    assert ns.get_lr(499, cfg) == pytest.approx(5e-4 * 0.5 * 0.1 ** (499 / 250_000))
-    assert ns.get_lr(250_000, cfg) == pytest.approx(5e-5)
-    assert ns.get_lr(500_000, cfg) == pytest.approx(5e-6)
-    lrs = [ns.get_lr(i, cfg) for i in range(0, 3000, 10)]
+    assert ns.get_lr(0, cfg.lr, cfg.warmup_iters, cfg.lr_decay) == pytest.approx(5e-4 / 1000 * 0.1 ** (0 / 250_000))
+    assert ns.get_lr(499, cfg.lr, cfg.warmup_iters, cfg.lr_decay) == pytest.approx(5e-4 * 0.5 * 0.1 ** (499 / 250_000))
+    assert ns.get_lr(250_000, cfg.lr, cfg.warmup_iters, cfg.lr_decay) == pytest.approx(5e-5)
+    assert ns.get_lr(500_000, cfg.lr, cfg.warmup_iters, cfg.lr_decay) == pytest.approx(5e-6)
+    lrs = [ns.get_lr(i, cfg.lr, cfg.warmup_iters, cfg.lr_decay) for i in range(0, 3000, 10)]
     peak = int(np.argmax(lrs))
     assert 98 <= peak <= 100  # rises to step ~1000, then falls
     assert all(a < b for a, b in zip(lrs[:peak], lrs[1 : peak + 1]))
@@ -204,7 +205,7 @@ def test_non_finite_loss_stops_at_its_iteration(tmp_path, monkeypatch):
     write_scene(tmp_path / "scene")
     poison_batches(monkeypatch, 4)
     cfg = tiny_config(tmp_path / "scene", tmp_path / "out", n_iters=10, i_save=2)
-    with pytest.raises(ns.NonFiniteError, match=r"iteration 4: the loss is nan"):
+    with pytest.raises(runtime.NonFiniteError, match=r"iteration 4: the loss is nan"):
         ns.train(cfg)
     run = tmp_path / "out" / "run"
     assert sorted(f for f in os.listdir(run) if f != "metrics.jsonl") == ["ckpt_000002.pt", "latest.pt"]
@@ -245,7 +246,7 @@ def test_non_finite_gradient_stops_at_its_iteration(tmp_path, monkeypatch):
     write_scene(tmp_path / "scene")
     hook_gradients(monkeypatch, 3)
     cfg = tiny_config(tmp_path / "scene", tmp_path / "out", n_iters=10, i_save=2)
-    with pytest.raises(ns.NonFiniteError, match="iteration 3: non-finite gradients"):
+    with pytest.raises(runtime.NonFiniteError, match="iteration 3: non-finite gradients"):
         ns.train(cfg)
     assert torch.load(tmp_path / "out" / "run" / "latest.pt", weights_only=True)["iter"] == 2
 
@@ -274,7 +275,7 @@ def test_non_finite_weights_never_reach_a_checkpoint(tmp_path, monkeypatch):
 
     monkeypatch.setattr(ns.EMA, "update", poisoned_update)
     cfg = tiny_config(tmp_path / "scene", tmp_path / "out", n_iters=10, i_save=2)
-    with pytest.raises(ns.NonFiniteError, match="iteration 4: non-finite weights, checkpoint not written"):
+    with pytest.raises(runtime.NonFiniteError, match="iteration 4: non-finite weights, checkpoint not written"):
         ns.train(cfg)
     run = tmp_path / "out" / "run"
     assert sorted(f for f in os.listdir(run) if f != "metrics.jsonl") == ["ckpt_000002.pt", "latest.pt"]

@@ -789,7 +789,7 @@ def bf16_speedup(width, points=1024, rounds=3, clock=time.perf_counter):
     process. A busy machine slows some of the tries, and two threads wait on the slower; the best of each on
     one thread is what the core computes (a fraction of a second where bf16 is emulated)."""
     g = torch.Generator().manual_seed(0)  # the run's own random state is not touched
-    x, w = torch.randn(points, width, generator=g), torch.randn(width, width, generator=g).requires_grad_()
+    x, weight = torch.randn(points, width, generator=g), torch.randn(width, width, generator=g).requires_grad_()
     times, threads = {None: [], torch.bfloat16: []}, torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -797,7 +797,7 @@ def bf16_speedup(width, points=1024, rounds=3, clock=time.perf_counter):
             for dtype, tries in times.items():
                 t0 = clock()
                 with torch.autocast("cpu", dtype=dtype or torch.float32, enabled=dtype is not None):
-                    F.linear(x, w).float().sum().backward()
+                    F.linear(x, weight).float().sum().backward()
                 tries.append(clock() - t0)
     finally:
         torch.set_num_threads(threads)

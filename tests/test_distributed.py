@@ -163,11 +163,13 @@ def test_torchrun_trains_saves_once_and_checkpoints_move_between_process_counts(
     assert torch.load(two / "latest.pt", weights_only=True)["iter"] == 10 and iterations_logged(two) == list(
         range(1, 11)
     )
-    r1 = ns.run_eval(str(two / "latest.pt"))
-    p = torchrun(os.path.join(ROOT, "nerf_single.py"), "eval", "--checkpoint", str(two / "latest.pt"), cwd=tmp_path)
+    # 4 views, so that 2 processes' shares come back in the views' order only if they are interleaved
+    r1 = ns.run_eval(str(two / "latest.pt"), {"testskip": 13})
+    eval_two = ["eval", "--checkpoint", str(two / "latest.pt"), "--testskip", "13"]
+    p = torchrun(os.path.join(ROOT, "nerf_single.py"), *eval_two, cwd=tmp_path)
     assert p.returncode == 0, launch_log(p)
-    r2 = json.load(open(two / "eval_000010" / "results.json"))
-    assert [v["view"] for v in r2["views"]] == [v["view"] for v in r1["views"]]
+    r2 = json.load(open(two / "eval_000010_2" / "results.json"))  # the second evaluation's folder: none overwrites
+    assert [v["view"] for v in r2["views"]] == [v["view"] for v in r1["views"]] == [0, 13, 26, 39]
     assert r2["psnr"] == pytest.approx(r1["psnr"], abs=1e-4)
     # and a 1-process checkpoint resumes on 2
     p = subprocess.run(

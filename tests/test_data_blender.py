@@ -16,8 +16,7 @@ import numpy as np
 import pytest
 import torch
 
-import nerf_single as ns
-from conftest import cli_flags, load_blender, snapshot, tiny_config, user_error, write_scene
+from conftest import cli_flags, load_blender, snapshot, user_error, write_scene
 from data import DataError, blender, llff, scenes
 
 
@@ -156,16 +155,6 @@ def test_instant_ngp_intrinsics_are_used(tmp_path):
     v = load_blender(str(tmp_path / "blender"), "train", 8)
     assert v.camera.focal[0].tolist() == pytest.approx([4 / math.tan(0.45)] * 2)
     assert v.camera.center[0].tolist() == [4.0, 3.0]
-
-
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    """A scene and a run trained on it: what a user has and must not lose."""
-    root = tmp_path_factory.mktemp("user")
-    write_scene(root / "scene", n=3)  # eval reads views 0 and 2 (testskip 2): break view 2
-    cfg = tiny_config(root / "scene", root / "ckpts", n_iters=2, i_save=2)
-    ns.train(cfg)
-    return root, cfg
 
 
 def edit_json(scene, fn):

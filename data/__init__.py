@@ -10,6 +10,7 @@ Each reader's load gives a split's views alike, as torch tensors: images [N, H, 
 Every reader reports bad input as a DataError naming the file: one line, exit code 2.
 """
 
+import argparse
 import functools
 import glob
 import os
@@ -37,6 +38,13 @@ def script(main):
             return 2
 
     return run
+
+
+def scene_parser(doc):
+    """A reader's command line, `python data/<reader>.py SCENE_DIR`: the module's docstring as its help."""
+    p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("scene_dir")
+    return p
 
 
 # Pillow decodes 16-bit colour PNGs to 8 bits; the same file decoded as little-endian gives the low bytes

@@ -52,7 +52,6 @@ not applied: this program normalises a capture itself and chooses its own box, a
 undoes any scale and offset applied before it.
 """
 
-import argparse
 import json
 import math
 import os
@@ -63,7 +62,7 @@ import torch
 
 if __package__ in (None, ""):  # run as a script: the project root holds the data package
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from data import DataError, colmap, composite, image_size, layout, llff, read_rgba, scaled, script, shrink  # noqa: E402
+from data import DataError, colmap, composite, image_size, layout, llff, read_rgba, scaled, scene_parser, script, shrink  # noqa: E402
 from data.lens import FISHEYE, RADTAN, bends, is_fisheye  # noqa: E402
 
 SPLITS = ("train", "val", "test")
@@ -432,9 +431,7 @@ def load(scene_dir, split, res, background, skip=1):
 
 @script
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("scene_dir")
-    args = p.parse_args(argv)
+    args = scene_parser(__doc__).parse_args(argv)
     capture = is_capture(args.scene_dir)
     if capture:
         n_frames = len(read_json(os.path.join(args.scene_dir, CAPTURE))["frames"])

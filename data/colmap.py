@@ -48,7 +48,6 @@ camera is missing, images missing from images/, lenses that fold the image or th
 data/lens.py cannot undistort everywhere on it (see `check_lens`), fisheyes beside other cameras.
 """
 
-import argparse
 import math
 import os
 import struct
@@ -59,7 +58,7 @@ import torch
 
 if __package__ in (None, ""):  # run as a script: the project root holds the data package
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from data import DataError, composite, lens, llff, read_rgba, scaled, script, shrink  # noqa: E402
+from data import DataError, composite, lens, llff, read_rgba, scaled, scene_parser, script, shrink  # noqa: E402
 
 # name: (binary model id, parameter names)
 MODELS = {
@@ -873,9 +872,7 @@ def write_model(folder, cameras, images, points, binary):
 
 @script
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("scene_dir")
-    args = p.parse_args(argv)
+    args = scene_parser(__doc__).parse_args(argv)
     scene = read(args.scene_dir)
     files = model_files(scene["model"])
     print(f"model {scene['model']}: {', '.join(os.path.basename(f) for f in files)}")

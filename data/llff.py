@@ -36,7 +36,6 @@ images there are. The focal is scaled to the loaded images (f * W / w across, f 
 and the principal point is their centre. Bad input is a DataError naming the file.
 """
 
-import argparse
 import os
 import re
 import sys
@@ -46,7 +45,7 @@ import torch
 
 if __package__ in (None, ""):  # run as a script: the project root holds the data package
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from data import DataError, composite, image_size, read_rgba, script, shrink  # noqa: E402
+from data import DataError, composite, image_size, read_rgba, scene_parser, script, shrink  # noqa: E402
 
 BD_FACTOR = 0.75
 LLFF_HOLD = 8
@@ -406,8 +405,7 @@ def load(scene_dir, split, res=0, skip=1, factor=0, spherical=False, background=
 
 @script
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("scene_dir")
+    p = scene_parser(__doc__)
     p.add_argument("--factor", type=int, default=0, help="read images_N (0: the smallest images there are)")
     args = p.parse_args(argv)
     if args.factor < 0:

@@ -310,6 +310,13 @@ class _Bytes:
         self.pos += count * dtype.itemsize
         return out
 
+    def records(self, kind):
+        """Each record's name in messages, after the uint64 count that heads the file; nothing may follow the last."""
+        (count,) = self.take("<Q", f"the {kind} count")
+        for k in range(count):
+            yield f"{kind} record {k + 1} of {count}"
+        self.done()
+
     def cstring(self, what):
         end = self.data.find(b"\0", self.pos)
         if end < 0:
@@ -361,15 +368,12 @@ def read_cameras(path):
     cameras = {}
     if path.endswith(".bin"):
         f = _Bytes(path)
-        (count,) = f.take("<Q", "the camera count")
-        for k in range(count):
-            what = f"camera record {k + 1} of {count}"
+        for what in f.records("camera"):
             cid, mid, width, height = f.take("<iiQQ", what)
             name = model_name(mid, path, cid)
             params = f.array("<f8", len(MODELS[name][1]), what)
             cameras[cid] = dict(model=name, width=int(width), height=int(height), params=params)
             check_camera(cid, cameras[cid], path)
-        f.done()
     else:
         for n, fields in _records(_text_lines(path)):
             if len(fields) < 4:
@@ -411,9 +415,7 @@ def read_images(path):
 
     if path.endswith(".bin"):
         f = _Bytes(path)
-        (count,) = f.take("<Q", "the image count")
-        for k in range(count):
-            what = f"image record {k + 1} of {count}"
+        for what in f.records("image"):
             iid, qw, qx, qy, qz, tx, ty, tz, cid = f.take("<i7di", what)
             name = f.cstring(what)
             (m,) = f.take("<Q", what)
@@ -428,7 +430,6 @@ def read_images(path):
                 obs["id"].astype(np.int64),
                 path,
             )
-        f.done()
     else:
         lines = _text_lines(path)
         i = 0
@@ -474,13 +475,10 @@ def read_points(path):
     ids, xyz, rgb, err, track = [], [], [], [], []
     if path.endswith(".bin"):
         f = _Bytes(path)
-        (count,) = f.take("<Q", "the point count")
-        for k in range(count):
-            what = f"point record {k + 1} of {count}"
+        for what in f.records("point"):
             pid, x, y, z, r, g, b, e, length = f.take("<Q3d3BdQ", what)
             ids.append(pid), xyz.append((x, y, z)), rgb.append((r, g, b)), err.append(e)
             track.append(f.array("<i4", 2 * length, what).astype(np.int64).reshape(-1, 2))
-        f.done()
     else:
         for n, fields in _records(_text_lines(path)):
             if len(fields) < 8 or len(fields) % 2:

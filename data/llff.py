@@ -97,6 +97,15 @@ def normalise(poses, bounds, bd_factor=BD_FACTOR):
     return inv @ poses, bounds, scale, c2w_avg
 
 
+def axes_centre(poses):
+    """The point nearest to every optical axis of cameras [N, 4, 4] (least squares), and whether it is the only
+    one: not where the axes are parallel and every point of a line is as near (then the least-norm one)."""
+    d, o = poses[:, :3, 2], poses[:, :3, 3]
+    A = np.eye(3) - d[:, :, None] * d[:, None, :]  # projects onto the plane across each axis
+    centre, _, _, s = np.linalg.lstsq(A.mean(0), (A @ o[:, :, None]).mean(0)[:, 0], rcond=None)
+    return centre, s[-1] > 1e-10 * s[0]  # a condition number under 1e10: the axes are not (all but) parallel
+
+
 def spherify(poses, bounds):
     """(poses, bounds) of a capture whose cameras look around an object rather than one way, put in a
     box around it, as the original code's spherify_poses does (without its render path): the world
@@ -104,13 +113,10 @@ def spherify(poses, bounds):
     turned so that z points from there to the cameras' mean position, and scaled so that the cameras
     lie at an RMS radius of 1 (the bounds, depths, scaled alike)."""
     poses, bounds = np.array(poses, dtype=np.float64), np.array(bounds, dtype=np.float64)
-    d, o = poses[:, :3, 2], poses[:, :3, 3]
-    A = np.eye(3) - d[:, :, None] * d[:, None, :]  # projects onto the plane across each axis
-    parallel = np.linalg.cond(A.mean(0)) > 1e10  # A's mean singular: no point lies nearest every axis
+    centre, single = axes_centre(poses)
     with np.errstate(all="ignore"):  # cameras that coincide: no direction from the centre to them
-        centre = None if parallel else np.linalg.solve(A.mean(0), (A @ o[:, :, None]).mean(0))[:, 0]
-        z = None if parallel else _unit((o - centre).mean(0))
-    if parallel or not np.isfinite(z).all():
+        z = _unit((poses[:, :3, 3] - centre).mean(0))
+    if not single or not np.isfinite(z).all():
         raise DataError(
             f"the {len(poses)} cameras' optical axes are parallel or the cameras coincide: there is no point they "
             f"look around to centre the capture on (a capture that faces one way: --scene_space ndc or auto)"

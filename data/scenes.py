@@ -320,8 +320,7 @@ def circle(poses):
     the cameras' azimuths about up from a; and the span of azimuths they cover, from `start`, the end of the
     widest gap between them."""
     right, y, o = poses[:, :3, 0], poses[:, :3, 1], poses[:, :3, 3]
-    A = np.eye(3) - poses[:, :3, 2, None] * poses[:, None, :3, 2]  # projects across each optical axis
-    centre = np.linalg.lstsq(A.sum(0), (A @ o[..., None]).sum(0)[:, 0], rcond=None)[0]
+    centre = llff.axes_centre(poses)[0]
     mean_up = y.mean(0) / np.linalg.norm(y.mean(0))
     _, sv, vt = np.linalg.svd(right)
     up = vt[2] if len(sv) > 1 and sv[1] >= UPRIGHT * sv[0] else mean_up

@@ -61,7 +61,7 @@ import numpy as np
 import torch
 
 if __package__ in (None, ""):  # run as a script: the project root holds the data package
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    import project_root  # noqa: F401
 from data import DataError, colmap, composite, image_size, layout, llff, read_rgba, scaled, scene_parser, script, shrink  # noqa: E402
 from data.lens import FISHEYE, RADTAN, bends, is_fisheye  # noqa: E402
 

@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 if __package__ in (None, ""):  # run as a script: the project root holds the data package
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    import project_root  # noqa: F401
 from data import DataError, composite, image_size, read_rgba, scene_parser, script, shrink  # noqa: E402
 
 BD_FACTOR = 0.75

@@ -39,9 +39,9 @@ import tempfile
 import threading
 import time
 
+import nerf_single as ns
+
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
-import nerf_single as ns  # noqa: E402
 
 SMALL = dict(W=128, N_coarse=32, N_fine=64, batch_rays=1024, warmup_iters=100, precrop_iters=100)
 CONFIGS = {  # name: Config overrides; every run also gets the scene, resolution, budget and device

@@ -254,7 +254,7 @@ class NeRF(nn.Module):
         self.sigma_layer, self.feature_layer = nn.Linear(W, 1), nn.Linear(W, W)  # sigma, and the trunk's features
         self.dir_layer, self.rgb_layer = nn.Linear(W + dir_ch, W // 2), nn.Linear(W // 2, 3)  # with gamma(d): colour
         # the original code's (Keras's) initialisation: PyTorch's shrinks the signal layer by layer until the biases
-        # alone set sigma's sign, below 0 at every point, a ReLU dead from birth (docs/results.md, tests/test_mlp.py)
+        # alone set sigma's sign, below 0 at every point, a ReLU dead from birth (docs/results.md §16, §24)
         for layer in self.modules():
             if isinstance(layer, nn.Linear):
                 nn.init.xavier_uniform_(layer.weight)
@@ -426,7 +426,7 @@ def occupied_segments(rays_o, rays_d, viewdirs, t, s, w, grid=None, cell_ids=Non
     sampling clock s and the length clock w (both still over empty intervals), and the grid's cells of the intervals
     between them (cell_ids [R, K - 1]); and the cells of the other rays' (None without cell_ids), which they cross with
     T = 1. The last interval is infinite while the grid is full (so a ray's last sample may take the colour it lacks
-    while the geometry forms, docs/results.md), then ends past the last."""
+    while the geometry forms, docs/results.md §24), then ends past the last."""
     kept = s[:, -1] > 0
     idx = kept.nonzero()[:, 0]
     end = None if grid is None or grid.full() else w[idx, -1:]
@@ -448,7 +448,7 @@ def sight(cell_ids, t_knots, z_vals, weights, missed=None):
 
 
 CULL = 8  # rendering marches the occupancy grid this many times coarser first (a 16^3 grid at 128^3)
-PAD = 1024  # CPU kernels are built per shape: a batch of a new size each step is slower (docs/results.md)
+PAD = 1024  # CPU kernels are built per shape: a batch of a new size each step is slower (docs/results.md §24)
 
 
 def packed(net, pts, viewdirs, flat, N):
@@ -1005,9 +1005,7 @@ class Run:
         self.dir = os.path.dirname(path) or "."
         self.cfg.out_dir, self.cfg.run_name = os.path.split(os.path.abspath(self.dir))
         state, _ = load_checkpoint(path, asdict(self.cfg))  # with this run's config, checked already
-        load_parts(
-            path, state, dict(grid=self.grid, model=self.model, ema=self.ema, optimizer=self.opt, scaler=self.scaler)
-        )
+        load_parts(path, state, self.parts())
         self.it, self.train_time, self.saved = state["iter"], state.get("train_time", 0.0), state["iter"]
         rngs = state.get("rng", [])  # one per process
         if len(rngs) == world:  # the random states, CPU and device: it draws the rays it would have
@@ -1020,23 +1018,23 @@ class Run:
     def save(self):
         """ckpt_<iter>.pt of the whole run, and latest.pt a copy of it, by the first process."""
         if not all(torch.isfinite(p).all() for p in [*self.model.parameters(), *self.ema.shadow.parameters()]):
-            raise runtime.NonFiniteError(
-                f"iteration {self.it}: non-finite weights, checkpoint not written; {runtime.FINITE}"
-            )
+            why = f"non-finite weights, checkpoint not written; {runtime.FINITE}"
+            raise runtime.NonFiniteError(f"iteration {self.it}: {why}")
         rng = runtime.gathered(self.rng_state())  # one per process
         path, latest = os.path.join(self.dir, f"ckpt_{self.it:06d}.pt"), os.path.join(self.dir, "latest.pt")
         if runtime.rank() == 0:
-            parts = dict(model=self.model, ema=self.ema, optimizer=self.opt, scaler=self.scaler, grid=self.grid)
             state = {"iter": self.it, "train_time": self.train_time, "config": asdict(self.cfg), "rng": rng}
-            state.update({k: part.state_dict() for k, part in parts.items() if part is not None})
+            state.update({k: part.state_dict() for k, part in self.parts().items() if part is not None})
             try:
                 runtime.write_atomic(path, lambda tmp: torch.save(state, tmp))
                 runtime.write_atomic(latest, lambda tmp: shutil.copyfile(path, tmp))
             except OSError as e:  # a full disk or a read-only folder: the newest checkpoint is intact
-                raise runtime.RunError(
-                    f"iteration {self.it}: cannot write {path} ({e.strerror or e}){self.hint()}"
-                ) from None
+                why = f"cannot write {path} ({e.strerror or e}){self.hint()}"
+                raise runtime.RunError(f"iteration {self.it}: {why}") from None
         self.saved = self.it
+
+    def parts(self):  # what a checkpoint holds of the run beside its progress (the grid: None with no grid)
+        return dict(model=self.model, ema=self.ema, optimizer=self.opt, scaler=self.scaler, grid=self.grid)
 
     def rng_state(self):  # this process's random states, CPU and device
         kind = self.device.type
@@ -1149,6 +1147,18 @@ def batch_psnr(losses):
     return float(np.mean([mse_to_psnr(x) for x in losses]))
 
 
+def log_start(run):
+    """The run's first lines: device and precision, sampler, views, folder; the scene's space and bounds."""
+    cfg, views, camera = run.cfg, run.train_views, run.train_views.camera
+    trained = f"{len(views.poses)} {scenes.train_split(cfg)} views {camera.width}x{camera.height}"
+    held = f"{len(run.holdout_views.poses)} {cfg.holdout} views"
+    precision = f"{PRECISION_NAMES[run.dtype]} ({run.precision})"
+    runtime.log(
+        f"mini-NeRF | {run.device.type} {precision} | {cfg.sampler} sampler | {trained} | {held} | run dir {run.dir}"
+    )
+    runtime.log(f"scene: {run.scene}; near {cfg.near:g}, far {cfg.far:g}, box +-{cfg.bound:.3g}")
+
+
 def log_progress(run, losses, loss, lr, rays_s, background, first):
     """A log line and metrics record; warnings where training learns nothing: at stall_check, if the train PSNR
     has not risen STALL_DB above `first` (the first FIRST_ITERS iterations', None on a resumed run), at
@@ -1222,18 +1232,12 @@ def train(cfg, resume=None):
     run = Run(cfg, resume)
     cfg = run.cfg  # with what the scene decided
     background = psnr(torch.full_like(run.train_views.images, scenes.background(cfg)), run.train_views.images)
-    views, camera = run.train_views, run.train_views.camera
     start, start_time, losses, stop, first = run.it, run.train_time, [], [], []
     quiet = not sys.stderr.isatty() or runtime.rank() > 0  # in a log file, the log lines carry the progress
     bar = tqdm(range(run.it, cfg.n_iters), initial=run.it, total=cfg.n_iters, dynamic_ncols=True, disable=quiet)
     with runtime.stop_signals(stop), bar:
         with runtime.phase(run, "writing the log"):
-            trained = f"{len(views.poses)} {scenes.train_split(cfg)} views {camera.width}x{camera.height}"
-            held = f"{trained} | {len(run.holdout_views.poses)}"
-            precision = f"{PRECISION_NAMES[run.dtype]} ({run.precision})"
-            runtime.log(f"mini-NeRF | {run.device.type} {precision} | {cfg.sampler} sampler | {held} "
-                f"{cfg.holdout} views | run dir {run.dir}")  # fmt: skip
-            runtime.log(f"scene: {run.scene}; near {cfg.near:g}, far {cfg.far:g}, box +-{cfg.bound:.3g}")
+            log_start(run)
         for i in bar:
             with runtime.phase(run, "a training step", f"--batch_rays (now {cfg.batch_rays})", step=True):
                 loss, shown, lr = timed_step(run, i)

@@ -97,14 +97,13 @@ def widest(scene_dir, factor=0):
         cam_path, img_path, _ = colmap.model_files(colmap.find_model(scene_dir))
         cams, used = colmap.read_cameras(cam_path), {im["camera_id"] for im in colmap.read_images(img_path).values()}
         return min((int(cam["width"]) for cid, cam in cams.items() if cid in used), default=0)
-    meta, path = (
+    meta, transforms = (
         (blender.read_json(os.path.join(scene_dir, blender.CAPTURE)), os.path.join(scene_dir, blender.CAPTURE))
         if scene == "nerfstudio"
         else blender.read_transforms(scene_dir, "train")
     )
-    return min(
-        w for w, _ in blender.frame_sizes(scene_dir, path, meta["frames"], range(len(meta["frames"])))[1].values()
-    )
+    frames = range(len(meta["frames"]))
+    return min(w for w, _ in blender.frame_sizes(scene_dir, transforms, meta["frames"], frames)[1].values())
 
 
 def views_of(scene_dir, factor=0, spherical=False):

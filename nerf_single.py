@@ -100,7 +100,7 @@ class Config:
     run_name: str = ""  # this run's folder; empty: the scene folder's name (lego, builtin)
     i_print: int = 100  # iterations between log lines and metrics.jsonl records
     i_test: int = 10_000  # iterations between held-out test evaluations (and at the end)
-    i_video: int = 100_000  # iterations between orbit videos of VIDEO_FRAMES frames (and at the end)
+    i_video: int = 100_000  # iterations between videos of VIDEO_FRAMES frames, and at the end (0: none; see render)
     i_save: int = 10_000  # iterations between checkpoints (and at the end)
 
 
@@ -123,8 +123,9 @@ PRESETS = {
                  batch_rays=1024, lr=2e-3, warmup_iters=50, precrop_iters=0, occ_warmup=100, occ_res=64, n_iters=1500,
                  i_print=250, i_test=10**7, i_save=500, i_video=10**7, device="cpu", precision="auto"),
 }
-# a capture (--scene_dir) 240 px wide for 10 CPU minutes: cpu's network, the uniform sampler, no crops (chosen on val)
-PRESETS["capture-cpu"] = dict(PRESETS["cpu"], res=240, precrop_iters=0, sampler="uniform")
+# a capture (--scene_dir) 240 px wide for 10 CPU minutes: cpu's network, the uniform sampler, no crops (chosen on val);
+# no video at its end (the uniform sampler takes ~18 s a frame at 240 px on a 2-core CPU): render makes one
+PRESETS["capture-cpu"] = dict(PRESETS["cpu"], res=240, precrop_iters=0, sampler="uniform", i_video=0)
 
 # closed ranges; the upper ends stop a value that would exhaust memory before anything is allocated
 LIMITS = {
@@ -134,7 +135,7 @@ LIMITS = {
     "batch_rays": (1, 1 << 16), "warmup_iters": (0, None), "lr_decay": (1, None), "n_iters": (1, None),
     "time_budget": (0, math.inf), "precrop_iters": (0, None), "collapse_check": (0, None), "stall_check": (0, None),
     "chunk": (1, 1 << 16),
-    "i_print": (1, None), "i_test": (1, None), "i_video": (1, None), "i_save": (1, None),
+    "i_print": (1, None), "i_test": (1, None), "i_video": (0, None), "i_save": (1, None),
 }
 CHOICES = {
     "holdout": ("val", "test"), "sampler": ("occupancy", "uniform"), "device": ("auto", "cuda", "mps", "cpu"),
@@ -1265,11 +1266,15 @@ def train(cfg, resume=None):
                     result = evaluate(run.ema.shadow, run.holdout_views, cfg, run.dtype, run.grid)
                 with runtime.phase(run, "writing the log"):
                     log_holdout(run, result)
-            if run.it % cfg.i_video == 0 or last:
+            if cfg.i_video and (run.it % cfg.i_video == 0 or last):
                 with runtime.phase(run, "the video", f"--chunk (now {cfg.chunk})"):
                     camera = view_camera(run.holdout_views.camera, 0)
                     frames = film(run.ema.shadow, camera, cfg, run.dtype, VIDEO_FRAMES, run.grid)
                     save_video(os.path.join(run.dir, f"video_{run.it:06d}.mp4"), frames, VIDEO_FPS)
+            elif last and not cfg.i_video:
+                with runtime.phase(run, "writing the log"):
+                    latest = os.path.join(run.dir, "latest.pt")
+                    runtime.log(f"no video (i_video 0): python nerf_single.py render --checkpoint {latest}")
             if out_of_time:
                 with runtime.phase(run, "writing the log"):
                     runtime.log(f"time budget of {cfg.time_budget:.0f}s of training reached at iteration {run.it}")

@@ -234,7 +234,7 @@ def test_a_short_contracted_run_on_the_walk_around_scene_learns_its_test_views(a
     colour); after 600 s at 64 px it does, 22.97 dB against the contracted run's 27.70 (docs/results.md, 13)."""
     cfg = tiny_config(around, tmp_path, res=32, W=32, D=4, skip=1, L_pos=8, L_dir=3, N_coarse=16, N_fine=32,
                       batch_rays=512, lr=3e-3, n_iters=300, warmup_iters=20, i_save=300, i_print=100,
-                      testskip=0, holdout="test")  # fmt: skip
+                      testskip=0, holdout="test", i_video=0)  # fmt: skip
     r = ns.restore(os.path.join(ns.train(cfg), "latest.pt"))
     assert r.cfg.scene_space == "contract"
     views = scenes.load_views(r.cfg, "test")

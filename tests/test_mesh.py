@@ -389,7 +389,7 @@ def trained_mesh(tmp_path_factory):
     scene = builtin.write_scene(str(root / "scene"), 32, splits={"train": 40, "val": 1, "test": 1})
     cfg = ns.Config(scene_dir=scene, out_dir=str(root), run_name="run", res=32, W=64, D=4, skip=1, N_coarse=16,
                     N_fine=16, batch_rays=512, lr=5e-3, warmup_iters=30, precrop_iters=0, occ_warmup=100,
-                    occ_res=64, n_iters=800, i_print=800, i_test=10**6, i_video=10**6, i_save=800, device="cpu",
+                    occ_res=64, n_iters=800, i_print=800, i_test=10**6, i_video=0, i_save=800, device="cpu",
                     precision="fp32", ema_decay=0.99, random_bkgd=False)  # fmt: skip
     ns.train(cfg)
     r = ns.restore(str(root / "run" / "latest.pt"))

@@ -178,7 +178,7 @@ def test_the_readme_commands_on_the_built_in_scene(tmp_path, monkeypatch, capsys
     monkeypatch.chdir(tmp_path)
     opts = (
         "--scene_dir builtin --res 32 --W 32 --D 2 --skip 0 --N_coarse 16 --N_fine 16 --batch_rays 512 --lr 2e-3 "
-        "--n_iters 400 --warmup_iters 50 --precrop_iters 0 --i_test 10000 --i_video 10000 --i_save 10000 "
+        "--n_iters 400 --warmup_iters 50 --precrop_iters 0 --i_test 10000 --i_video 0 --i_save 10000 "
         "--device cpu --precision fp32 --sampler uniform"
     )
     assert ns.main(["train", *opts.split()]) == 0
@@ -187,6 +187,7 @@ def test_the_readme_commands_on_the_built_in_scene(tmp_path, monkeypatch, capsys
     steps = [line.split(" |")[0] for line in out.splitlines() if line.startswith("iter ") and "| VAL" not in line]
     assert steps == [f"iter {k:06d}" for k in range(100, 401, 100)]
     ckpt = tmp_path / "checkpoints" / "builtin" / "latest.pt"
+    assert not [f for f in os.listdir(ckpt.parent) if f.endswith(".mp4")]  # i_video 0: no video, not even at the end
     assert ns.main(["eval", "--checkpoint", str(ckpt)]) == 0
     assert "depth error" in capsys.readouterr().out
     r = json.load(open(tmp_path / "checkpoints" / "builtin" / "eval_000400" / "results.json"))

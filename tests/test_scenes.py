@@ -24,7 +24,7 @@ def forward(tmp_path_factory):
     root = tmp_path_factory.mktemp("forward")
     scene = builtin.write_forward_scene(str(root / "scene"), 32)
     cfg = tiny_config(scene, root / "out", res=32, W=32, N_coarse=16, N_fine=16, batch_rays=512, lr=3e-3,
-                      n_iters=200, warmup_iters=20, i_save=200, i_print=100, testskip=0)  # fmt: skip
+                      n_iters=200, warmup_iters=20, i_save=200, i_print=100, testskip=0, i_video=0)  # fmt: skip
     ns.train(cfg)
     return scene, str(root / "out" / "run" / "latest.pt")
 
@@ -113,7 +113,7 @@ def test_a_short_run_on_the_forward_facing_scene_learns_its_test_views(forward):
 def test_a_short_run_on_a_real_capture_learns_it(tmp_path):
     """juicebox at 60 px, 200 iterations contracted: far above an untrained network on its test views."""
     cfg = tiny_config(JUICEBOX, tmp_path, res=60, W=32, N_coarse=16, N_fine=16, batch_rays=512, lr=3e-3,
-                      n_iters=200, warmup_iters=20, i_save=200, i_print=100)  # fmt: skip
+                      n_iters=200, warmup_iters=20, i_save=200, i_print=100, i_video=0)  # fmt: skip
     run = ns.train(cfg)
     restored = ns.restore(os.path.join(run, "latest.pt"))
     assert (restored.cfg.scene_space, restored.cfg.factor, restored.cfg.res, restored.cfg.bound) == (
@@ -164,7 +164,7 @@ def lens_scenes(tmp_path_factory):
 
 def lens_config(scene, out, **kw):
     base = dict(res=LENS_WIDTH, W=32, N_coarse=16, N_fine=16, batch_rays=512, lr=3e-3, n_iters=250, warmup_iters=20,
-                i_save=250, i_print=100, testskip=0)  # fmt: skip
+                i_save=250, i_print=100, testskip=0, i_video=0)  # fmt: skip
     return tiny_config(scene, out, **{**base, **kw})
 
 

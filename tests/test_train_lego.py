@@ -14,7 +14,7 @@ PRECISIONS = "W=32 D=2 skip=0 N_coarse=8 N_fine=8 batch_rays=128 n_iters=100 war
 
 def lego_config(out_dir, precision, settings):
     settings = {k: float(v) if "." in v or "e" in v else int(v) for k, v in (kv.split("=") for kv in settings.split())}
-    run = dict(testskip=20, i_print=100, i_test=10_000, i_video=10_000, i_save=10_000)
+    run = dict(testskip=20, i_print=100, i_test=10_000, i_video=0, i_save=10_000)
     return scene_config(scene_dir=LEGO, out_dir=str(out_dir), device="cpu", precision=precision, sampler="uniform",
                         res=25, precrop_iters=0, **settings, **run)  # fmt: skip
 

@@ -640,9 +640,8 @@ def contracted_segments(rays_o, rays_d, viewdirs, near, far, radius, knots, grid
     s = s_near + (s_far - s_near) * torch.linspace(0.0, 1.0, knots, device=rays_o.device)
     t = ray_clock(s, t_r, inverse=True)
     mid = rays_o[:, None] + rays_d[:, None] * (0.5 * (t[:, 1:] + t[:, :-1]))[..., None]
-    cell_ids = (
-        None if grid is None else grid.cell(contract(mid, radius))
-    )  # contracted: within 2 radii, the grid's bound
+    # the grid lies over contracted space: within 2 radii, its bound
+    cell_ids = None if grid is None else grid.cell(contract(mid, radius))
     occupied = 1.0 if grid is None else grid.occupied[cell_ids]
     s, w = occupied_clock(occupied, s), occupied_clock(occupied, t)
     return occupied_segments(rays_o, rays_d, viewdirs, t, s, w, grid, cell_ids, radius)

@@ -1340,7 +1340,9 @@ def parse_args(argv):
         subs[name].add_argument("--checkpoint", metavar="PATH", required=True)
     subs["render"].add_argument("--n_frames", type=int, default=120)
     subs["render"].add_argument("--fps", type=int, default=30)
-    subs["render"].add_argument("--path", choices=("auto", *scenes.PATHS), default="auto", help="the camera path")
+    subs["render"].add_argument(
+        "--path", dest="camera_path", choices=("auto", *scenes.PATHS), default="auto", help="the camera path"
+    )
     for sub in subs.values():
         group = sub.add_argument_group("settings: the fields of Config (on top of a checkpoint's own)")
         for f in fields(Config):
@@ -1360,7 +1362,7 @@ def main(argv=None):
         if command == "eval":
             run_eval(opts["checkpoint"], overrides)
         elif command == "render":
-            run_render(opts["checkpoint"], overrides, opts["n_frames"], opts["fps"], opts["path"])
+            run_render(opts["checkpoint"], overrides, opts["n_frames"], opts["fps"], opts["camera_path"])
         elif "resume" in opts:  # a resumed run keeps its own config, plus any overrides
             if "preset" in opts:
                 raise runtime.UserError("--preset is for a new run: a resumed run keeps the settings of its checkpoint")

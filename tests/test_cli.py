@@ -15,7 +15,7 @@ from data.builtin import prepare as builtin
 def test_parse_args_types_every_config_field_kind():
     argv = "render --checkpoint x.pt --n_frames 7 --path arc --res 50 --lr 1e-3 --white_bkgd false --run_name r".split()
     cmd, opts, over = ns.parse_args(argv)
-    assert (cmd, opts) == ("render", {"checkpoint": "x.pt", "n_frames": 7, "fps": 30, "path": "arc"})
+    assert (cmd, opts) == ("render", {"checkpoint": "x.pt", "n_frames": 7, "fps": 30, "camera_path": "arc"})
     assert over == {"res": 50, "lr": 1e-3, "white_bkgd": False, "run_name": "r"}
     assert ns.parse_args([]) == ("train", {}, {})
 

@@ -9,26 +9,30 @@ script needs it, the trainer never does. INPUT is either
   - a video (any ffmpeg reads, through imageio-ffmpeg, its rotation applied): split into --frames windows
     of equal length (every frame where it has fewer), the sharpest frame of each kept (the variance of its
     grey image's Laplacian, which motion blur and defocus lower), written as images/frame_NNNNNN.jpg, NNNNNN
-    its frame number from 0; matched sequentially (each frame with the next OVERLAP and those 2^k after it:
-    COLMAP's sequential matching);
+    its frame number from 0; matched sequentially (each frame with the next OVERLAP and those 2^k after it,
+    COLMAP's sequential matching, and the first OVERLAP with the last: a walk around its object ends where
+    it began);
   - or a folder of photos (JPEG, PNG and what else Pillow reads; HEIC is refused with how to convert it),
     one camera's, of one size once their EXIF orientation is applied: written to images/ under their own
     names, as they are where they are upright JPEG or PNG, else turned upright (JPEG keeps its EXIF, less the
     orientation) or as PNG, so that COLMAP and the readers see the same pixels (the readers do not apply an
-    orientation); matched exhaustively up to EXHAUSTIVE photos, sequentially in name order beyond.
+    orientation); matched exhaustively up to EXHAUSTIVE photos, sequentially in the order of their names
+    beyond.
 
 Poses: SIFT (on the GPU where the installed pycolmap has CUDA), one camera shared by every image
 (--camera_model, SIMPLE_RADIAL by default), incremental mapping, and of the models the mapper makes the one
 that registers the most images; the images it leaves out are removed. OUT_DIR is then a COLMAP capture
 (data/colmap.py reads it, the trainer as `--scene_dir OUT_DIR`): images/, the model in sparse/0/, and
-capture.json, the report that is also printed: the frames extracted (and each one's window and sharpness),
-registered / total, the mean reprojection error, the frames dropped and why, each stage's time; with
---reference, each camera's rotation and centre error against a capture of the same views after a
-similarity alignment.
+capture.json, the report that is also printed: the frames extracted (a video's with their numbers and
+sharpness), registered / total, the mean reprojection error, the frames dropped and why, each stage's time.
+With --reference, a capture of the same views with known poses (LLFF or COLMAP layout), it adds each
+camera's rotation and centre error after a similarity alignment (align): photos matched by name, a video's
+frame k with the reference's k-th view in the natural order of its names (IMG_2 before IMG_10).
 
 Everything is made in a temporary folder beside OUT_DIR (.NAME.PID.tmp), checked by the COLMAP reader,
-synced and renamed to OUT_DIR at the end: bad input or a failure leaves OUT_DIR as it was (a crash leaves
-that folder, which may be removed). Bad input is one error line, exit code 2: no pycolmap, an INPUT that is
+synced and renamed to OUT_DIR at the end: bad input, a failure or a signal (Ctrl-C, SIGTERM, SIGHUP: exit
+code 128 + its number, once the pycolmap call under way returns) leaves OUT_DIR as it was; a crash leaves
+that folder, which may be removed. Bad input is one error line, exit code 2: no pycolmap, an INPUT that is
 neither a video nor a folder of images, a video of fewer than MIN_VIEWS frames, photos of mixed sizes, a
 capture of which fewer than half the views (or MIN_VIEWS) register, an OUT_DIR that holds anything.
 """
@@ -40,6 +44,7 @@ import os
 import re
 import shlex
 import shutil
+import signal
 import sys
 import time
 
@@ -101,7 +106,7 @@ def sharpest(frames, total, n):
 
 
 def frame_name(number):
-    """The file of a video's frame: its number, padded so that names sort as numbers."""
+    """The file of a video's frame: its number, padded so that names sort as numbers (to a million frames)."""
     return f"frame_{number:06d}.jpg"
 
 
@@ -117,10 +122,10 @@ def video_frames(video, images, n):
             f"for several seconds, walking around it)"
         )
     reader = imageio_ffmpeg.read_frames(video)
-    meta = next(reader)
-    width, height = meta["size"]
     chosen = []
     try:
+        meta = next(reader)
+        width, height = meta["size"]
         frames = (np.frombuffer(f, np.uint8).reshape(height, width, 3) for f in reader)
         for number, s, frame in tqdm(sharpest(frames, total, n), total=min(n, total), desc="frames", unit="frame"):
             Image.fromarray(frame).save(os.path.join(images, frame_name(number)), quality=JPEG_QUALITY)
@@ -259,26 +264,28 @@ def reconstruct(work, sequential, camera_model):
 
 
 # ----------------------------------------------------------------------------- against known poses
-def align(points, reference):
-    """The similarity (s, R, t) that takes points [N, 3] onto reference [N, 3], s R p + t, in least
-    squares (Umeyama 1991)."""
-    mp, mr = points.mean(0), reference.mean(0)
-    p, r = points - mp, reference - mr
-    U, S, Vt = np.linalg.svd(r.T @ p)
-    d = np.array([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])  # a rotation, not a reflection
-    R = (U * d) @ Vt
-    s = (S * d).sum() / (p**2).sum()
-    return s, R, mr - s * R @ mp
+def align(poses, reference):
+    """The similarity x -> s R x + t that takes cameras poses [N, 4, 4] (camera-to-world) onto reference
+    [N, 4, 4], as (s, R, t): R the rotation nearest every reference orientation times the transpose of the
+    camera's (their chordal mean), then s and t the least-squares fit of the centres. The centres alone
+    (Umeyama's fit) turn the world to follow any bend in the recovered path: on juicebox 0.39 degrees from
+    the orientations' rotation (docs/results.md section 26)."""
+    U, _, Vt = np.linalg.svd((reference[:, :3, :3] @ np.swapaxes(poses[:, :3, :3], 1, 2)).sum(0))
+    R = (U * [1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt  # a rotation, not a reflection
+    c, cr = poses[:, :3, 3], reference[:, :3, 3]
+    a, b = (c - c.mean(0)) @ R.T, cr - cr.mean(0)
+    s = (a * b).sum() / (a**2).sum()
+    return s, R, cr.mean(0) - s * R @ c.mean(0)
 
 
 def pose_errors(poses, reference):
     """Each camera's rotation error (degrees) and centre error (a fraction of the extent of the reference's
     centres: the largest distance between two) of camera-to-world poses [N, 4, 4] against reference
-    [N, 4, 4], after the similarity that takes the centres onto the reference's (align)."""
-    c, cr = poses[:, :3, 3], reference[:, :3, 3]
-    s, R, t = align(c, cr)
+    [N, 4, 4], after the similarity that takes them onto the reference (align)."""
+    s, R, t = align(poses, reference)
+    cr = reference[:, :3, 3]
     extent = np.linalg.norm(cr[:, None] - cr[None], axis=-1).max()
-    centre = np.linalg.norm(s * c @ R.T + t - cr, axis=-1) / extent
+    centre = np.linalg.norm(s * poses[:, :3, 3] @ R.T + t - cr, axis=-1) / extent
     turn = np.swapaxes(reference[:, :3, :3], 1, 2) @ R @ poses[:, :3, :3]
     cos = (np.trace(turn, axis1=1, axis2=2) - 1) / 2
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))), centre
@@ -289,23 +296,26 @@ def natural(name):
     return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name)]
 
 
-def compare(capture, reference, video):
-    """The report's part on the capture's cameras (colmap.cameras) against those of the capture `reference`
-    (LLFF or COLMAP layout): photos matched by name; a video's frame k with the reference's k-th view in the
-    natural order of its names, as a video made of those images holds them."""
+def reference_cameras(reference):
+    """The cameras of the capture `reference` (LLFF or COLMAP layout), as its reader normalises them."""
     kind = layout(reference)
     if kind not in ("llff", "colmap"):
         raise DataError(f"--reference {reference} is a {kind} scene: give a capture in the LLFF or COLMAP layout")
-    ref = (llff if kind == "llff" else colmap).cameras(reference)
+    return (llff if kind == "llff" else colmap).cameras(reference)
+
+
+def compare(capture, ref, video):
+    """The report's part on the capture's cameras (colmap.cameras) against the reference's (reference_cameras):
+    photos matched by name; a video's frame k with the reference's k-th view in the natural order of its
+    names, as a video made of those images holds them."""
     index = {n: i for i, n in enumerate(ref["names"])}
     if video:
         index = {frame_name(k): index[n] for k, n in enumerate(sorted(ref["names"], key=natural))}
     ours = [i for i, n in enumerate(capture["names"]) if n in index]
     if len(ours) < 3:
-        raise DataError(f"--reference {reference}: {len(ours)} of the capture's views are its views (3 are needed)")
+        raise DataError(f"--reference: {len(ours)} of the capture's views are the reference's (3 are needed)")
     rot, centre = pose_errors(capture["poses"][ours], ref["poses"][[index[capture["names"][i]] for i in ours]])
     return {
-        "reference": reference,
         "views": len(ours),
         "rotation_error_deg": {"mean": float(rot.mean()), "max": float(rot.max())},
         "centre_error": {"mean": float(centre.mean()), "max": float(centre.max()), "of": "the reference's extent"},
@@ -313,6 +323,15 @@ def compare(capture, reference, video):
 
 
 # ----------------------------------------------------------------------------- the command line
+class Stopped(Exception):
+    """A signal that ends the script (Ctrl-C, SIGTERM, SIGHUP): raised where Python next runs, so that
+    the temporary folder is removed."""
+
+
+def stop(signum, frame):
+    raise Stopped(signum)
+
+
 def sync(path):
     """A file's bytes, or a folder's entries (where the system syncs folders), on disk."""
     if not os.path.isdir(path):
@@ -327,11 +346,12 @@ def sync(path):
 def summary(report):
     """The report in a few lines."""
     src = report["input"]
-    made = (
-        f"{len(src['frames'])} frames of {src['video_frames']} ({src['fps']:g} fps, the sharpest of each window)"
-        if "video_frames" in src
-        else f"{src['photos']} photos of {src['size'][0]}x{src['size'][1]}"
-    )
+    if "video_frames" not in src:
+        made = f"{src['photos']} photos of {src['size'][0]}x{src['size'][1]}"
+    elif len(src["frames"]) == src["video_frames"]:
+        made = f"every frame of {src['video_frames']} ({src['fps']:g} fps)"
+    else:
+        made = f"{len(src['frames'])} frames of {src['video_frames']} ({src['fps']:g} fps), the sharpest of each window"
     reg = report["registered"]
     lines = [
         f"{made}: {reg['images']} of {reg['of']} registered ({reg['fraction']:.1%}), mean reprojection error "
@@ -374,11 +394,15 @@ def main(argv=None):
     if os.path.exists(out) and (not os.path.isdir(out) or os.listdir(out)):
         raise DataError(f"{out} already exists and is not an empty folder: choose another OUT_DIR or remove it")
     names = None if video else photo_files(src)
+    ref = reference_cameras(args.reference) if args.reference else None  # read before the work it would end
 
     parent = os.path.dirname(out) or "."
     os.makedirs(parent, exist_ok=True)
     work = os.path.join(parent, f".{os.path.basename(out)}.{os.getpid()}.tmp")
     images = os.path.join(work, "images")
+    for name in ("SIGINT", "SIGTERM", "SIGHUP"):  # SIGHUP: not on Windows
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), stop)
     try:
         os.makedirs(images)
         start = t = time.perf_counter()
@@ -417,8 +441,8 @@ def main(argv=None):
             "pycolmap": f"{pycolmap.__version__}, SIFT on {'CUDA' if pycolmap.has_cuda else 'the CPU'}",
         }
         cams = colmap.cameras(work)  # read as the trainer reads it: a model it refuses is not handed over
-        if args.reference:
-            report["reference"] = compare(cams, args.reference, video)
+        if ref is not None:
+            report["reference"] = dict(compare(cams, ref, video), reference=args.reference)
         report["seconds"]["total"] = time.perf_counter() - start
         with open(os.path.join(work, "capture.json"), "w") as f:
             json.dump(report, f, indent=1)
@@ -429,9 +453,9 @@ def main(argv=None):
             os.rmdir(out)  # empty: checked above
         os.rename(work, out)
         sync(parent)
-    except KeyboardInterrupt:
-        print(f"stopped: nothing written to {out}", file=sys.stderr)
-        return 130
+    except Stopped as e:
+        print(f"stopped by {signal.Signals(e.args[0]).name}: nothing written to {out}", file=sys.stderr)
+        return 128 + e.args[0]
     finally:
         shutil.rmtree(work, ignore_errors=True)
     for line in summary(report):

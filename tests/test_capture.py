@@ -17,7 +17,7 @@ import torch
 from PIL import Image
 
 from conftest import ROOT
-from data import DataError, capture, colmap, llff
+from data import DataError, capture, colmap
 from data.builtin import prepare
 
 needs_pycolmap = pytest.mark.skipif(capture.pycolmap is None, reason="pycolmap not installed")
@@ -40,25 +40,26 @@ def texture(p):
 def views(tmp_path_factory):
     """The built-in scene's shapes on a floor 5 wide, textured, seen by N cameras walked once around them
     (radius 3.2, 2.1 to 2.3 above the floor's top, looking at the origin), W x H through a 60-degree pinhole:
-    an LLFF scene of them (images/v0.png .. v23.png: names that sort otherwise as strings and as numbers)
-    and its images [N, H, W, 3] uint8."""
+    an LLFF scene of them (images/v0.png .. v23.png: names that sort otherwise as strings and as numbers),
+    its images [N, H, W, 3] uint8 and its cameras [N, 4, 4] (camera-to-world, OpenGL axes)."""
     root = tmp_path_factory.mktemp("textured")
     rng = np.random.default_rng(1)
     f = 0.5 * W / math.tan(0.5 * prepare.AROUND_FOV)
-    c2ws, imgs, depths = [], [], []
+    c2ws = []
     for k in range(N):
         azimuth = 2 * math.pi * (k + rng.uniform(-0.25, 0.25)) / N
         c2ws.append(prepare.look_at([3.2 * math.cos(azimuth), 3.2 * math.sin(azimuth), 2.2 + rng.uniform(-0.1, 0.1)]))
-        o, d = prepare.pinhole_rays(c2ws[-1], W, H, f, (W / 2, H / 2))
-        floor = ((-2.5, -2.5, -1.3), (2.5, 2.5, -0.96))
-        hits = [prepare.hit_sphere(o, d, c, r)[0] for c, r, _ in prepare.SPHERES]
-        hits += [prepare.hit_box(o, d, lo, hi)[0] for lo, hi, _ in prepare.BOXES] + [prepare.hit_box(o, d, *floor)[0]]
-        t = torch.stack(hits).min(0).values
-        hit = torch.isfinite(t).numpy()
-        p = (o + torch.where(torch.isfinite(t), t, 0.0)[:, None] * d).numpy()
-        rgb = np.where(hit[:, None], texture(p), 0.5)  # beyond the floor: grey
-        imgs.append((rgb.reshape(H, W, 3) * 255 + 0.5).astype(np.uint8))
-        depths.append(t.numpy()[hit])  # z-depths: the rays' directions are 1 deep
+    # every view's rays at once: a few large tensors, not many small ones
+    o, d = (torch.cat(x) for x in zip(*[prepare.pinhole_rays(c2w, W, H, f, (W / 2, H / 2)) for c2w in c2ws]))
+    floor = ((-2.5, -2.5, -1.3), (2.5, 2.5, -0.96))
+    hits = [prepare.hit_sphere(o, d, c, r)[0] for c, r, _ in prepare.SPHERES]
+    hits += [prepare.hit_box(o, d, lo, hi)[0] for lo, hi, _ in prepare.BOXES] + [prepare.hit_box(o, d, *floor)[0]]
+    t = torch.stack(hits).min(0).values
+    hit = torch.isfinite(t)
+    p = (o + torch.where(hit, t, 0.0)[:, None] * d).numpy()
+    rgb = np.where(hit.numpy()[:, None], texture(p), 0.5)  # beyond the floor: grey
+    imgs = list((rgb.reshape(N, H, W, 3) * 255 + 0.5).astype(np.uint8))
+    depths = [z[seen] for z, seen in zip(t.numpy().reshape(N, -1), hit.numpy().reshape(N, -1))]  # z: d is 1 deep
     names = [f"v{k}" for k in range(N)]
     os.makedirs(root / "images")
     for name, img in zip(names, imgs):
@@ -66,24 +67,14 @@ def views(tmp_path_factory):
     rows = sorted(range(N), key=lambda k: names[k])  # LLFF's rows are its images sorted as strings
     prepare.write_llff(str(root), [names[k] for k in rows], [imgs[k] for k in rows], torch.stack(c2ws)[rows],
                        [depths[k] for k in rows], f)  # fmt: skip
-    return root, np.stack(imgs)
+    return root, np.stack(imgs), torch.stack(c2ws).numpy()
 
 
-def ground_truth(root, names):
-    """The LLFF scene's camera-to-world poses [len(names), 4, 4] (OpenGL axes) of the views names."""
-    arr = np.load(root / "poses_bounds.npy")
-    order = sorted(f"v{k}.png" for k in range(N))  # its rows are its images sorted as strings
-    m = arr[[order.index(n) for n in names], :15].reshape(-1, 3, 5)
-    poses = np.tile(np.eye(4), (len(names), 1, 1))
-    poses[:, :3, 0], poses[:, :3, 1], poses[:, :3, 2], poses[:, :3, 3] = m[:, :, 1], -m[:, :, 0], m[:, :, 2], m[:, :, 3]
-    return poses
-
-
-def check_poses(out, truth_of):
-    """The capture in out, as the COLMAP reader reads it, against the ground truth (truth_of: its names to
-    their poses): every view's rotation within 1 degree and centre within 1% of the extent."""
+def check_poses(out, truth):
+    """The capture in out, as the COLMAP reader reads it, against the cameras truth (of its image names):
+    every view's rotation within 1 degree and centre within 1% of the extent."""
     scene = colmap.read(str(out))
-    rot, centre = capture.pose_errors(scene["poses"], truth_of(scene["names"]))
+    rot, centre = capture.pose_errors(scene["poses"], np.stack([truth(n) for n in scene["names"]]))
     assert rot.max() < 1.0 and centre.max() < 0.01, (rot.max(), centre.max())
     return scene
 
@@ -182,13 +173,14 @@ def test_pose_errors():
         [[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]]
     )
     rot, _ = capture.pose_errors(poses, moved)
-    assert abs(rot[3] - 2.0) < 1e-9 and np.delete(rot, 3).max() < 1e-5
+    common = math.degrees(math.atan2(math.sin(a), 7 + math.cos(a)))  # the 8 orientations' chordal mean turns so far
+    assert abs(rot[3] - (2.0 - common)) < 1e-6 and np.abs(np.delete(rot, 3) - common).max() < 1e-6, rot
 
 
 # ----------------------------------------------------------------------------- posed by pycolmap
 @needs_pycolmap
 def test_photos_posed(views, tmp_path, capsys):
-    root, _ = views
+    root, _, c2ws = views
     out = tmp_path / "capture"
     assert capture.main([str(root / "images"), str(out), "--reference", str(root)]) == 0
     lines = capsys.readouterr().out.splitlines()
@@ -200,7 +192,7 @@ def test_photos_posed(views, tmp_path, capsys):
     )
     ref = report["reference"]  # matched by name
     assert ref["views"] == N and ref["rotation_error_deg"]["max"] < 1.0 and ref["centre_error"]["max"] < 0.01
-    scene = check_poses(out, lambda names: ground_truth(root, names))
+    scene = check_poses(out, lambda name: c2ws[int(name[1:-4])])  # vK.png
     f = 0.5 * W / math.tan(0.5 * prepare.AROUND_FOV)
     assert abs(scene["intrinsics"][0, 0] / f - 1) < 0.02, scene["intrinsics"][0]
     assert sorted(os.listdir(out)) == ["capture.json", "images", "sparse"]
@@ -210,7 +202,7 @@ def test_photos_posed(views, tmp_path, capsys):
 
 @needs_pycolmap
 def test_video_posed(views, tmp_path, capsys):
-    root, imgs = views
+    root, imgs, c2ws = views
     rng = np.random.default_rng(2)
     sharp = rng.integers(0, 2, N)  # each view filmed twice, once blurred: which is sharp
     film = np.stack([img if j == sharp[k] else blurred(img) for k, img in enumerate(imgs) for j in range(2)])
@@ -222,14 +214,14 @@ def test_video_posed(views, tmp_path, capsys):
     assert chosen == [2 * k + sharp[k] for k in range(N)] and report["input"]["video_frames"] == 2 * N
     assert report["registered"]["images"] == N and report["matching"].startswith("sequential")
     assert sorted(os.listdir(out / "images")) == [capture.frame_name(i) for i in chosen]
-    check_poses(out, lambda names: ground_truth(root, [f"v{int(n[6:12]) // 2}.png" for n in names]))
+    check_poses(out, lambda name: c2ws[int(name[6:12]) // 2])  # frame_NNNNNN.jpg: frames 2k and 2k + 1 see view k
     # --reference matches a video's frame k with the reference's k-th view in the natural order of its names
-    scene = llff.cameras(str(root))
-    frames = {"names": [capture.frame_name(k) for k in range(N)], "poses": scene["poses"][np.argsort(
-        [int(n[1:-4]) for n in scene["names"]])]}  # fmt: skip
-    assert capture.compare(frames, str(root), video=True)["rotation_error_deg"]["max"] < 1e-5
-    with pytest.raises(DataError, match="0 of the capture's views are its views"):
-        capture.compare(frames, str(root), video=False)  # photos are matched by name
+    ref = capture.reference_cameras(str(root))
+    natural = np.argsort([int(n[1:-4]) for n in ref["names"]])  # v0, v1, v2, ..., where strings sort v0, v1, v10
+    frames = {"names": [capture.frame_name(k) for k in range(N)], "poses": ref["poses"][natural]}
+    assert capture.compare(frames, ref, video=True)["rotation_error_deg"]["max"] < 1e-5
+    with pytest.raises(DataError, match="0 of the capture's views are the reference's"):
+        capture.compare(frames, ref, video=False)  # photos are matched by name
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -253,7 +245,7 @@ def test_no_pycolmap(tmp_path):
 
 @needs_pycolmap
 def test_bad_input(views, tmp_path, capsys):
-    root, imgs = views
+    root, imgs, _ = views
     out = tmp_path / "out"
     error(capsys, [tmp_path / "missing.mp4", out], ["missing.mp4 not found"])
     (tmp_path / "notes.txt").write_text("not a video")
@@ -262,6 +254,7 @@ def test_bad_input(views, tmp_path, capsys):
     os.makedirs(tmp_path / "empty")
     error(capsys, [tmp_path / "empty", out], ["holds 0 photos", "at least 10"])
     error(capsys, [root / "images", out, "--frames", "30"], ["--frames chooses a video's frames"])
+    error(capsys, [root / "images", out, "--reference", tmp_path / "empty"], ["empty", "is empty"])
     heic = tmp_path / "heic"
     os.makedirs(heic)
     (heic / "IMG_1.HEIC").write_bytes(b"\0\0\0\x18ftypheic")

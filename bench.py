@@ -8,6 +8,7 @@ budget on the same scene and resolution, then measured and compared.
     python bench.py --device cuda --res 400 --configs paper-uniform,paper-occupancy --budget 600
     python bench.py --configs occupancy-bf16 --set lr=2e-3 --no_test --out bench/choose   # a variant
     python bench.py --gpu_check --out bench/gpu     # on an NVIDIA GPU: the whole program, in under 10 minutes
+    python bench.py --viewer --budget 120 --out bench/viewer   # the browser viewer's cost to training, its frame rate
 
 Each configuration is a plain `nerf_single.py train` in its own process, scoring the views
 of --holdout during training (val, where settings are chosen; test for a run that only
@@ -27,6 +28,7 @@ s/image, test PSNR and peak memory.
 """
 
 import argparse
+import contextlib
 import functools
 import json
 import math
@@ -38,6 +40,8 @@ import sys
 import tempfile
 import threading
 import time
+
+import imageio.v2 as imageio
 
 import nerf_single as ns
 
@@ -456,6 +460,115 @@ def gpu_check(args):
 GPU_FRAMES = 8  # --gpu_check: the video's frames
 
 
+# ----------------------------------------------------------------------------- the viewer, in a headless browser
+CHROMIUM = "/usr/bin/chromium"  # Debian's chromium package: Playwright drives the system's browser
+# every image the page decodes is a frame shown (and, as it connects, a training camera's thumbnail)
+COUNT_FRAMES = """window.framesShown = 0; const made = URL.createObjectURL;
+URL.createObjectURL = (blob) => { window.framesShown += blob.type === "image/jpeg"; return made(blob); };"""
+
+
+@contextlib.contextmanager
+def browser():
+    """Headless Chromium, the system's, driven by Playwright (requirements-viewer.txt)."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        chromium = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])  # as root, no sandbox
+        try:
+            yield chromium
+        finally:
+            chromium.close()
+
+
+def open_page(chromium, url, width, height):
+    """The viewer at url in a new tab of width x height, connected, a canvas pixel a screen pixel (viser lowers the
+    ratio where WebGL is slow), without the notice that WebGL runs in software, which covers the view."""
+    page = chromium.new_page(viewport={"width": width, "height": height})
+    page.add_init_script(COUNT_FRAMES)
+    page.goto(f"{url}/?fixedDpr=1")
+    page.get_by_text("Connected").wait_for()
+    notice = page.locator(".mantine-Notification-closeButton")
+    if notice.count():
+        notice.click()
+        notice.wait_for(state="detached")
+    return page
+
+
+def frames_shown(page):
+    return page.evaluate("window.framesShown")
+
+
+def view_region(page):
+    """The page's 3D view, screenshot (the control panel is docked beside it): uint8 [H, W, 3]."""
+    return imageio.imread(page.screenshot(clip=page.locator("canvas").first.bounding_box()))[..., :3]
+
+
+def drag(page, dx, seconds, moves_s=30):
+    """Orbit the camera as a hand does: pressed at the view's centre and moved dx pixels across over `seconds`."""
+    box = page.locator("canvas").first.bounding_box()
+    x, y, n = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2, max(1, round(seconds * moves_s))
+    page.mouse.move(x, y)
+    page.mouse.down()
+    for k in range(1, n + 1):
+        page.mouse.move(x + dx * k / n, y)
+        time.sleep(seconds / n)
+    page.mouse.up()
+
+
+def viewer_bench(args):
+    """The viewer's cost to training: --preset cpu's steps/s (wall clock, between its log lines) alone and with
+    --view and a browser watching at rest (the view re-rendered as the run learns), runs of --budget training seconds
+    in the order alone, watched, watched, alone; then `view` of the last run (or of --checkpoint, without training):
+    its frame rate while the camera orbits for MOVE_S, and a screenshot of the page at rest (viewer.png)."""
+    report, ckpt = {"budget_s": args.budget, "steps_s": {"alone": [], "watched": []}}, args.checkpoint
+    with browser() as chromium:
+        for k, how in enumerate([] if ckpt else ["alone", "watched", "watched", "alone"]):
+            settings = {**ns.PRESETS["cpu"], "scene_dir": args.scene_dir, "res": args.res, "time_budget": args.budget,
+                        "i_print": 50, "out_dir": args.out, "run_name": f"{how}{k}", "device": args.device}  # fmt: skip
+            cmd = [sys.executable, os.path.join(HERE, "nerf_single.py"), "train", *flags(settings)]
+            lines, page, proc = [], None, watched(cmd + ["--view", "--port", "0"] * (how == "watched"))
+            for line in proc.stdout:
+                lines.append((time.perf_counter(), line))
+                if line.startswith("viewer: "):
+                    page = open_page(chromium, line.split()[1], 1280, 720)
+            if proc.wait():
+                raise subprocess.CalledProcessError(proc.returncode, cmd)
+            iters = [(t, int(line.split()[1])) for t, line in lines if line.startswith("iter ")][1:]  # past start-up
+            report["steps_s"][how].append((iters[-1][1] - iters[0][1]) / (iters[-1][0] - iters[0][0]))
+            if page:
+                page.close()
+            ckpt = os.path.join(args.out, f"{how}{k}", "latest.pt")
+        proc = watched(
+            [sys.executable, os.path.join(HERE, "nerf_single.py"), "view", "--checkpoint", ckpt, "--port", "0"]
+        )
+        url = next(line.split()[1] for line in proc.stdout if line.startswith("viewer: "))
+        page = open_page(chromium, url, 1280, 720)
+        time.sleep(REST_S)
+        shown = frames_shown(page)
+        drag(page, 600, MOVE_S)
+        report["moving_fps"], report["checkpoint"] = (frames_shown(page) - shown) / MOVE_S, ckpt
+        time.sleep(REST_S)
+        page.screenshot(path=os.path.join(args.out, "viewer.png"))
+        proc.send_signal(signal.SIGINT)
+        proc.wait()
+    if not args.checkpoint:
+        alone, seen = (statistics.mean(report["steps_s"][k]) for k in ("alone", "watched"))
+        report["cost"] = 1 - seen / alone
+        print(f"steps/s alone {alone:.2f}, watched {seen:.2f}: the viewer costs {report['cost']:.1%}")
+    print(f"view: {report['moving_fps']:.1f} frames/s while the camera moves; {os.path.join(args.out, 'viewer.png')}")
+    with open(os.path.join(args.out, "viewer.json"), "w") as f:
+        json.dump(report, f, indent=1)
+    return report
+
+
+MOVE_S, REST_S = 10.0, 3.0  # --viewer: how long the camera orbits, and rests before a screenshot
+
+
+def watched(cmd):  # a command whose lines are read as they come
+    print("==", " ".join(cmd), flush=True)
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+
+
 def report_row(name, r, base):
     """One configuration's row of bench.md, its ratios to the first configuration's."""
     o = {**ns.asdict(ns.Config()), **r["overrides"]}
@@ -573,6 +686,8 @@ def main():
     p.add_argument("--processes", action="store_true", help="1 process x 2 threads against 2 x 1 instead")
     p.add_argument("--gpu_check", action="store_true", help="the whole program on a GPU, lego at 400x400 (gpu_check)")
     p.add_argument("--iters", type=int, default=300, help="--processes: iterations of each run")
+    p.add_argument("--viewer", action="store_true", help="the viewer's cost to training and frame rate instead")
+    p.add_argument("--checkpoint", help="--viewer: the frame rate and picture of this run alone, no training")
     p.add_argument("--probe", help=argparse.SUPPRESS)
     p.add_argument("--probe_cost", nargs=4, help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -602,6 +717,8 @@ def main():
         return processes(args)
     if args.gpu_check:
         return gpu_check(args)
+    if args.viewer:
+        return viewer_bench(args)
     names = args.configs.split(",")
     unknown = [n for n in names if n not in CONFIGS]
     if unknown:

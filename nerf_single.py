@@ -1137,6 +1137,27 @@ def film(model, camera, cfg, dtype, n_frames, grid=None, camera_path="auto"):
     return runtime.shared(poses, frame)
 
 
+VIEW_PATH_FRAMES = 120  # the viewer's render path, as long as render's video
+
+
+def open_viewer(model, views, cfg, dtype, grid, host, port):
+    """The browser's view of model (viewer.py), rendered by render_image, colour or depth as film draws them; views:
+    the training views, shown as frustums. viser is optional (requirements-viewer.txt): without it, one line."""
+    try:
+        import viewer
+    except ModuleNotFoundError as e:
+        if e.name != "viser":
+            raise
+        raise runtime.UserError("the viewer needs viser: pip install -r requirements-viewer.txt") from None
+    device = next(model.parameters()).device
+
+    def picture(camera, c2w, depth):
+        rgb, d, acc = render_image(model, camera, c2w.to(device), cfg, dtype, grid)
+        return to_uint8(with_depth(cfg, d, acc) if depth else rgb)
+
+    return viewer.Viewer(views, scenes.video_path(cfg, VIEW_PATH_FRAMES), picture, host, port)
+
+
 # stall_check: a run whose train PSNR has risen less than STALL_DB over its first FIRST_ITERS iterations' learns
 # nothing (a dead network, too high a learning rate, a scene space that cuts off what the views see)
 FIRST_ITERS, STALL_DB = 20, 3.0
@@ -1227,15 +1248,19 @@ def timed_step(run, i):
     return loss, shown, lr
 
 
-def train(cfg, resume=None):
-    """Train, log, save, test and film; whatever stops it, what was not saved is saved first."""
+def train(cfg, resume=None, view=None):
+    """Train, log, save, test and film; whatever stops it, what was not saved is saved first. view: (host, port) of a
+    browser viewer of the EMA weights, served by the first process between steps."""
     run = Run(cfg, resume)
     cfg = run.cfg  # with what the scene decided
     background = psnr(torch.full_like(run.train_views.images, scenes.background(cfg)), run.train_views.images)
     start, start_time, losses, stop, first = run.it, run.train_time, [], [], []
+    viewer = None
+    if view and runtime.rank() == 0:  # the first process serves the browser
+        viewer = open_viewer(run.ema.shadow, run.train_views, cfg, run.dtype, run.grid, *view)
     quiet = not sys.stderr.isatty() or runtime.rank() > 0  # in a log file, the log lines carry the progress
     bar = tqdm(range(run.it, cfg.n_iters), initial=run.it, total=cfg.n_iters, dynamic_ncols=True, disable=quiet)
-    with runtime.stop_signals(stop), bar:
+    with runtime.stop_signals(stop), bar, viewer or contextlib.nullcontext():
         with runtime.phase(run, "writing the log"):
             log_start(run)
         for i in bar:
@@ -1244,6 +1269,8 @@ def train(cfg, resume=None):
                 signum, out_of_time = runtime.agree(
                     [stop[0] if stop else 0, 0 < cfg.time_budget <= run.train_time], run.device
                 )
+            if viewer:
+                viewer.between_steps(run.it)
             losses.append(shown.item())
             first += losses[-1:] if start == 0 and run.it <= FIRST_ITERS else []
             last = run.it == cfg.n_iters or out_of_time
@@ -1307,6 +1334,13 @@ def run_render(path, overrides=None, n_frames=120, fps=30, camera_path="auto"):
     return video
 
 
+def run_view(path, overrides, host, port):
+    """A checkpoint in the browser (open_viewer) until Ctrl-C."""
+    r = restore(path, overrides)
+    views = scenes.load_views(r.cfg, scenes.train_split(r.cfg))  # the training cameras, shown as frustums
+    open_viewer(r.model, views, r.cfg, r.dtype, r.grid, host, port).serve()
+
+
 # ----------------------------------------------------------------------------- command line
 class ArgumentParser(argparse.ArgumentParser):
     def error(self, message):  # one line and exit code 2, like every other user error
@@ -1328,12 +1362,19 @@ def parse_args(argv):
     commands = parser.add_subparsers(dest="command", required=True)
     about = dict(train="train from scratch (also what no command means), or resume",
                  eval="score a checkpoint on the test views",
-                 render="a video of a checkpoint along the scene's camera path: colour | depth")  # fmt: skip
+                 render="a video of a checkpoint along the scene's camera path: colour | depth",
+                 view="look around a checkpoint in the browser (viser: requirements-viewer.txt)")  # fmt: skip
     subs = {name: commands.add_parser(name, help=text, description=text) for name, text in about.items()}
     subs["train"].add_argument("--resume", metavar="PATH", help="continue the run of this checkpoint")
     subs["train"].add_argument("--preset", choices=PRESETS, help="a named set of settings, under the ones given")
-    for name in ("eval", "render"):
+    subs["train"].add_argument("--view", action="store_true", default=None, help="watch it learn in the browser")
+    for name in ("eval", "render", "view"):
         subs[name].add_argument("--checkpoint", metavar="PATH", required=True)
+    for name in ("train", "view"):
+        where = dict(default=argparse.SUPPRESS, help="the viewer's address [127.0.0.1] (0.0.0.0: every network's)")
+        subs[name].add_argument("--host", **where)
+        where = dict(default=argparse.SUPPRESS, help="the viewer's port [8080] (taken: the next free one)")
+        subs[name].add_argument("--port", type=int, **where)
     subs["render"].add_argument("--n_frames", type=int, default=120)
     subs["render"].add_argument("--fps", type=int, default=30)
     subs["render"].add_argument("--path", choices=("auto", *scenes.PATHS), default="auto", help="the camera path")
@@ -1353,16 +1394,22 @@ def main(argv=None):
 
     def body():
         command, opts, overrides = parse_args(sys.argv[1:] if argv is None else list(argv))
+        view = command == "view" or opts.get("view")  # view, or train --view
+        if {"host", "port"} & opts.keys() and not view:
+            raise runtime.UserError("--host and --port are the viewer's: add --view")
+        view = (opts.get("host", "127.0.0.1"), opts.get("port", 8080)) if view else None
         if command == "eval":
             run_eval(opts["checkpoint"], overrides)
         elif command == "render":
             run_render(opts["checkpoint"], overrides, opts["n_frames"], opts["fps"], opts["path"])
+        elif command == "view":
+            run_view(opts["checkpoint"], overrides, *view)
         elif "resume" in opts:  # a resumed run keeps its own config, plus any overrides
             if "preset" in opts:
                 raise runtime.UserError("--preset is for a new run: a resumed run keeps the settings of its checkpoint")
-            train(load_checkpoint(opts["resume"], overrides)[1], opts["resume"])
+            train(load_checkpoint(opts["resume"], overrides)[1], opts["resume"], view)
         else:
-            train(preset_config(opts.get("preset"), overrides))
+            train(preset_config(opts.get("preset"), overrides), view=view)
 
     return runtime.command(body, user_errors=(DataError,))  # DataError: a scene that cannot be read, the user's
 

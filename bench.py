@@ -462,7 +462,7 @@ GPU_FRAMES = 8  # --gpu_check: the video's frames
 
 # ----------------------------------------------------------------------------- the viewer, in a headless browser
 CHROMIUM = "/usr/bin/chromium"  # Debian's chromium package: Playwright drives the system's browser
-# every image the page decodes is a frame shown (and, as it connects, a training camera's thumbnail)
+# every image the page decodes is a frame shown
 COUNT_FRAMES = """window.framesShown = 0; const made = URL.createObjectURL;
 URL.createObjectURL = (blob) => { window.framesShown += blob.type === "image/jpeg"; return made(blob); };"""
 
@@ -504,22 +504,26 @@ def view_region(page):
 
 
 def drag(page, dx, seconds, moves_s=30):
-    """Orbit the camera as a hand does: pressed at the view's centre and moved dx pixels across over `seconds`."""
+    """Orbit the camera as a hand does: pressed at the view's centre and moved dx pixels across, a move every 1 /
+    moves_s s (or as fast as the page takes them) for `seconds`; the seconds it took."""
     box = page.locator("canvas").first.bounding_box()
     x, y, n = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2, max(1, round(seconds * moves_s))
     page.mouse.move(x, y)
     page.mouse.down()
+    t0 = time.perf_counter()
     for k in range(1, n + 1):
         page.mouse.move(x + dx * k / n, y)
-        time.sleep(seconds / n)
+        time.sleep(max(0.0, t0 + k / moves_s - time.perf_counter()))
     page.mouse.up()
+    return time.perf_counter() - t0
 
 
 def viewer_bench(args):
     """The viewer's cost to training: --preset cpu's steps/s (wall clock, between its log lines) alone and with
     --view and a browser watching at rest (the view re-rendered as the run learns), runs of --budget training seconds
     in the order alone, watched, watched, alone; then `view` of the last run (or of --checkpoint, without training):
-    its frame rate while the camera orbits for MOVE_S, and a screenshot of the page at rest (viewer.png)."""
+    a screenshot of the page at rest (viewer.png), and the frames the page shows a second while the camera orbits for
+    MOVE_S. The browser runs beside them, its WebGL in software: it draws the view without the training cameras."""
     report, ckpt = {"budget_s": args.budget, "steps_s": {"alone": [], "watched": []}}, args.checkpoint
     with browser() as chromium:
         for k, how in enumerate([] if ckpt else ["alone", "watched", "watched", "alone"]):
@@ -530,10 +534,11 @@ def viewer_bench(args):
             for line in proc.stdout:
                 lines.append((time.perf_counter(), line))
                 if line.startswith("viewer: "):
-                    page = open_page(chromium, line.split()[1], 1280, 720)
+                    page = open_page(chromium, line.split()[1], *PAGE)
+                    page.get_by_label("Training cameras").uncheck()
             if proc.wait():
                 raise subprocess.CalledProcessError(proc.returncode, cmd)
-            iters = [(t, int(line.split()[1])) for t, line in lines if line.startswith("iter ")][1:]  # past start-up
+            iters = [(t, int(line.split()[1])) for t, line in lines if " | loss " in line][1:]  # past start-up
             report["steps_s"][how].append((iters[-1][1] - iters[0][1]) / (iters[-1][0] - iters[0][0]))
             if page:
                 page.close()
@@ -542,14 +547,21 @@ def viewer_bench(args):
             [sys.executable, os.path.join(HERE, "nerf_single.py"), "view", "--checkpoint", ckpt, "--port", "0"]
         )
         url = next(line.split()[1] for line in proc.stdout if line.startswith("viewer: "))
-        page = open_page(chromium, url, 1280, 720)
+        page = open_page(chromium, url, *PAGE)
+        page.get_by_label("Training cameras").uncheck()
         time.sleep(REST_S)
         shown = frames_shown(page)
-        drag(page, 600, MOVE_S)
-        report["moving_fps"], report["checkpoint"] = (frames_shown(page) - shown) / MOVE_S, ckpt
+        seconds = drag(page, PAGE[0] / 2, MOVE_S / 2) + drag(page, -PAGE[0] / 2, MOVE_S / 2)  # there and back
+        report["moving_fps"], report["checkpoint"] = (frames_shown(page) - shown) / seconds, ckpt
+        page.get_by_label("Training cameras").check()
         time.sleep(REST_S)
+        shown = frames_shown(page)
+        page.get_by_role("slider").press("End")  # the picture at the view's own size
+        while frames_shown(page) == shown:
+            time.sleep(0.1)
+        time.sleep(1.0)
         page.screenshot(path=os.path.join(args.out, "viewer.png"))
-        proc.send_signal(signal.SIGINT)
+        proc.terminate()
         proc.wait()
     if not args.checkpoint:
         alone, seen = (statistics.mean(report["steps_s"][k]) for k in ("alone", "watched"))
@@ -561,7 +573,7 @@ def viewer_bench(args):
     return report
 
 
-MOVE_S, REST_S = 10.0, 3.0  # --viewer: how long the camera orbits, and rests before a screenshot
+MOVE_S, REST_S, PAGE = 10.0, 3.0, (800, 450)  # --viewer: how long the camera orbits, rests first; the window
 
 
 def watched(cmd):  # a command whose lines are read as they come

@@ -5,8 +5,9 @@ Reading order: Config, then the paper's path, which `--sampler uniform` trains: 
 ndc_rays), positional_encoding, the NeRF MLP, volume_render (Eq. 3), sample_pdf (section 5.2) and
 render_rays. Then what models only what a scene needs: the occupancy grid, whose sampler (the default)
 queries the networks only where the scene is, and contracted space for captures that see all around.
-Then the data, and the loop: train_step (Eq. 6), EMA, evaluate, train, eval, render. What keeps a
-run alive (processes under torchrun, failures, signals, files written whole) is in runtime.py.
+Then the data, and the loop: train_step (Eq. 6), EMA, evaluate, train, eval, render, view. What keeps a
+run alive (processes under torchrun, failures, signals, files written whole) is in runtime.py; the browser
+viewer (viser) is in viewer.py.
 
     python nerf_single.py --preset demo         # the built-in scene on a CPU: train, then test
     python data/nerf_synthetic/prepare.py lego  # download lego into data/nerf_synthetic/lego
@@ -14,6 +15,7 @@ run alive (processes under torchrun, failures, signals, files written whole) is 
     python nerf_single.py train --resume checkpoints/lego/latest.pt --n_iters 300000   # any Config field: --name value
     python nerf_single.py eval --checkpoint checkpoints/lego/latest.pt                 # score the test views
     python nerf_single.py render --checkpoint checkpoints/lego/latest.pt               # a video (--path orbit, arc)
+    python nerf_single.py view --checkpoint checkpoints/lego/latest.pt   # look around it in the browser (train --view)
 """
 
 import argparse

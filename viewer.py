@@ -25,9 +25,9 @@ from data.scenes import Camera
 PREVIEW_S = 0.1  # while the camera moves, a frame takes about this long at the rays/s measured on the last frames
 REST_S = 0.25  # the camera rests once it has not moved for this long: its view is rendered at full size
 FIRST_RAYS = 4096  # the first frame's size, before any rays/s is measured
+BAND_RAYS = 8192  # a frame is rendered in bands of rows of about this many rays: a newer camera abandons it between
 SHARE = 0.08  # during training the viewer takes at most this share of the time (a step takes the rest)
 PATH_FPS = 30  # the render path plays at the speed of render's videos
-THUMB = 64  # the training images shown in their frustums at most this wide
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0])  # OpenCV's camera axes to OpenGL's: y and z turn round
 
 
@@ -57,14 +57,13 @@ def view_of(fov, width, height, ndc):
 class Watch:
     """One browser tab: the newest camera it sent (wxyz, position, fov, canvas width and height; version counts the
     changes), when it last moved, and the frame last sent: its version, whether at full size, the training iteration
-    it showed (shown), and the Camera and c2w it was rendered at (sent)."""
+    it showed."""
 
     client: viser.ClientHandle
     camera: tuple = None
     version: int = 0
     moved: float = 0.0
     shown: tuple = (-1, False, -1)
-    sent: tuple = None
 
 
 class Viewer:
@@ -74,7 +73,7 @@ class Viewer:
 
     def __init__(self, views, path, picture, host="127.0.0.1", port=8080):
         self.path, self.picture, self.ndc = path.cpu().numpy(), picture, views.camera.ndc
-        self.watches, self.lock, self.rays_s, self.spent, self.frames = {}, threading.Lock(), None, 0.0, 0
+        self.watches, self.lock, self.rays_s, self.frames = {}, threading.Lock(), None, 0
         self.play_from, self.next_at, self.it, self.closed = None, 0.0, 0, False
         with contextlib.redirect_stdout(io.StringIO()):  # viser's banner: the one line below says where it is
             self.server = server = viser.ViserServer(host=host, port=port, verbose=False)
@@ -101,19 +100,16 @@ class Viewer:
         runtime.log(f"viewer: http://{server.get_host()}:{server.get_port()}")
 
     def add_frustums(self, views):
-        """The training cameras, each with its image, a tenth of their distance to the path's centre in size."""
+        """The training cameras, wireframes a twentieth of their distance to the path's centre deep."""
         cam, poses = views.camera, views.poses.cpu().numpy()
-        reach = np.linalg.norm(poses[:, :3, 3] - llff.axes_centre(self.path)[0], axis=-1)
-        step = max(1, cam.width // THUMB)
+        depth = 0.05 * float(np.median(np.linalg.norm(poses[:, :3, 3] - llff.axes_centre(self.path)[0], axis=-1)))
         frustums = []
         for k, pose in enumerate(poses):
-            fy = float(cam.focal[k][1])
             wxyz, position = viser_from_c2w(pose)
-            thumb = (views.images[k, ::step, ::step].float().clamp(0, 1) * 255).byte().cpu().numpy()
+            fov = 2 * math.atan(cam.height / 2 / float(cam.focal[k][1]))
             frustums.append(self.server.scene.add_camera_frustum(
-                f"/training/{k}", 2 * math.atan(cam.height / 2 / fy), cam.width / cam.height,
-                scale=0.1 * float(np.median(reach)), thickness=1.5, thickness_units="screen", image=thumb,
-                format="jpeg", wxyz=wxyz, position=position,
+                f"/training/{k}", fov, cam.width / cam.height, scale=depth, thickness=1.5, thickness_units="screen",
+                wxyz=wxyz, position=position,
             ))  # fmt: skip
         return frustums
 
@@ -162,11 +158,10 @@ class Viewer:
         return max(1, round(width * scale)), max(1, round(height * scale))
 
     def render(self, watch, version, camera, full):
-        """The frame in bands of rows, given up when the browser's camera moves on: the uint8 image, and the Camera
-        and c2w it shows; None if given up."""
+        """The frame (uint8), in bands of rows; None where the browser's camera moved on before its last band."""
         width, height = self.size(camera, full)
         view, c2w = view_of(camera[2], width, height, self.ndc), c2w_from_viser(*camera[:2])
-        rows, bands, t0 = max(1, 8192 // width), [], time.perf_counter()
+        rows, bands, t0 = max(1, BAND_RAYS // width), [], time.perf_counter()
         for top in range(0, height, rows):
             if watch.version != version or watch.client.client_id not in self.watches:
                 return None
@@ -174,7 +169,7 @@ class Viewer:
             bands.append(self.picture(band, c2w, self.mode.value == "depth"))
         rays_s = width * height / max(time.perf_counter() - t0, 1e-6)
         self.rays_s = rays_s if self.rays_s is None else 0.5 * (self.rays_s + rays_s)
-        return np.concatenate(bands), view, c2w
+        return np.concatenate(bands)
 
     def step(self):
         """Play the path one frame on, and render one out-of-date view; whether there was one."""
@@ -188,13 +183,10 @@ class Viewer:
         job = self.next_frame(now)
         if job is None:
             return False
-        t0, (watch, version, _, full) = time.perf_counter(), job
-        frame = self.render(*job)
-        if frame is not None:
-            watch.client.scene.set_background_image(frame[0], format="jpeg", jpeg_quality=90)
-            watch.shown, watch.sent = (version, full, self.it), frame[1:]
-            self.frames += 1
-        self.spent += time.perf_counter() - t0
+        (watch, version, _, full), image = job, self.render(*job)
+        if image is not None:
+            watch.client.scene.set_background_image(image, format="jpeg", jpeg_quality=90)
+            watch.shown, self.frames = (version, full, self.it), self.frames + 1
         return True
 
     def serve(self):

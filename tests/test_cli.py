@@ -137,7 +137,7 @@ def test_help_lists_every_config_field_with_its_comment(capsys):
 
 def test_a_preset_sets_its_fields_under_the_ones_given(monkeypatch):
     seen = []
-    monkeypatch.setattr(ns, "train", lambda cfg, resume=None: seen.append(cfg))
+    monkeypatch.setattr(ns, "train", lambda cfg, resume=None, view=None: seen.append(cfg))
     assert ns.main(["--preset", "demo", "--n_iters", "7"]) == 0
     want = ns.Config(**{**ns.PRESETS["demo"], "n_iters": 7})
     assert seen == [want] and want.scene_dir == "builtin" and want.n_iters == 7
@@ -151,7 +151,7 @@ def test_a_preset_reads_a_capture_narrower_than_its_res_at_the_images_width(monk
     takes the images' own width (a COLMAP capture's too); a --res given is the user's: one that would upsample is
     still refused."""
     seen = []
-    monkeypatch.setattr(ns, "train", lambda cfg, resume=None: seen.append(cfg))
+    monkeypatch.setattr(ns, "train", lambda cfg, resume=None, view=None: seen.append(cfg))
     capture = builtin.prepare(24, str(tmp_path), "forward")
     write_scene(str(tmp_path / "blender"))
     assert ns.main(["--preset", "capture-cpu", "--scene_dir", capture]) == 0 and seen[-1].res == 24
@@ -170,7 +170,7 @@ def test_the_paper_preset_is_the_papers_training(monkeypatch):
     the paper: a preset that kept a default of ours (the occupancy sampler, a warm-up, the EMA, bf16,
     400 px) fails."""
     seen = []
-    monkeypatch.setattr(ns, "train", lambda cfg, resume=None: seen.append(cfg))
+    monkeypatch.setattr(ns, "train", lambda cfg, resume=None, view=None: seen.append(cfg))
     assert ns.main(["--preset", "paper"]) == 0
     paper = {"sampler": "uniform", "N_coarse": 64, "N_fine": 128, "batch_rays": 4096, "L_pos": 10, "L_dir": 4,
              "D": 8, "W": 256, "W_coarse": 0, "skip": 4, "lr": 5e-4, "warmup_iters": 0, "precision": "fp32",

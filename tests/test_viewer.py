@@ -81,17 +81,23 @@ def frame(scene_dir, tmp_path, sampler="uniform"):
     v.cap.value = 48
     wxyz, position = viewer.viser_from_c2w(scenes.video_path(cfg, 4)[0])
     watch = v.watches[0] = viewer.Watch(Client(), (tuple(wxyz), tuple(position), 0.8, 96, 64), 1)
-    image, camera, c2w = v.render(watch, 1, watch.camera, True)
+    image, (camera, c2w) = v.render(watch, 1, watch.camera, True), sent(v, watch)
     rgb, depth, acc = ns.render_image(model, camera, c2w, cfg, None, grid)
     v.mode.value = "depth"
     depths = (
-        v.render(watch, 1, watch.camera, True)[0],
+        v.render(watch, 1, watch.camera, True),
         ns.to_uint8(scenes.depth_map(depth, acc, cfg.scene_space, cfg.near, cfg.far)),
     )
     v.mode.value = "colour"
     return dict(
         viewer=v, image=image, camera=camera, rgb=ns.to_uint8(rgb), depths=depths, views=views, grid=grid, before=before
     )
+
+
+def sent(v, watch):
+    """The Camera and c2w of the full-size frame of the watch's camera."""
+    wxyz, position, fov, *canvas = watch.camera
+    return viewer.view_of(fov, *v.size(watch.camera, True), v.ndc), viewer.c2w_from_viser(wxyz, position)
 
 
 @pytest.mark.parametrize("space", ["box", "ndc", "contract"])
@@ -123,7 +129,7 @@ def test_during_training_the_viewer_takes_its_share_of_the_time_and_none_unwatch
         v.watches.clear()
         for it in range(20):
             v.between_steps(it)
-        assert v.frames == 0 and v.spent == 0.0
+        assert v.frames == 0
         v.watches[0] = viewer.Watch(Client(), ((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, -4.0), 0.8, 64, 64), 1)
         v.cap.value, spans, step = 16, [], v.step
 
@@ -145,6 +151,20 @@ def test_during_training_the_viewer_takes_its_share_of_the_time_and_none_unwatch
         v.between_steps(-1)  # the view is out of date: it renders, and fails
         assert v.closed
     assert "viewer closed by ZeroDivisionError" in capsys.readouterr().out
+
+
+def test_a_newer_camera_abandons_a_render(tmp_path, monkeypatch):
+    monkeypatch.setattr(viewer, "BAND_RAYS", 1)  # a band a row
+    with frame(box_scene(tmp_path), tmp_path)["viewer"] as v:
+        watch, picture, bands = v.watches[0], v.picture, []
+
+        def moved_on(*args):
+            bands.append(picture(*args))
+            watch.version += 1  # the browser sent a newer camera
+            return bands[-1]
+
+        v.picture = moved_on
+        assert v.render(watch, watch.version, watch.camera, True) is None and len(bands) == 1
 
 
 def test_without_viser_view_says_how_to_install_it_and_training_works(trained, monkeypatch, capsys):
@@ -215,8 +235,8 @@ def shown(page):
     raise TimeoutError("the view keeps changing")
 
 
-def psnr_to_render(picture, watch, r):
-    camera, c2w = watch.sent
+def psnr_to_render(picture, v, watch, r):
+    camera, c2w = sent(v, watch)
     rgb = ns.render_image(r.model, camera, c2w, r.cfg, r.dtype, r.grid)[0]
     assert picture.shape == (camera.height, camera.width, 3), (picture.shape, camera)
     return ns.psnr(torch.from_numpy(picture) / 255.0, rgb)
@@ -225,11 +245,11 @@ def psnr_to_render(picture, watch, r):
 def test_the_page_shows_render_image_at_its_camera_starting_at_the_first_video_camera(viewing):
     v, page, r = viewing
     watch = full_frame(v)
-    first, c2w = scenes.video_path(r.cfg, ns.VIEW_PATH_FRAMES)[0], watch.sent[1]
+    first, c2w = scenes.video_path(r.cfg, ns.VIEW_PATH_FRAMES)[0], sent(v, watch)[1]
     assert torch.allclose(c2w[:3, 3], first[:3, 3], atol=1e-4) and torch.allclose(c2w[:3, 2], first[:3, 2], atol=1e-3)
     cam = scenes.load_views(r.cfg, "train").camera  # and the training cameras' field of view
     assert math.isclose(watch.camera[2], 2 * math.atan(cam.height / 2 / float(cam.focal[0][1])), rel_tol=1e-6)
-    assert psnr_to_render(shown(page), watch, r) >= 30.0
+    assert psnr_to_render(shown(page), v, watch, r) >= 30.0
 
 
 def test_the_play_button_moves_the_camera_along_the_render_path_and_stops(viewing):
@@ -254,7 +274,7 @@ def test_a_drag_in_the_page_brings_a_new_frame(viewing):
     watch = full_frame(v, after=version)
     after = shown(page)
     assert not np.array_equal(before, after)
-    assert psnr_to_render(after, watch, r) >= 30.0
+    assert psnr_to_render(after, v, watch, r) >= 30.0
 
 
 def test_a_run_watched_in_the_browser_goes_on_when_the_browser_closes(scene, chromium, tmp_path, monkeypatch):

@@ -74,7 +74,7 @@ class Viewer:
     def __init__(self, views, path, picture, host="127.0.0.1", port=8080):
         self.path, self.picture, self.ndc = path.cpu().numpy(), picture, views.camera.ndc
         self.watches, self.lock, self.rays_s, self.frames = {}, threading.Lock(), None, 0
-        self.play_from, self.next_at, self.it, self.closed = None, 0.0, 0, False
+        self.play_from, self.played, self.next_at, self.it, self.closed = None, -1, 0.0, 0, False
         with contextlib.redirect_stdout(io.StringIO()):  # viser's banner: the one line below says where it is
             self.server = server = viser.ViserServer(host=host, port=port, verbose=False)
         server.gui.main_panel.dock_right()  # beside the view, not over it
@@ -96,7 +96,7 @@ class Viewer:
         start.fov = float(2 * math.atan(views.camera.height / 2 / float(views.camera.focal[0][1])))
         start.position, start.look_at, start.up = self.path[0, :3, 3], centre, up
         server.on_client_connect(self.connect)
-        server.on_client_disconnect(lambda client: self.watches.pop(client.client_id, None))
+        server.on_client_disconnect(self.disconnect)
         runtime.log(f"viewer: http://{server.get_host()}:{server.get_port()}")
 
     def add_frustums(self, views):
@@ -115,7 +115,8 @@ class Viewer:
 
     # ------------------------------------------------------------------------- what the browsers send
     def connect(self, client):
-        watch = self.watches[client.client_id] = Watch(client)
+        with self.lock:
+            watch = self.watches[client.client_id] = Watch(client)
 
         @client.camera.on_update
         def moved(camera):
@@ -123,6 +124,10 @@ class Viewer:
             with self.lock:
                 if seen != watch.camera:
                     watch.camera, watch.version, watch.moved = seen, watch.version + 1, time.perf_counter()
+
+    def disconnect(self, client):
+        with self.lock:
+            self.watches.pop(client.client_id, None)
 
     def show_cameras(self):
         for frustum in self.frustums:
@@ -172,11 +177,11 @@ class Viewer:
         return np.concatenate(bands)
 
     def step(self):
-        """Play the path one frame on, and render one out-of-date view; whether there was one."""
+        """Move the browsers' cameras along the path while it plays, and render one out-of-date view; whether there
+        was one."""
         now = time.perf_counter()
-        if self.play_from is not None:
-            k = int((now - self.play_from) * PATH_FPS) % len(self.path)
-            wxyz, position = viser_from_c2w(self.path[k])
+        if self.play_from is not None and self.played != (k := int((now - self.play_from) * PATH_FPS) % len(self.path)):
+            wxyz, position, self.played = *viser_from_c2w(self.path[k]), k
             for watch in list(self.watches.values()):
                 with watch.client.atomic():
                     watch.client.camera.wxyz, watch.client.camera.position = wxyz, position

@@ -8,7 +8,7 @@ budget on the same scene and resolution, then measured and compared.
     python bench.py --device cuda --res 400 --configs paper-uniform,paper-occupancy --budget 600
     python bench.py --configs occupancy-bf16 --set lr=2e-3 --no_test --out bench/choose   # a variant
     python bench.py --gpu_check --out bench/gpu     # on an NVIDIA GPU: the whole program, in under 10 minutes
-    python bench.py --viewer --budget 120 --out bench/viewer   # the browser viewer's cost to training, its frame rate
+    python bench.py --viewer --budget 240 --out bench/viewer   # the browser viewer's cost to training, its frame rate
 
 Each configuration is a plain `nerf_single.py train` in its own process, scoring the views
 of --holdout during training (val, where settings are chosen; test for a run that only
@@ -519,30 +519,53 @@ def drag(page, dx, seconds, moves_s=30):
 
 
 def viewer_bench(args):
-    """The viewer's cost to training: --preset cpu's steps/s (wall clock, between its log lines) alone and with
-    --view and a browser watching at rest (the view re-rendered as the run learns), runs of --budget training seconds
-    in the order alone, watched, watched, alone; then `view` of the last run (or of --checkpoint, without training):
-    a screenshot of the page at rest (viewer.png), and the frames the page shows a second while the camera orbits for
-    MOVE_S. The browser runs beside them, its WebGL in software: it draws the view without the training cameras."""
-    report, ckpt = {"budget_s": args.budget, "steps_s": {"alone": [], "watched": []}}, args.checkpoint
+    """The viewer's cost to training: a --preset cpu run with --view, past its grid's warm-up for --budget seconds in
+    turns of TURN_S watched by a browser page (once it shows a frame; at rest, the view re-rendered as the run
+    learns) and TURN_S with no page open, then stopped; steps/s (wall clock, between its log lines) in each. Then
+    `view` of the run (or of --checkpoint, without training): the frames the page shows a second while the camera
+    orbits for MOVE_S, and a screenshot at rest (viewer.png). The browser runs beside them, its WebGL in software:
+    it draws the view without the training cameras, but for the screenshot."""
+    report, ckpt = {"budget_s": args.budget, "turns": []}, args.checkpoint
     with browser() as chromium:
-        for k, how in enumerate([] if ckpt else ["alone", "watched", "watched", "alone"]):
-            settings = {**ns.PRESETS["cpu"], "scene_dir": args.scene_dir, "res": args.res, "time_budget": args.budget,
-                        "i_print": 50, "out_dir": args.out, "run_name": f"{how}{k}", "device": args.device}  # fmt: skip
-            cmd = [sys.executable, os.path.join(HERE, "nerf_single.py"), "train", *flags(settings)]
-            lines, page, proc = [], None, watched(cmd + ["--view", "--port", "0"] * (how == "watched"))
-            for line in proc.stdout:
-                lines.append((time.perf_counter(), line))
-                if line.startswith("viewer: "):
-                    page = open_page(chromium, line.split()[1], *PAGE)
-                    page.get_by_label("Training cameras").uncheck()
-            if proc.wait():
-                raise subprocess.CalledProcessError(proc.returncode, cmd)
-            iters = [(t, int(line.split()[1])) for t, line in lines if " | loss " in line][1:]  # past start-up
-            report["steps_s"][how].append((iters[-1][1] - iters[0][1]) / (iters[-1][0] - iters[0][0]))
-            if page:
+        if not ckpt:
+            settings = {**ns.PRESETS["cpu"], "scene_dir": args.scene_dir, "res": args.res, "time_budget": 0,
+                        "i_print": 10, "out_dir": args.out, "run_name": "watched", "device": args.device}  # fmt: skip
+            cmd = [sys.executable, os.path.join(HERE, "nerf_single.py"), "train", *flags(settings), "--view"]
+            proc, lines = watched([*cmd, "--port", "0"]), []
+            reader = threading.Thread(target=lambda: lines.extend((time.perf_counter(), line) for line in proc.stdout))
+            reader.start()
+            warm = ns.Config().occ_warmup  # the grid's first measurement: steps before it are slower
+            while proc.poll() is None and not any(
+                " | loss " in line and int(line.split()[1]) > warm for _, line in lines
+            ):
+                time.sleep(1.0)
+            url, end = next(line.split()[1] for _, line in lines if line.startswith("viewer: ")), time.perf_counter()
+            while time.perf_counter() < end + args.budget:
+                page = open_page(chromium, url, *PAGE)
+                page.get_by_label("Training cameras").uncheck()
+                shown = frames_shown(page)
+                while frames_shown(page) == shown:
+                    time.sleep(0.1)
+                t0 = time.perf_counter()
+                time.sleep(TURN_S)
+                report["turns"].append({"watched": True, "from": t0, "to": time.perf_counter()})
+                report["turns"][-1]["frames_s"] = (frames_shown(page) - shown) / TURN_S
                 page.close()
-            ckpt = os.path.join(args.out, f"{how}{k}", "latest.pt")
+                t0 = time.perf_counter()
+                time.sleep(TURN_S)
+                report["turns"].append({"watched": False, "from": t0, "to": time.perf_counter()})
+            proc.terminate()  # SIGTERM: it stops after a step, with a checkpoint
+            reader.join()
+            if proc.wait() != 128 + signal.SIGTERM:
+                raise subprocess.CalledProcessError(proc.returncode, cmd)
+            for turn in report["turns"]:  # the steps/s between the log lines within it
+                its = [
+                    (t, int(line.split()[1]))
+                    for t, line in lines
+                    if " | loss " in line and turn["from"] <= t <= turn["to"]
+                ]
+                turn["steps_s"] = (its[-1][1] - its[0][1]) / (its[-1][0] - its[0][0]) if len(its) > 2 else None
+            ckpt = os.path.join(args.out, "watched", "latest.pt")
         proc = watched(
             [sys.executable, os.path.join(HERE, "nerf_single.py"), "view", "--checkpoint", ckpt, "--port", "0"]
         )
@@ -564,16 +587,19 @@ def viewer_bench(args):
         proc.terminate()
         proc.wait()
     if not args.checkpoint:
-        alone, seen = (statistics.mean(report["steps_s"][k]) for k in ("alone", "watched"))
+        rates = {w: [t["steps_s"] for t in report["turns"] if t["watched"] == w and t["steps_s"]] for w in (0, 1)}
+        alone, seen = statistics.mean(rates[0]), statistics.mean(rates[1])
         report["cost"] = 1 - seen / alone
-        print(f"steps/s alone {alone:.2f}, watched {seen:.2f}: the viewer costs {report['cost']:.1%}")
+        print(f"steps/s alone {alone:.2f}, watched {seen:.2f} ({len(rates[1])} turns each way): the viewer costs "
+              f"{report['cost']:.1%}")  # fmt: skip
     print(f"view: {report['moving_fps']:.1f} frames/s while the camera moves; {os.path.join(args.out, 'viewer.png')}")
     with open(os.path.join(args.out, "viewer.json"), "w") as f:
         json.dump(report, f, indent=1)
     return report
 
 
-MOVE_S, REST_S, PAGE = 10.0, 3.0, (800, 450)  # --viewer: how long the camera orbits, rests first; the window
+# --viewer: how long the camera orbits, and rests first; the browser's window; a turn watched, or not
+MOVE_S, REST_S, PAGE, TURN_S = 10.0, 3.0, (800, 450), 30.0
 
 
 def watched(cmd):  # a command whose lines are read as they come
@@ -669,7 +695,9 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scene_dir", default="data/nerf_synthetic/lego")
     p.add_argument("--res", type=int, help="image width (100; --gpu_check: 400)")
-    p.add_argument("--budget", type=float, help="seconds of training per configuration (600; --gpu_check: 150)")
+    p.add_argument(
+        "--budget", type=float, help="seconds of training per configuration (600; --gpu_check: 150; --viewer: of turns)"
+    )
     p.add_argument("--every", type=int, default=250, help="iterations between held-out scores during training")
     p.add_argument("--device", help="cpu unless given (--gpu_check: cuda)")
     p.add_argument("--out", default="bench")

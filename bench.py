@@ -7,6 +7,7 @@ budget on the same scene and resolution, then measured and compared.
     python bench.py --processes --out bench/processes                           # 1 process against 2
     python bench.py --device cuda --res 400 --configs paper-uniform,paper-occupancy --budget 600
     python bench.py --configs occupancy-bf16 --set lr=2e-3 --no_test --out bench/choose   # a variant
+    python bench.py --configs cpu,cpu+occ_warmup=128 --turns 60 --out bench/warmup        # a preset against a change
     python bench.py --gpu_check --out bench/gpu     # on an NVIDIA GPU: the whole program, in under 10 minutes
     python bench.py --viewer --budget 240 --out bench/viewer   # the browser viewer's cost to training, its frame rate
 
@@ -69,7 +70,8 @@ CONFIGS = {  # name: Config overrides; every run also gets the scene, resolution
 CONFIGS.update({f"capture-cpu-{space}": dict(CONFIGS["capture-cpu"], scene_space=space) for space in ("box", "ndc")})
 DEFAULT = ["uniform-fp32", "uniform-bf16", "occupancy-bf16", "cpu"]
 TURN_VIEWS = 2  # the render speed is taken on one test view in 2, the configurations in turn
-RUN = dict(i_print=50, i_save=10**9, i_video=10**9, testskip=0, n_iters=10**7)  # testskip 0: the scene's
+# testskip 0: the scene's; end_share 0: the last held-out score is of every view, however long it takes
+RUN = dict(i_print=50, i_save=10**9, i_video=10**9, testskip=0, n_iters=10**7, end_share=0.0)
 
 
 def run_configs(configs, args):
@@ -701,7 +703,11 @@ def main():
     p.add_argument("--every", type=int, default=250, help="iterations between held-out scores during training")
     p.add_argument("--device", help="cpu unless given (--gpu_check: cuda)")
     p.add_argument("--out", default="bench")
-    p.add_argument("--configs", default=",".join(DEFAULT), help="comma-separated, from " + ",".join(CONFIGS))
+    p.add_argument(
+        "--configs",
+        default=",".join(DEFAULT),
+        help="comma-separated, from " + ",".join(CONFIGS) + "; NAME+FIELD=VALUE: that config with a change",
+    )
     p.add_argument(
         "--holdout", choices=("val", "test"), help="the views scored during training (val; --gpu_check: test)"
     )
@@ -745,12 +751,16 @@ def main():
         return
     os.makedirs(args.out, exist_ok=True)
     types = {f.name: f.type for f in ns.fields(ns.Config)}
-    try:
-        args.extra = {
-            k: ns.bool_value(v) if types[k] is bool else types[k](v) for k, v in (s.split("=", 1) for s in args.set)
-        }
-    except (KeyError, ValueError) as e:
-        p.error(f"--set takes FIELD=VALUE with a Config field: {e}")
+
+    def settings(pairs, what):  # FIELD=VALUE texts as Config overrides
+        try:
+            return {
+                k: ns.bool_value(v) if types[k] is bool else types[k](v) for k, v in (s.split("=", 1) for s in pairs)
+            }
+        except (KeyError, ValueError) as e:
+            p.error(f"{what} takes FIELD=VALUE with a Config field: {e}")
+
+    args.extra = settings(args.set, "--set")
     if args.growth:
         return growth(args)
     if args.processes:
@@ -759,12 +769,16 @@ def main():
         return gpu_check(args)
     if args.viewer:
         return viewer_bench(args)
-    names = args.configs.split(",")
-    unknown = [n for n in names if n not in CONFIGS]
+    names = args.configs.split(",")  # NAME, or NAME+FIELD=VALUE+...: a config with its own changes
+    unknown = [n for n in names if n.split("+")[0] not in CONFIGS]
     if unknown:
         p.error(f"unknown configs {unknown}: choose from {list(CONFIGS)}")
     suffix = "".join(f"+{k}={v}" for k, v in args.extra.items())
-    results = run_configs({name + suffix: {**CONFIGS[name], **args.extra} for name in names}, args)
+    configs = {}
+    for name in names:
+        base, *changes = name.split("+")
+        configs[name + suffix] = {**CONFIGS[base], **settings(changes, "--configs"), **args.extra}
+    results = run_configs(configs, args)
     if not args.no_test and len(results) > 1:
         render_in_turn(results, args)
     write_report(results, args)

@@ -104,6 +104,7 @@ class Config:
     i_test: int = 10_000  # iterations between held-out test evaluations (and at the end)
     i_video: int = 100_000  # iterations between videos of VIDEO_FRAMES frames, and at the end (0: none; see render)
     i_save: int = 10_000  # iterations between checkpoints (and at the end)
+    end_share: float = 0.1  # under a time budget, the end's held-out scores and video take this share of it (0: all)
 
 
 # --preset NAME: a named set of Config overrides, under the settings given
@@ -116,18 +117,18 @@ PRESETS = {
     "paper": dict(sampler="uniform", N_coarse=64, N_fine=128, batch_rays=4096, lr=5e-4, lr_decay=200, warmup_iters=0,
                   n_iters=200_000, ema_decay=0.0, precision="fp32", res=800, precrop_iters=0, near=2.0, far=6.0,
                   random_bkgd=False),
-    # lego at 100x100 for 10 minutes on a 2-core CPU: the benchmark's best, chosen on val (docs/results.md)
+    # lego at 100x100 for 10 minutes on a 2-core CPU: the benchmark's best, chosen on val (docs/results.md); the grid
+    # measured from iteration 128, not 256: sooner pruned, the first minute trains and scores faster (section 28)
     "cpu": dict(res=100, W=128, W_coarse=64, N_coarse=12, N_fine=24, batch_rays=512, lr=4e-3, lr_decay=12,
-                warmup_iters=30, precrop_iters=100, time_budget=600.0, n_iters=10**7, i_print=250, i_test=10**7,
-                i_save=2000, i_video=10**7, device="cpu", precision="auto"),
+                warmup_iters=30, precrop_iters=100, occ_warmup=128, time_budget=600.0, n_iters=10**7, i_print=250,
+                i_test=10**7, i_save=2000, i_video=10**7, device="cpu", precision="auto"),
     # the built-in scene at 64x64 on a CPU in a few minutes: the whole loop, from nothing to a test score
     "demo": dict(scene_dir="builtin", holdout="test", res=64, W=64, D=4, skip=1, N_coarse=16, N_fine=32,
                  batch_rays=1024, lr=2e-3, warmup_iters=50, precrop_iters=0, occ_warmup=100, occ_res=64, n_iters=1500,
                  i_print=250, i_test=10**7, i_save=500, i_video=10**7, device="cpu", precision="auto"),
 }
-# a capture (--scene_dir) 240 px wide for 10 CPU minutes: cpu's network, the uniform sampler, no crops (chosen on val);
-# no video at its end (the uniform sampler takes ~18 s a frame at 240 px on a 2-core CPU): render makes one
-PRESETS["capture-cpu"] = dict(PRESETS["cpu"], res=240, precrop_iters=0, sampler="uniform", i_video=0)
+# a capture (--scene_dir) 240 px wide for 10 CPU minutes: cpu's network, the uniform sampler, no crops (chosen on val)
+PRESETS["capture-cpu"] = dict(PRESETS["cpu"], res=240, precrop_iters=0, sampler="uniform")
 
 # closed ranges; the upper ends stop a value that would exhaust memory before anything is allocated
 LIMITS = {
@@ -138,6 +139,7 @@ LIMITS = {
     "time_budget": (0, math.inf), "precrop_iters": (0, None), "collapse_check": (0, None), "stall_check": (0, None),
     "chunk": (1, 1 << 16),
     "i_print": (1, None), "i_test": (1, None), "i_video": (0, None), "i_save": (1, None),
+    "end_share": (0, math.inf),
 }
 CHOICES = {
     "holdout": ("val", "test"), "sampler": ("occupancy", "uniform"), "device": ("auto", "cuda", "mps", "cpu"),
@@ -1098,9 +1100,10 @@ def with_depth(cfg, depth, acc, *images):
     return torch.cat([*images, scenes.depth_map(depth, acc, cfg.scene_space, cfg.near, cfg.far)], 1)
 
 
-def evaluate(model, views, cfg, dtype, grid=None, image_dir=None):
+def evaluate(model, views, cfg, dtype, grid=None, image_dir=None, until=None):
     """PSNR, SSIM and, with ground-truth depth, the mean z-depth error where its alpha > 0.5, of
-    renders of views (shared by the processes); with image_dir, prediction | truth | depth PNGs."""
+    renders of views (shared by the processes; with `until`, those done by then: runtime.shared); with
+    image_dir, prediction | truth | depth PNGs."""
     device = next(model.parameters()).device
 
     def score(k):
@@ -1114,7 +1117,7 @@ def evaluate(model, views, cfg, dtype, grid=None, image_dir=None):
             save_image(os.path.join(image_dir, f"r_{k * cfg.testskip:03d}.png"), with_depth(cfg, depth, acc, rgb, gt))
         return view
 
-    per_view = runtime.shared(list(range(len(views.poses))), score)
+    per_view = runtime.shared(list(range(len(views.poses))), score, until)
     result = {m: float(np.mean([v[m] for v in per_view])) for m in ("psnr", "ssim")}
     result.update(seconds_per_image=float(np.mean([v["seconds"] for v in per_view])))
     if any("depth_mae" in v for v in per_view):
@@ -1208,10 +1211,11 @@ def log_progress(run, losses, loss, lr, rays_s, background, first):
 
 def log_holdout(run, result):
     """The EMA weights' score on the held-out views: a log line, and val_psnr ... (or test_) records."""
-    split, n = run.cfg.holdout, len(run.holdout_views.poses)
-    runtime.log(f"iter {run.it:06d} | {split.upper()} {result_text(result)} (EMA weights, {n} {split} views)")
+    split, n, of = run.cfg.holdout, len(result["views"]), len(run.holdout_views.poses)
+    views = f"{n} {split} views" if n == of else f"{n} of {of} {split} views, all end_share {run.cfg.end_share} allowed"
+    runtime.log(f"iter {run.it:06d} | {split.upper()} {result_text(result)} (EMA weights, {views})")
     scores = {k if k == "seconds_per_image" else f"{split}_{k}": v for k, v in result.items() if k != "views"}
-    append_metrics(run, scores)
+    append_metrics(run, {**scores, f"{split}_views": n})
 
 
 def log_expected_time(run, steps, seconds):
@@ -1289,20 +1293,27 @@ def train(cfg, resume=None, view=None):
                 run.save()
             if signum:
                 raise runtime.Stopped(signum, f"{signal.Signals(signum).name} at iteration {run.it}{run.hint()}")
+            end = last and cfg.end_share * cfg.time_budget > 0  # a budget's end: at most end_share of it more
+            until = time.monotonic() + cfg.end_share * cfg.time_budget if end else None
             if run.it % cfg.i_test == 0 or last:
                 with runtime.phase(run, f"the {cfg.holdout} evaluation", f"--chunk (now {cfg.chunk})"):
-                    result = evaluate(run.ema.shadow, run.holdout_views, cfg, run.dtype, run.grid)
+                    result = evaluate(run.ema.shadow, run.holdout_views, cfg, run.dtype, run.grid, until=until)
                 with runtime.phase(run, "writing the log"):
                     log_holdout(run, result)
-            if cfg.i_video and (run.it % cfg.i_video == 0 or last):
+            video, why = cfg.i_video and (run.it % cfg.i_video == 0 or last), "i_video 0"
+            if video and end:  # the video's frames take about as long as a held-out view each
+                need = math.ceil(VIDEO_FRAMES / runtime.world_size()) * result["seconds_per_image"]
+                if runtime.from_first(time.monotonic() + need > until):
+                    video, why = False, f"its {VIDEO_FRAMES} frames would take ~{need:.0f} s, past end_share's time"
+            if video:
                 with runtime.phase(run, "the video", f"--chunk (now {cfg.chunk})"):
                     camera = view_camera(run.holdout_views.camera, 0)
                     frames = film(run.ema.shadow, camera, cfg, run.dtype, VIDEO_FRAMES, run.grid)
                     save_video(os.path.join(run.dir, f"video_{run.it:06d}.mp4"), frames, VIDEO_FPS)
-            elif last and not cfg.i_video:
+            elif last:
                 with runtime.phase(run, "writing the log"):
                     latest = os.path.join(run.dir, "latest.pt")
-                    runtime.log(f"no video (i_video 0): python nerf_single.py render --checkpoint {latest}")
+                    runtime.log(f"no video ({why}): python nerf_single.py render --checkpoint {latest}")
             if out_of_time:
                 with runtime.phase(run, "writing the log"):
                     runtime.log(f"time budget of {cfg.time_budget:.0f}s of training reached at iteration {run.it}")

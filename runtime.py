@@ -15,6 +15,7 @@ import re
 import signal
 import sys
 import threading
+import time
 import traceback
 
 import torch
@@ -144,18 +145,25 @@ def raise_together(failures, error):
     raise Failed(first, cause, kind, error if first == rank() else None) from error
 
 
-def shared(items, fn):
-    """fn of each item, every process doing every world-th one; the results in order, on all. An
-    exception on one process is raised on all (Failed), once each has done its share."""
+def shared(items, fn, until=None):
+    """fn of each item, every process doing every world-th one; the results in order, on all. With `until` (a
+    time.monotonic() reading), a process leaves the rest of its share once the next item would end past it, by the
+    mean time of those it did (one at least): the items done, in order. An exception on one process is raised on
+    all (Failed), once each has done its share."""
+    mine, error, start = [], None, time.monotonic()
     try:
-        mine, error = [fn(x) for x in items[rank() :: world_size()]], None
+        for x in items[rank() :: world_size()]:
+            now = time.monotonic()
+            if until is not None and mine and now + (now - start) / len(mine) > until:
+                break
+            mine.append(fn(x))
     except Exception as e:
         mine, error = None, e
     parts = gathered((mine, failure(error)))
     if any(f is not None for _, f in parts):
         raise_together([f for _, f in parts], error)
     world = world_size()
-    return [parts[k % world][0][k // world] for k in range(len(items))]
+    return [parts[k % world][0][k // world] for k in range(len(items)) if k // world < len(parts[k % world][0])]
 
 
 @contextlib.contextmanager

@@ -118,3 +118,20 @@ def test_a_turn_is_stopped_as_ctrl_c_would_its_seconds_after_the_run_is_built(tm
     assert log.read_text().endswith("too late\n")
     with open(log, "w") as f, pytest.raises(subprocess.CalledProcessError):  # one that fails is one
         bench.train_turn([sys.executable, "-c", PRETEND, "0", "2"], f, 30.0)
+
+
+def test_a_config_named_with_changes_is_that_config_changed(tmp_path, monkeypatch):
+    """--configs cpu,cpu+occ_warmup=128: the preset and the preset with one change, side by side; --set on top of
+    both; a change that is no Config field is an error."""
+    seen = {}
+    monkeypatch.setattr(bench, "run_configs", lambda configs, args: seen.update(configs) or {})
+    monkeypatch.setattr(bench, "write_report", lambda results, args: None)
+    argv = ["bench.py", "--out", str(tmp_path), "--configs", "cpu,cpu+occ_warmup=128+W=64", "--set", "lr=1e-3"]
+    monkeypatch.setattr(sys, "argv", argv)
+    bench.main()
+    cpu = {**bench.CONFIGS["cpu"], "lr": 1e-3}
+    assert seen == {"cpu+lr=0.001": cpu, "cpu+occ_warmup=128+W=64+lr=0.001": {**cpu, "occ_warmup": 128, "W": 64}}
+    monkeypatch.setattr(sys, "argv", ["bench.py", "--out", str(tmp_path), "--configs", "cpu+warmup=128"])
+    with pytest.raises(SystemExit) as stop:
+        bench.main()
+    assert stop.value.code == 2

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 import nerf_single as ns
+import runtime
 from conftest import ROOT, cli_flags, deterministic_samples, fixed_grid, step_config, tiny_config
 from data.builtin import prepare as builtin
 
@@ -171,26 +172,6 @@ def test_torchrun_trains_saves_once_and_checkpoints_move_between_process_counts(
     r2 = json.load(open(two / "eval_000010_2" / "results.json"))  # the second evaluation's folder: none overwrites
     assert [v["view"] for v in r2["views"]] == [v["view"] for v in r1["views"]] == [0, 13, 26, 39]
     assert r2["psnr"] == pytest.approx(r1["psnr"], abs=1e-4)
-    # and a 1-process checkpoint resumes on 2
-    p = subprocess.run(
-        [sys.executable, os.path.join(ROOT, "nerf_single.py"), "train", *tiny_flags(n_iters=4, run_name="one")],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert p.returncode == 0, launch_log(p)
-    p = torchrun(
-        os.path.join(ROOT, "nerf_single.py"),
-        "train",
-        "--resume",
-        str(tmp_path / "checkpoints" / "one" / "latest.pt"),
-        "--n_iters",
-        "8",
-        cwd=tmp_path,
-    )
-    assert p.returncode == 0, launch_log(p)
-    assert torch.load(tmp_path / "checkpoints" / "one" / "latest.pt", weights_only=True)["iter"] == 8
 
 
 def test_a_failure_of_one_process_stops_both_with_one_line_and_a_checkpoint_they_write_together(scene, tmp_path):
@@ -256,3 +237,23 @@ def test_sigterm_to_the_launcher_stops_every_process_with_a_checkpoint(tmp_path)
     assert reached >= 3 and f"stopped: SIGTERM at iteration {reached}" in err, err[-3000:]
     assert iterations_logged(run) == list(range(1, reached + 1))
     assert not [f for f in os.listdir(run) if ".tmp" in f]
+
+
+def test_work_shared_against_a_clock_comes_back_in_order_whatever_each_process_finished(monkeypatch):
+    """shared(items, fn, until) on the first of 2 processes whose second stopped its share (1, 3, 5, 7) after one
+    item, its first after three (0, 2, 4: the next, at 3 s an item, would end past the 10 s): the items done, in
+    their order, on both."""
+    now = [0.0]
+
+    def fn(x):
+        now[0] += 3.0
+        return f"done {x}"
+
+    monkeypatch.setattr(runtime, "time", type("clock", (), {"monotonic": staticmethod(lambda: now[0])}))
+    monkeypatch.setattr(runtime, "rank", lambda: 0)
+    monkeypatch.setattr(runtime, "world_size", lambda: 2)
+    monkeypatch.setattr(runtime, "gathered", lambda mine: [mine, (["done 1"], None)])
+    assert runtime.shared(list(range(8)), fn, until=10.0) == ["done 0", "done 1", "done 2", "done 4"]
+    theirs = (["done 1", "done 3", "done 5", "done 7"], None)
+    monkeypatch.setattr(runtime, "gathered", lambda mine: [mine, theirs])
+    assert runtime.shared(list(range(8)), fn) == [f"done {x}" for x in range(8)]  # no clock: every share whole

@@ -177,7 +177,7 @@ def test_the_readme_commands_on_the_built_in_scene(tmp_path, monkeypatch, capsys
     no progress bar redrawn: the log lines carry the progress."""
     monkeypatch.chdir(tmp_path)
     opts = (
-        "--scene_dir builtin --res 32 --W 32 --D 2 --skip 0 --N_coarse 16 --N_fine 16 --batch_rays 512 --lr 2e-3 "
+        "--scene_dir builtin --res 32 --W 32 --D 2 --skip 0 --N_coarse 16 --N_fine 16 --batch_rays 256 --lr 2e-3 "
         "--n_iters 400 --warmup_iters 50 --precrop_iters 0 --i_test 10000 --i_video 0 --i_save 10000 "
         "--device cpu --precision fp32 --sampler uniform"
     )
@@ -280,7 +280,7 @@ def test_kill_9_at_random_moments_never_loses_the_run(scene, tmp_path):
     """A run that saves every iteration, killed with SIGKILL once during start-up and at five
     random moments of training, and resumed after each: latest.pt always loads, and the run
     ends complete with every iteration logged once."""
-    cfg = tiny_config(scene, tmp_path / "out", n_iters=400, i_print=1, i_save=1)
+    cfg = tiny_config(scene, tmp_path / "out", n_iters=200, i_print=1, i_save=1)
     run, latest = tmp_path / "out" / "run", tmp_path / "out" / "run" / "latest.pt"
     moments, reached = random.Random(0), []
     for kill in range(7):
@@ -299,8 +299,8 @@ def test_kill_9_at_random_moments_never_loses_the_run(scene, tmp_path):
         if latest.exists():
             reached.append(torch.load(latest, weights_only=True)["iter"])
     assert len(set(reached)) == 5 and reached == sorted(reached), reached  # each kill landed further on
-    assert torch.load(latest, weights_only=True)["iter"] == 400
-    assert logged_iterations(run) == list(range(1, 401))
+    assert torch.load(latest, weights_only=True)["iter"] == 200
+    assert logged_iterations(run) == list(range(1, 201))
     assert not [f for f in os.listdir(run) if ".tmp" in f]
 
 

@@ -3,9 +3,11 @@ learning rate Adam uses, the LR schedule, the EMA, and the guards against non-fi
 scene collapsed to empty space."""
 
 import dataclasses
+import json
 import math
 import os
 import re
+import types
 
 import imageio.v2 as imageio
 import numpy as np
@@ -346,3 +348,38 @@ def test_no_collapse_warning_when_training_beats_the_background(tmp_path, capsys
     ns.train(cfg)
     out = capsys.readouterr().out
     assert "iter 000010" in out and "warning:" not in out, out
+
+
+def test_the_end_of_a_run_under_a_time_budget_takes_its_share_of_it_at_most(tmp_path, monkeypatch, capsys):
+    """At a time budget's end the held-out views are scored while end_share of the budget lasts, the next view
+    predicted by the mean of those done, and the video is left to render if its frames would not fit: the score is
+    the mean of the views scored. end_share 0 scores every view and films. A clock that only a render moves."""
+    write_scene(tmp_path / "scene", n=12)
+    cfg = tiny_config(tmp_path / "scene", tmp_path / "out", time_budget=7.0, end_share=0.1, testskip=1)
+    render, now = ns.render_image, [0.0]
+
+    def slow_render(*args, **kw):  # 0.2 s a view: 3 fit into 0.7 s (a 4th would end at 0.8 s)
+        now[0] += 0.2
+        return render(*args, **kw)
+
+    clock = types.SimpleNamespace(perf_counter=lambda: now[0], monotonic=lambda: now[0])
+    for module in (ns, runtime):
+        monkeypatch.setattr(module, "time", clock)
+    monkeypatch.setattr(ns, "render_image", slow_render)
+    run_dir = ns.train(cfg)
+    out = capsys.readouterr().out
+    record = [json.loads(line) for line in open(os.path.join(run_dir, "metrics.jsonl"))][-1]
+    assert record["val_views"] == 3 and now[0] == pytest.approx(0.6), (record, out)
+    assert "3 of 12 val views, all end_share 0.1 allowed" in out
+    assert "no video (its 24 frames would take ~5 s, past end_share's time)" in out  # 24 x 0.2 s > 0.1 s left
+    assert not [f for f in os.listdir(run_dir) if f.endswith(".mp4")]
+    r = ns.restore(os.path.join(run_dir, "latest.pt"))
+    views = ns.scenes.load_views(r.cfg, "val", skip=1)
+    first3 = views._replace(images=views.images[:3], alphas=views.alphas[:3], poses=views.poses[:3])
+    assert record["val_psnr"] == pytest.approx(ns.evaluate(r.model, first3, r.cfg, r.dtype)["psnr"], abs=1e-6)
+
+    before = now[0]
+    run_dir = ns.train(dataclasses.replace(cfg, end_share=0.0, run_name="whole"))
+    record = [json.loads(line) for line in open(os.path.join(run_dir, "metrics.jsonl"))][-1]
+    assert record["val_views"] == 12 and now[0] - before == pytest.approx(0.2 * (12 + 24))
+    assert os.path.exists(os.path.join(run_dir, "video_000010.mp4"))

@@ -182,13 +182,14 @@ def test_a_capture_through_a_lens_learns_as_a_pinhole_capture_does(lens_scenes, 
 
 def test_a_fisheye_capture_learns_as_its_pinhole_twin_does(tmp_path):
     """The walk-around capture through its 150-degree fisheye and through a pinhole of the same focal length
-    (which sees less around it), 32 px wide, 250 iterations each: test PSNRs within 1 dB of each other (0.09 to
-    0.31 dB apart over seeds 0, 1, 2), both learning the scene. At this size and length the fisheye's images
-    taken for a pinhole's score as well: that the rays are the lens's is tests/test_data_builtin.py's."""
+    (which sees less around it), 32 px wide, 160 iterations each: test PSNRs within 1 dB of each other (0.10 to
+    0.12 dB apart over seeds 0, 1, 2, each above 18.7 dB), both learning the scene. At this size and length the
+    fisheye's images taken for a pinhole's score as well: that the rays are the lens's is
+    tests/test_data_builtin.py's."""
     psnr = {}
     for name, fisheye in (("fisheye", True), ("pinhole", False)):
         scene = builtin.write_around_capture(str(tmp_path / name), LENS_WIDTH, fisheye=fisheye)
-        run = ns.train(lens_config(scene, tmp_path / "out" / name))
+        run = ns.train(lens_config(scene, tmp_path / "out" / name, n_iters=160, i_save=160))
         psnr[name] = ns.run_eval(os.path.join(run, "latest.pt"))["psnr"]
     assert abs(psnr["fisheye"] - psnr["pinhole"]) < 1.0 and min(psnr.values()) > 17.0, psnr
 

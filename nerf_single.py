@@ -939,7 +939,8 @@ def to_uint8(img):
     return (img.clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy()
 
 
-VIDEO_FRAMES, VIDEO_FPS = 24, 24  # the orbit videos made during training (render makes its own)
+VIDEO_FRAMES, VIDEO_FPS = 24, 24  # the orbit videos made during training
+RENDER_FRAMES = 120  # render's video, and the viewer's render path
 
 
 def save_video(path, frames, fps):
@@ -1142,9 +1143,6 @@ def film(model, camera, cfg, dtype, n_frames, grid=None, camera_path="auto"):
     return runtime.shared(poses, frame)
 
 
-VIEW_PATH_FRAMES = 120  # the viewer's render path, as long as render's video
-
-
 def open_viewer(model, views, cfg, dtype, grid, host, port):
     """The browser's view of model (viewer.py), rendered by render_image, colour or depth as film draws them; views:
     the training views, shown as frustums. viser is optional (requirements-viewer.txt): without it, one line."""
@@ -1160,7 +1158,7 @@ def open_viewer(model, views, cfg, dtype, grid, host, port):
         rgb, d, acc = render_image(model, camera, c2w.to(device), cfg, dtype, grid)
         return to_uint8(with_depth(cfg, d, acc) if depth else rgb)
 
-    return viewer.Viewer(views, scenes.video_path(cfg, VIEW_PATH_FRAMES), picture, host, port)
+    return viewer.Viewer(views, scenes.video_path(cfg, RENDER_FRAMES), picture, host, port)
 
 
 # stall_check: a run whose train PSNR has risen less than STALL_DB over its first FIRST_ITERS iterations' learns
@@ -1339,7 +1337,7 @@ def run_eval(path, overrides=None):
     return result
 
 
-def run_render(path, overrides=None, n_frames=120, fps=30, camera_path="auto"):
+def run_render(path, overrides=None, n_frames=RENDER_FRAMES, fps=30, camera_path="auto"):
     if n_frames < 1 or fps < 1:
         raise runtime.UserError(f"--n_frames and --fps must be positive, got {n_frames} and {fps}")
     r = restore(path, overrides)
@@ -1392,7 +1390,7 @@ def parse_args(argv):
         subs[name].add_argument("--host", **where)
         where = dict(default=argparse.SUPPRESS, help="the viewer's port [8080] (taken: the next free one)")
         subs[name].add_argument("--port", type=int, **where)
-    subs["render"].add_argument("--n_frames", type=int, default=120)
+    subs["render"].add_argument("--n_frames", type=int, default=RENDER_FRAMES)
     subs["render"].add_argument("--fps", type=int, default=30)
     subs["render"].add_argument(
         "--path", dest="camera_path", choices=("auto", *scenes.PATHS), default="auto", help="the camera path"

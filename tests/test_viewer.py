@@ -245,7 +245,7 @@ def psnr_to_render(picture, v, watch, r):
 def test_the_page_shows_render_image_at_its_camera_starting_at_the_first_video_camera(viewing):
     v, page, r = viewing
     watch = full_frame(v)
-    first, c2w = scenes.video_path(r.cfg, ns.VIEW_PATH_FRAMES)[0], sent(v, watch)[1]
+    first, c2w = scenes.video_path(r.cfg, ns.RENDER_FRAMES)[0], sent(v, watch)[1]
     assert torch.allclose(c2w[:3, 3], first[:3, 3], atol=1e-4) and torch.allclose(c2w[:3, 2], first[:3, 2], atol=1e-3)
     cam = scenes.load_views(r.cfg, "train").camera  # and the training cameras' field of view
     assert math.isclose(watch.camera[2], 2 * math.atan(cam.height / 2 / float(cam.focal[0][1])), rel_tol=1e-6)
@@ -254,7 +254,7 @@ def test_the_page_shows_render_image_at_its_camera_starting_at_the_first_video_c
 
 def test_the_play_button_moves_the_camera_along_the_render_path_and_stops(viewing):
     v, page, r = viewing
-    path = scenes.video_path(r.cfg, ns.VIEW_PATH_FRAMES)[:, :3, 3].double()
+    path = scenes.video_path(r.cfg, ns.RENDER_FRAMES)[:, :3, 3].double()
     start = full_frame(v).camera[1]
     page.get_by_role("button", name="Play the render path").click()
     t0 = time.perf_counter()

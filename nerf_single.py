@@ -76,6 +76,7 @@ class Config:
     occ_res: int = 128  # occupancy: grid cells per side
     occ_thresh: float = 0.05  # occupancy: a cell is empty when alpha across it stays below this (or the mean)
     occ_warmup: int = 256  # occupancy: iterations before the grid's first measurement
+    occ_block: int = 1  # occupancy: the warm-up's sweeps but the last measure one point per block of occ_block^3 cells
     occ_every: int = 16  # occupancy: iterations between grid updates
     occ_decay: float = 0.95  # occupancy: running-max decay of a cell's density per update
     occ_sight: float = 0.02  # occupancy: empty too unless a training ray entered it lately with T_i >= this
@@ -118,10 +119,11 @@ PRESETS = {
                   n_iters=200_000, ema_decay=0.0, precision="fp32", res=800, precrop_iters=0, near=2.0, far=6.0,
                   random_bkgd=False),
     # lego at 100x100 for 10 minutes on a 2-core CPU: the benchmark's best, chosen on val (docs/results.md); the grid
-    # measured from iteration 128, not 256: sooner pruned, the first minute trains and scores faster (section 28)
+    # measured from iteration 128, not 256, its first sweeps by blocks of 2^3 cells: sooner pruned and 8x cheaper to
+    # measure, the first minute trains and scores faster (sections 28, 29)
     "cpu": dict(res=100, W=128, W_coarse=64, N_coarse=12, N_fine=24, batch_rays=512, lr=4e-3, lr_decay=12,
-                warmup_iters=30, precrop_iters=100, occ_warmup=128, time_budget=600.0, n_iters=10**7, i_print=250,
-                i_test=10**7, i_save=2000, i_video=10**7, device="cpu", precision="auto"),
+                warmup_iters=30, precrop_iters=100, occ_warmup=128, occ_block=2, time_budget=600.0, n_iters=10**7,
+                i_print=250, i_test=10**7, i_save=2000, i_video=10**7, device="cpu", precision="auto"),
     # the built-in scene at 64x64 on a CPU in a few minutes: the whole loop, from nothing to a test score
     "demo": dict(scene_dir="builtin", holdout="test", res=64, W=64, D=4, skip=1, N_coarse=16, N_fine=32,
                  batch_rays=1024, lr=2e-3, warmup_iters=50, precrop_iters=0, occ_warmup=100, occ_res=64, n_iters=1500,
@@ -134,10 +136,11 @@ PRESETS["capture-cpu"] = dict(PRESETS["cpu"], res=240, precrop_iters=0, sampler=
 LIMITS = {
     "res": (0, 16384), "factor": (0, 64), "testskip": (0, None), "L_pos": (0, 30), "L_dir": (0, 30), "D": (2, 64),
     "W": (2, 4096), "W_coarse": (0, 4096), "N_coarse": (3, 1024), "N_fine": (1, 2048), "occ_res": (1, 512),
-    "occ_thresh": (0, 1), "occ_warmup": (0, None), "occ_every": (1, None), "occ_decay": (0, 1), "occ_sight": (0, 1),
+    "occ_thresh": (0, 1), "occ_warmup": (0, None), "occ_block": (1, None), "occ_every": (1, None),
+    "occ_decay": (0, 1), "occ_sight": (0, 1),
     "batch_rays": (1, 1 << 16), "warmup_iters": (0, None), "lr_decay": (1, None), "n_iters": (1, None),
-    "time_budget": (0, math.inf), "precrop_iters": (0, None), "collapse_check": (0, None), "stall_check": (0, None),
-    "chunk": (1, 1 << 16),
+    "time_budget": (0, math.inf), "precrop_iters": (0, None), "collapse_check": (0, None),
+    "stall_check": (0, None), "chunk": (1, 1 << 16),
     "i_print": (1, None), "i_test": (1, None), "i_video": (0, None), "i_save": (1, None),
     "end_share": (0, math.inf),
 }
@@ -182,6 +185,7 @@ def check_config(cfg):
         (0 <= cfg.ema_decay < 1, f"ema_decay must be in [0, 1), got {cfg.ema_decay}"),
         (0 < cfg.precrop_frac <= 1, f"precrop_frac must be in (0, 1], got {cfg.precrop_frac}"),
         (0 <= cfg.T_min < 1, f"T_min must be in [0, 1), got {cfg.T_min}"),
+        (cfg.occ_res % cfg.occ_block == 0, f"occ_block must divide occ_res, got {cfg.occ_block} and {cfg.occ_res}"),
     ]:
         if not ok:
             raise runtime.UserError(msg)
@@ -599,19 +603,23 @@ SWEEPS, SWEEP_EVERY = 4, 16  # the warm-up's full sweeps of the grid, one each t
 
 def cells_to_measure(grid, it, cfg):
     """The cells (flat indices) the grid measures after iteration `it`, every occ_every from occ_warmup on (None
-    between): all of them at the first update and every SWEEP_EVERY-th up to SWEEPS of them (while the geometry
-    forms, a cell judged empty has no gradient to come back by), else 1/64 of them plus as many occupied
-    (docs/results.md chose this on lego's val views), drawn from (seed, it): every process picks the same cells."""
+    between), and the edge, in cells, of the blocks measured at one point for all their cells (1: each cell at its
+    own): all of them at the first update and every SWEEP_EVERY-th up to SWEEPS of them (while the geometry forms,
+    a cell judged empty has no gradient to come back by), the first SWEEPS - 1 by blocks of occ_block^3 (8x
+    cheaper at 2 while the density is young; the last finds what they missed of what is thinner than a block),
+    else 1/64 of them plus as many occupied (docs/results.md chose this on lego's val views), drawn from (seed, it):
+    every process picks the same cells."""
     first = cfg.occ_warmup or cfg.occ_every
     if it < first or (it - first) % cfg.occ_every:
-        return None
-    n, device = grid.cells**3, grid.density.device
-    if (it - first) // cfg.occ_every in range(0, SWEEPS * SWEEP_EVERY, SWEEP_EVERY):
-        return torch.arange(n, device=device)
+        return None, 1
+    n, device, k = grid.cells**3, grid.density.device, (it - first) // cfg.occ_every
+    if k in range(0, SWEEPS * SWEEP_EVERY, SWEEP_EVERY):
+        return torch.arange(n, device=device), cfg.occ_block if k < (SWEEPS - 1) * SWEEP_EVERY else 1
     g = torch.Generator(device).manual_seed(cfg.seed * 1_000_003 + it)
     occ, k = grid.occupied.nonzero()[:, 0], max(1, n // 64)
     uniform = torch.randint(n, (k,), device=device, generator=g)
-    return torch.cat([uniform, occ[torch.randint(len(occ), (k,), device=device, generator=g)] if len(occ) else occ])
+    picked = torch.cat([uniform, occ[torch.randint(len(occ), (k,), device=device, generator=g)] if len(occ) else occ])
+    return picked, 1
 
 
 # ----------------------------------------------------------------------------- unbounded scenes: space contracted
@@ -1229,10 +1237,14 @@ def log_expected_time(run, steps, seconds):
 def update_grid(grid, density_fn, it, cfg):
     """The grid's update after iteration `it`, if cells_to_measure has cells then: each process measures its share
     of them, and all update by the summed measurements and by what every process's rays saw."""
-    ids = cells_to_measure(grid, it, cfg)
+    ids, block = cells_to_measure(grid, it, cfg)
     if ids is not None:
-        sigma = torch.zeros(len(ids), device=ids.device)
-        runtime.summed_shares(lambda part: grid.measure(density_fn, part), ids, sigma)
+        lattice = grid if block == 1 else OccupancyGrid(grid.bound, grid.cells // block, ids.device)
+        cells = ids if block == 1 else torch.arange(lattice.cells**3, device=ids.device)  # ids: every cell, in order
+        sigma = torch.zeros(len(cells), device=ids.device)
+        runtime.summed_shares(lambda part: lattice.measure(density_fn, part), cells, sigma)
+        n = lattice.cells  # each cell its block's sigma
+        sigma = sigma if block == 1 else sigma.view(n, 1, n, 1, n, 1).expand(n, block, n, block, n, block).flatten()
         runtime.largest(grid.seen)
         grid.update(ids, sigma, cfg.occ_decay, cfg.occ_thresh, cfg.occ_sight)
 

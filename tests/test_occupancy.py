@@ -246,8 +246,35 @@ def test_grid_state_dict_round_trip_and_mismatch(tmp_path):
             ns.OccupancyGrid(bound, res, "cpu").load_state_dict(a.state_dict())
 
 
-def test_update_grid_measures_every_cell_first_then_random_and_occupied_ones():
-    cfg = scene_config(occ_res=16, occ_warmup=4)
+BLOCK = 2  # occ_block of the sweeps' tests: the cpu preset's
+
+
+def centres(grid):
+    """The centre of each cell of grid [cells^3, 3], in flat index order."""
+    ijk = torch.stack(torch.meshgrid(*[torch.arange(grid.cells)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    return (ijk + 0.5) * (2 * grid.bound / grid.cells) - grid.bound
+
+
+def blocks(grid):
+    """The block of BLOCK^3 cells each cell of grid lies in (flat indices of the grid of blocks), and that grid."""
+    lattice = ns.OccupancyGrid(grid.bound, grid.cells // BLOCK, "cpu")
+    return lattice.cell(centres(grid)), lattice
+
+
+def swept(grid, pts):
+    """Each cell's point if pts are a sweep of grid (one point in each block of BLOCK^3 cells), else None."""
+    block, lattice = blocks(grid)
+    own = lattice.cell(pts)
+    if sorted(own.tolist()) != list(range(lattice.cells**3)):
+        return None
+    return pts[own.argsort()][block]
+
+
+def test_update_grid_sweeps_by_blocks_then_every_cell_then_measures_random_and_occupied_cells():
+    """The warm-up's sweeps but the last measure one random point in each block of BLOCK^3 cells and give its
+    sigma to the block's cells, the last a point in every cell; after them, 1/64 of the cells at random and as many
+    occupied ones, a point in each."""
+    cfg = scene_config(occ_res=16, occ_warmup=4, occ_block=BLOCK)
     n = cfg.occ_res**3
     measured = []
 
@@ -259,29 +286,60 @@ def test_update_grid_measures_every_cell_first_then_random_and_occupied_ones():
     torch.manual_seed(0)
     ns.update_grid(grid, ball, cfg.occ_warmup, cfg)
     pts = torch.cat(measured)
-    assert len(pts) == n and sorted(grid.cell(pts).tolist()) == list(range(n))
+    assert len(pts) == n // BLOCK**3
+    own = swept(grid, pts)  # each cell's point: its block's
+    assert own is not None and torch.equal(grid.density, ball_sigma(own))
+    assert not torch.equal(grid.density, ball_sigma(pts[:1]).expand(n))  # the ball: both values
     occupied = grid.occupied.clone()
     assert 0 < occupied.sum() < n // 8  # few occupied cells: a random pick is rarely one
-    swept = []
+    sweeps = []
     for it in range(cfg.occ_warmup + cfg.occ_every, cfg.occ_warmup + 70 * cfg.occ_every + 1, cfg.occ_every):
         measured.clear()
         occupied = grid.occupied.clone()
         grid.seen.fill_(1.0)  # every cell in sight
         ns.update_grid(grid, ball, it, cfg)
         cells = grid.cell(torch.cat(measured))
-        if len(cells) == n:
-            swept.append((it - cfg.occ_warmup) // cfg.occ_every)
+        if len(cells) == n // BLOCK**3:
+            sweeps.append(((it - cfg.occ_warmup) // cfg.occ_every, "blocks"))
+            assert swept(grid, torch.cat(measured)) is not None
+        elif len(cells) == n:
+            sweeps.append(((it - cfg.occ_warmup) // cfg.occ_every, "cells"))
             assert sorted(cells.tolist()) == list(range(n))
         else:  # 1/64 of the cells at random, and as many occupied ones
             assert len(cells) == 2 * (n // 64)
             assert occupied[cells[n // 64 :]].all() and not occupied[cells[: n // 64]].all()
-    assert swept == [ns.SWEEP_EVERY * k for k in range(1, ns.SWEEPS)]  # the warm-up's sweeps, then no more
+    kinds = ["blocks"] * (ns.SWEEPS - 2) + ["cells"]  # the warm-up's sweeps after the first, then no more
+    assert sweeps == [(ns.SWEEP_EVERY * k, kind) for k, kind in zip(range(1, ns.SWEEPS), kinds)]
 
 
-def test_without_a_warm_up_the_first_update_still_measures_every_cell():
+def test_a_wall_one_cell_thin_that_the_sweeps_by_blocks_miss_in_part_the_last_sweep_finds_whole():
+    """A wall of density, the cells of one layer (the second of its blocks): a block's random point lies in it
+    half the time, so the first sweep finds about half of the wall, the sweeps by blocks more, and the last sweep
+    (a point in every cell) all of it, each wall cell occupied from then on."""
+    cfg = scene_config(occ_res=16, occ_warmup=4, occ_block=BLOCK)
+    grid, size = ns.OccupancyGrid(cfg.bound, cfg.occ_res, "cpu"), 2 * cfg.bound / cfg.occ_res
+    lo = -cfg.bound + 9 * size
+
+    def wall_sigma(x):
+        return torch.where((x[..., 0] >= lo) & (x[..., 0] < lo + size), 100.0, 0.0)
+
+    wall = torch.arange(16**3) // 16**2 == 9
+    torch.manual_seed(0)
+    found = {}
+    for k in range(0, (ns.SWEEPS - 1) * ns.SWEEP_EVERY + 64):
+        grid.seen.fill_(1.0)  # every cell in sight
+        ns.update_grid(grid, wall_sigma, cfg.occ_warmup + k * cfg.occ_every, cfg)
+        found[k] = grid.occupied[wall].float().mean().item()
+        if k >= (ns.SWEEPS - 1) * ns.SWEEP_EVERY:
+            assert grid.occupied[wall].all(), k
+    last_by_blocks = (ns.SWEEPS - 2) * ns.SWEEP_EVERY
+    assert 0.3 < found[0] < 0.7 and found[0] < found[last_by_blocks] < 1.0, found
+
+
+def test_without_a_warm_up_the_first_update_still_sweeps_every_block():
     """occ_warmup 0: the first update (at occ_every) is the full sweep, not a sample of 1/64
-    that would leave every other cell empty."""
-    cfg = scene_config(occ_res=8, occ_warmup=0, occ_every=4)
+    that would leave every other cell empty: blocks inside the ball are occupied, those outside not."""
+    cfg = scene_config(occ_res=8, occ_warmup=0, occ_every=4, occ_block=BLOCK)
     grid, measured = ns.OccupancyGrid(cfg.bound, cfg.occ_res, "cpu"), []
 
     def ball(x):
@@ -292,9 +350,23 @@ def test_without_a_warm_up_the_first_update_still_measures_every_cell():
         ns.update_grid(grid, ball, it, cfg)
     assert not measured and grid.occupied.all()
     ns.update_grid(grid, ball, 4, cfg)
-    assert sorted(grid.cell(torch.cat(measured)).tolist()) == list(range(8**3))
-    near, far = cell_corner_distances(8, 1.5)
-    assert grid.occupied[far < 1.0].all() and not grid.occupied[near > 1.0].any()
+    assert swept(grid, torch.cat(measured)) is not None
+    near, far = cell_corner_distances(8 // BLOCK, 1.5)  # of the blocks
+    block, _ = blocks(grid)
+    assert grid.occupied[(far < 1.0)[block]].all() and not grid.occupied[(near > 1.0)[block]].any()
+    assert grid.occupied.any() and not grid.occupied.all()
+
+
+def test_by_default_every_sweep_measures_a_point_in_every_cell():
+    cfg = scene_config(occ_res=8, occ_warmup=2)
+    grid, measured = ns.OccupancyGrid(cfg.bound, cfg.occ_res, "cpu"), []
+    for k in range(ns.SWEEPS * ns.SWEEP_EVERY):
+        measured.clear()
+        ns.update_grid(
+            grid, lambda x: measured.append(x) or ball_sigma(x, 1.0), cfg.occ_warmup + k * cfg.occ_every, cfg
+        )
+        cells = sorted(grid.cell(torch.cat(measured)).tolist())
+        assert (cells == list(range(8**3))) == (k % ns.SWEEP_EVERY == 0), k
 
 
 @pytest.mark.parametrize("white_bkgd", [True, False])

@@ -1239,7 +1239,7 @@ def update_grid(grid, density_fn, it, cfg):
     of them, and all update by the summed measurements and by what every process's rays saw."""
     ids, block = cells_to_measure(grid, it, cfg)
     if ids is not None:
-        lattice = grid if block == 1 else OccupancyGrid(grid.bound, grid.cells // block, ids.device)
+        lattice = grid if block == 1 else grid.coarser(block)  # the blocks, as cells of a coarser grid
         cells = ids if block == 1 else torch.arange(lattice.cells**3, device=ids.device)  # ids: every cell, in order
         sigma = torch.zeros(len(cells), device=ids.device)
         runtime.summed_shares(lambda part: lattice.measure(density_fn, part), cells, sigma)

@@ -2,14 +2,16 @@
 
     python -m torch.distributed.run --standalone --nproc_per_node 2 tests/ddp_worker.py MODE OUT SCENE
 
-step:     one real train_step per sampler, each process given its half of a fixed batch (the size
-          train_step asks for is recorded); saves gradients, parameters, grid to OUT/<sampler>_rank<r>.pt
-grid:     several real grid updates; saves each process's grid to OUT/grid_rank<r>.pt
-empty:    as step, but the second process's rays all miss the scene box (no occupied sample)
-failures: the whole program once for each failure of FAILURES below, raised in the second process
-          alone; saves each run's exit code and seconds to OUT/failures_rank<r>.json
-lost:     the whole program, the second process running out of memory in a backward pass, where the
-          first waits in the gradients' all-reduce: no agreement can reach it
+MODE all, in one launch (each launch starts three interpreters that import torch: seconds apiece):
+  step:     one real train_step per sampler, each process given its half of a fixed batch (the size
+            train_step asks for is recorded); saves gradients, parameters, grid to OUT/<sampler>_rank<r>.pt
+  empty:    as step with the occupancy sampler, but the second process's rays all miss the scene box (no
+            occupied sample); saves to OUT/empty_rank<r>.pt
+  grid:     several real grid updates; saves each process's grid to OUT/grid_rank<r>.pt
+  failures: the whole program once for each failure of FAILURES below, raised in the second process
+            alone; saves each run's exit code and seconds to OUT/failures_rank<r>.json
+MODE lost: the whole program, the second process running out of memory in a backward pass, where the
+           first waits in the gradients' all-reduce: no agreement can reach it
 """
 
 import gc
@@ -93,12 +95,13 @@ def lost(out, scene):
     sys.exit(ns.main(["train", *cli_flags(cfg)]))
 
 
-def work(mode, out, scene):
-    """The step, grid or empty mode. Its runs (and their DDP wrappers, which hold the process
+def work(out, scene):
+    """The step, empty and grid modes. Their runs (and their DDP wrappers, which hold the process
     group) are freed when it returns: left for the interpreter's exit, gloo's threads can abort it."""
     rank, world, sample = dist.get_rank(), dist.get_world_size(), ns.sample_batch
-    deterministic_samples()
-    for sampler in ("uniform", "occupancy") if mode == "step" else ("occupancy",):
+    samplers = ns.stratified, ns.sample_pdf
+    deterministic_samples()  # until the failures, which run the program as it is
+    for mode, sampler in (("step", "uniform"), ("step", "occupancy"), ("empty", "occupancy"), ("grid", "occupancy")):
         cfg = step_config(scene, out, sampler)
         run = ns.Run(cfg)
         cfg = run.cfg  # with what the scene decided
@@ -119,6 +122,7 @@ def work(mode, out, scene):
         batch, asked = (rays_o[half], rays_d[half], target[half], alpha[half]), []
         ns.sample_batch = lambda views, n, *a, batch=batch, asked=asked: asked.append(n) or batch
         loss, _, _ = ns.train_step(run, 0)
+        ns.sample_batch = sample
         torch.save(
             {
                 "grads": {k: p.grad for k, p in run.model.named_parameters()},
@@ -126,14 +130,17 @@ def work(mode, out, scene):
                 "loss": loss.item(),
                 "asked": asked,
             },
-            f"{out}/{sampler}_rank{rank}.pt",
+            f"{out}/{sampler if mode == 'step' else mode}_rank{rank}.pt",
         )
+    ns.stratified, ns.sample_pdf = samplers
 
 
 mode, out, scene = sys.argv[1:4]
 if mode == "lost":  # the whole program: it joins the process group itself
     lost(out, scene)
 dist.init_process_group("gloo")
-failures(out, scene) if mode == "failures" else work(mode, out, scene)
+work(out, scene)
+gc.collect()  # the steps' runs go before the whole program runs in this process group
+failures(out, scene)
 gc.collect()  # runs held in reference cycles go now, with the process group alive: at exit gloo's threads abort
 dist.destroy_process_group()

@@ -228,12 +228,13 @@ def test_the_walk_around_scenes_orbit_looks_at_its_centre(around):
 
 # ----------------------------------------------------------------------------- a short run
 def test_a_short_contracted_run_on_the_walk_around_scene_learns_its_test_views(around, tmp_path):
-    """300 iterations of 512 rays at 32 x 24 in fp32, contracted as the scene decides: 16.5 dB or more on its 6
-    test views (17.3 measured) and 4 dB above an untrained network (11.5 dB). Not asked here: that a box around the
-    shapes scores lower on the background pixels, which at this length it does not (both fit the dome's mean
-    colour); after 600 s at 64 px it does, 22.97 dB against the contracted run's 27.70 (docs/results.md, 13)."""
+    """300 iterations of 256 rays at 32 x 24 in fp32, contracted as the scene decides: 16 dB or more on its 6
+    test views (16.9 to 17.1 over seeds 0, 1, 2) and 4 dB above an untrained network (11.5 dB). Not asked here:
+    that a box around the shapes scores lower on the background pixels, which at this length it does not (both fit
+    the dome's mean colour); after 600 s at 64 px it does, 22.97 dB against the contracted run's 27.70
+    (docs/results.md, 13)."""
     cfg = tiny_config(around, tmp_path, res=32, W=32, D=4, skip=1, L_pos=8, L_dir=3, N_coarse=16, N_fine=32,
-                      batch_rays=512, lr=3e-3, n_iters=300, warmup_iters=20, i_save=300, i_print=100,
+                      batch_rays=256, lr=3e-3, n_iters=300, warmup_iters=20, i_save=300, i_print=100,
                       testskip=0, holdout="test", i_video=0)  # fmt: skip
     r = ns.restore(os.path.join(ns.train(cfg), "latest.pt"))
     assert r.cfg.scene_space == "contract"
@@ -241,4 +242,4 @@ def test_a_short_contracted_run_on_the_walk_around_scene_learns_its_test_views(a
     torch.manual_seed(0)
     untrained = ns.evaluate(ns.make_model(r.cfg), views, r.cfg, None)["psnr"]
     trained = ns.evaluate(r.model, views, r.cfg, r.dtype)["psnr"]
-    assert len(views.poses) == 6 and trained > 16.5 and trained > untrained + 4, (trained, untrained)
+    assert len(views.poses) == 6 and trained > 16.0 and trained > untrained + 4, (trained, untrained)

@@ -39,21 +39,24 @@ def launch_log(p):
     return "\n".join(ours[: max(cut - 3, 0)] or ours)[-8000:]
 
 
-def worker(mode, out, scene):
-    p = torchrun(os.path.join(ROOT, "tests", "ddp_worker.py"), mode, str(out), str(scene), cwd=out)
-    assert p.returncode == 0, launch_log(p)
-
-
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     return builtin.write_scene(str(tmp_path_factory.mktemp("scene")), 16, splits={"train": 4, "val": 2, "test": 2})
 
 
 @pytest.fixture(scope="module")
-def steps(scene, tmp_path_factory):
+def launched(scene, tmp_path_factory):
+    """The folder of tests/ddp_worker.py's `all` launch: its steps, grids and failures."""
     out = tmp_path_factory.mktemp("ddp")
-    worker("step", out, scene)
-    return out
+    p = torchrun(os.path.join(ROOT, "tests", "ddp_worker.py"), "all", str(out), str(scene), cwd=out)
+    return out, p
+
+
+def saved(launched, name):
+    """Each process's OUT/<name>_rank<r>.pt of the launch, which must have ended well."""
+    out, p = launched
+    assert p.returncode == 0, launch_log(p)
+    return [torch.load(out / f"{name}_rank{r}.pt", weights_only=True) for r in range(2)]
 
 
 def single_process_step(scene, out, sampler, monkeypatch, empty=False):
@@ -89,30 +92,29 @@ def assert_steps_like_one_process(ranks, run):
 
 @pytest.mark.parametrize("sampler", ["uniform", "occupancy"])
 def test_two_processes_with_half_a_batch_each_step_like_one_with_all_of_it(
-    steps, scene, tmp_path, monkeypatch, sampler
+    launched, scene, tmp_path, monkeypatch, sampler
 ):
     """Each process asks sample_batch for its share, batch_rays / 2 (a step asking each for the whole
     batch_rays would train on twice the batch), and the two halves step like the whole on one."""
     run = single_process_step(scene, tmp_path, sampler, monkeypatch)
-    ranks = [torch.load(steps / f"{sampler}_rank{r}.pt", weights_only=True) for r in range(2)]
+    ranks = saved(launched, sampler)
     assert [r["asked"] for r in ranks] == [[run.cfg.batch_rays // 2]] * 2
     assert ranks[0]["loss"] != ranks[1]["loss"]  # each process saw other rays ...
     assert_steps_like_one_process(ranks, run)  # ... yet they step as one
 
 
-def test_the_grids_of_the_processes_are_identical_after_several_updates(scene, tmp_path):
-    worker("grid", tmp_path, scene)
-    a, b = (torch.load(tmp_path / f"grid_rank{r}.pt", weights_only=True) for r in range(2))
+def test_the_grids_of_the_processes_are_identical_after_several_updates(launched):
+    a, b = saved(launched, "grid")
     assert all(torch.equal(a[k], b[k]) for k in ns.OccupancyGrid.STATE)  # density, mask and record
     assert (a["density"] > 0).any() and not a["occupied"].all()
 
 
-def test_a_process_with_no_occupied_sample_steps_as_one_process_given_both_halves(scene, tmp_path, monkeypatch):
+def test_a_process_with_no_occupied_sample_steps_as_one_process_given_both_halves(launched, scene, tmp_path,
+                                                                                 monkeypatch):  # fmt: skip
     """The second process's rays all miss the box: it still runs the network (on padding), so DDP's
     all-reduce sees every weight, and the step equals one process's on the whole batch (a process
     that skipped its network would hang or, with unused weights allowed, average in nothing)."""
-    worker("empty", tmp_path, scene)
-    ranks = [torch.load(tmp_path / f"occupancy_rank{r}.pt", weights_only=True) for r in range(2)]
+    ranks = saved(launched, "empty")
     assert_steps_like_one_process(ranks, single_process_step(scene, tmp_path / "one", "occupancy", monkeypatch, True))
 
 
@@ -128,7 +130,7 @@ def tiny_flags(**kw):
     )
 
 
-def test_torchrun_trains_saves_once_and_checkpoints_move_between_process_counts(tmp_path):
+def test_torchrun_trains_saves_once_and_checkpoints_move_between_process_counts(tmp_path, monkeypatch):
     p = torchrun(os.path.join(ROOT, "nerf_single.py"), "train", *tiny_flags(n_iters=8, run_name="two"), cwd=tmp_path)
     assert p.returncode == 0, launch_log(p)
     two = tmp_path / "checkpoints" / "two"
@@ -144,23 +146,9 @@ def test_torchrun_trains_saves_once_and_checkpoints_move_between_process_counts(
         f"iter {k:06d}" for k in range(1, 9)
     ]  # one log, not one per process
     assert len(torch.load(two / "latest.pt", weights_only=True)["rng"]) == 2
-    # the 2-process checkpoint resumes on 1 process, and evaluates alike on 1 and on 2
-    one = subprocess.run(
-        [
-            sys.executable,
-            os.path.join(ROOT, "nerf_single.py"),
-            "train",
-            "--resume",
-            str(two / "latest.pt"),
-            "--n_iters",
-            "10",
-        ],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert one.returncode == 0, launch_log(one)
+    # the 2-process checkpoint resumes on 1 process (this one), and evaluates alike on 1 and on 2
+    monkeypatch.chdir(tmp_path)
+    assert ns.main(["train", "--resume", str(two / "latest.pt"), "--n_iters", "10"]) == 0
     assert torch.load(two / "latest.pt", weights_only=True)["iter"] == 10 and iterations_logged(two) == list(
         range(1, 11)
     )
@@ -174,14 +162,14 @@ def test_torchrun_trains_saves_once_and_checkpoints_move_between_process_counts(
     assert r2["psnr"] == pytest.approx(r1["psnr"], abs=1e-4)
 
 
-def test_a_failure_of_one_process_stops_both_with_one_line_and_a_checkpoint_they_write_together(scene, tmp_path):
+def test_a_failure_of_one_process_stops_both_with_one_line_and_a_checkpoint_they_write_together(launched):
     """Out of memory in a step, an evaluation that fails, non-finite density and a non-finite loss,
     each raised in the second process alone: both processes stop at the same point within seconds,
     exit 1, the first says in one line which process failed and why, and the iterations reached are
     saved by both together (not for non-finite numbers: nothing of them is saved)."""
-    p = torchrun(os.path.join(ROOT, "tests", "ddp_worker.py"), "failures", str(tmp_path), str(scene), cwd=tmp_path)
+    out, p = launched
     assert p.returncode == 0, launch_log(p)
-    ranks = [json.load(open(tmp_path / f"failures_rank{r}.json")) for r in range(2)]
+    ranks = [json.load(open(out / f"failures_rank{r}.json")) for r in range(2)]
     errors = [line for line in p.stderr.splitlines() if line.startswith("error:")]
     assert "Traceback" not in p.stderr, launch_log(p)
     want = {  # run: (what the line says, the iteration latest.pt holds)
@@ -193,11 +181,11 @@ def test_a_failure_of_one_process_stops_both_with_one_line_and_a_checkpoint_they
         "nan-density": ("iteration 3: a training step failed on process 1: the network's density is not finite", 2),
         "nan-loss": ("iteration 3: the loss of another process is not finite", 2),
     }
-    for name, (says, saved) in want.items():
+    for name, (says, holds) in want.items():
         assert [r[name]["rc"] for r in ranks] == [1, 1] and max(r[name]["seconds"] for r in ranks) < 60, name
         assert len([e for e in errors if f"/{name}/" in e or says in e]) == 1, (name, errors)
         assert any(e.startswith(f"error: training stopped: {says}") for e in errors), (name, errors)
-        assert torch.load(tmp_path / name / "latest.pt", weights_only=True)["iter"] == saved, name
+        assert torch.load(out / name / "latest.pt", weights_only=True)["iter"] == holds, name
     assert len(errors) == len(want), errors
 
 

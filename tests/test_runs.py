@@ -239,7 +239,7 @@ def test_depth_error_is_reported_only_where_there_is_ground_truth(tmp_path):
 
 
 @pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143), (signal.SIGHUP, 129)])
-def test_a_signal_saves_the_iteration_reached_and_the_run_resumes_to_the_end(scene, tmp_path, sig, code):
+def test_a_signal_saves_the_iteration_reached_and_the_run_resumes_to_the_end(scene, tmp_path, monkeypatch, sig, code):
     cfg = tiny_config(scene, tmp_path / "out", n_iters=100_000, i_print=1, i_save=10**6)
     proc = start(cli_flags(cfg), tmp_path)
     wait_for_iterations(proc, 5)
@@ -256,22 +256,8 @@ def test_a_signal_saves_the_iteration_reached_and_the_run_resumes_to_the_end(sce
         f"--resume {run}/latest.pt"
     )
     assert not [f for f in os.listdir(run) if ".tmp" in f]
-    p = subprocess.run(
-        [
-            sys.executable,
-            os.path.join(ROOT, "nerf_single.py"),
-            "train",
-            "--resume",
-            str(run / "latest.pt"),
-            "--n_iters",
-            str(reached + 5),
-        ],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert p.returncode == 0, p.stderr
+    monkeypatch.chdir(tmp_path)  # the resume in this process: a start costs seconds, and the signal is behind it
+    assert ns.main(["train", "--resume", str(run / "latest.pt"), "--n_iters", str(reached + 5)]) == 0
     assert torch.load(run / "latest.pt", weights_only=True)["iter"] == reached + 5
     assert logged_iterations(run) == list(range(1, reached + 6))  # each iteration once
 

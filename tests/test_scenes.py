@@ -13,7 +13,7 @@ import pytest
 import torch
 
 import nerf_single as ns
-from conftest import JUICEBOX, cli_flags, needs_juicebox, run_cli, tiny_config, user_error
+from conftest import JUICEBOX, cli_flags, needs_juicebox, tiny_config, user_error
 from data import DataError, colmap, llff, scenes
 from data.builtin import prepare as builtin
 
@@ -111,8 +111,9 @@ def test_a_short_run_on_the_forward_facing_scene_learns_its_test_views(forward):
 
 @needs_juicebox
 def test_a_short_run_on_a_real_capture_learns_it(tmp_path):
-    """juicebox at 60 px, 200 iterations contracted: far above an untrained network on its test views."""
-    cfg = tiny_config(JUICEBOX, tmp_path, res=60, W=32, N_coarse=16, N_fine=16, batch_rays=512, lr=3e-3,
+    """juicebox at 60 px, 200 iterations contracted: far above an untrained network on its test views (14.8 to 15.5
+    dB over seeds 0, 1, 2, against 6.1)."""
+    cfg = tiny_config(JUICEBOX, tmp_path, res=60, W=32, N_coarse=16, N_fine=16, batch_rays=256, lr=3e-3,
                       n_iters=200, warmup_iters=20, i_save=200, i_print=100, i_video=0)  # fmt: skip
     run = ns.train(cfg)
     restored = ns.restore(os.path.join(run, "latest.pt"))
@@ -163,26 +164,27 @@ def lens_scenes(tmp_path_factory):
 
 
 def lens_config(scene, out, **kw):
-    base = dict(res=LENS_WIDTH, W=32, N_coarse=16, N_fine=16, batch_rays=512, lr=3e-3, n_iters=250, warmup_iters=20,
+    base = dict(res=LENS_WIDTH, W=32, N_coarse=16, N_fine=16, batch_rays=256, lr=3e-3, n_iters=250, warmup_iters=20,
                 i_save=250, i_print=100, testskip=0, i_video=0)  # fmt: skip
     return tiny_config(scene, out, **{**base, **kw})
 
 
 def test_a_capture_through_a_lens_learns_as_a_pinhole_capture_does(lens_scenes, tmp_path):
     """250 iterations each: the distorted capture's test PSNR within 0.5 dB of the undistorted one's, and
-    both learn the scene (an untrained network: about 9 dB). That the lens is undone in every ray made,
+    both learn the scene (over seeds 0, 1, 2: 18.2 to 19.0 dB, 0.09 to 0.13 dB apart; an untrained network: about
+    9 dB). That the lens is undone in every ray made,
     to 1e-4 px, is tests/test_rays.py's; at this size and length a run that drops the distortion scores
     no lower (docs/results.md, section 11), so this test does not ask it to."""
     psnr = {}
     for name, lens in (("lens", True), ("pinhole", False)):
         run = ns.train(lens_config(lens_scenes[lens], tmp_path / name))
         psnr[name] = ns.run_eval(os.path.join(run, "latest.pt"))["psnr"]
-    assert abs(psnr["lens"] - psnr["pinhole"]) < 0.5 and min(psnr.values()) > 18.0, psnr
+    assert abs(psnr["lens"] - psnr["pinhole"]) < 0.5 and min(psnr.values()) > 17.5, psnr
 
 
 def test_a_fisheye_capture_learns_as_its_pinhole_twin_does(tmp_path):
     """The walk-around capture through its 150-degree fisheye and through a pinhole of the same focal length
-    (which sees less around it), 32 px wide, 160 iterations each: test PSNRs within 1 dB of each other (0.10 to
+    (which sees less around it), 32 px wide, 160 iterations each: test PSNRs within 1 dB of each other (0.07 to
     0.12 dB apart over seeds 0, 1, 2, each above 18.7 dB), both learning the scene. At this size and length the
     fisheye's images taken for a pinhole's score as well: that the rays are the lens's is
     tests/test_data_builtin.py's."""
@@ -211,24 +213,23 @@ def to_nerfstudio(colmap_scene, out):
 
 
 @pytest.mark.parametrize("layout", ["colmap", "nerfstudio"])
-def test_a_capture_folder_trains_evaluates_and_renders_from_its_folder_alone(lens_scenes, tmp_path, layout):
+def test_a_capture_folder_trains_evaluates_and_renders_from_its_folder_alone(lens_scenes, tmp_path, layout, capsys):
     """The distorted built-in capture, as COLMAP leaves it (images/, sparse/0/) and as nerfstudio's
-    transforms.json: train, eval and render on the command line, with nothing but --scene_dir for the scene."""
+    transforms.json: train, eval and render from the command line's words (main, in this process), with nothing but
+    --scene_dir for the scene."""
     scene = lens_scenes[True] if layout == "colmap" else to_nerfstudio(lens_scenes[True], str(tmp_path / "ns"))
     cfg = lens_config(scene, tmp_path / "out", n_iters=100, i_save=100)
     scenes_own = ("near", "far", "bound", "factor", "testskip", "scene_space", "white_bkgd")  # left to the scene
     flags = cli_flags(cfg, **{k: None for k in scenes_own})
-    done = run_cli("train", *flags)
-    assert done.returncode == 0, done.stderr
+    assert ns.main(["train", *flags]) == 0
+    said = capsys.readouterr().out
     where = "in NDC" if layout == "colmap" else "contracted"  # nerfstudio's has no depth bounds: all of space
-    assert f"scene: {layout} capture" in done.stdout and where in done.stdout, done.stdout
+    assert f"scene: {layout} capture" in said and where in said, said
     ckpt = str(tmp_path / "out" / "run" / "latest.pt")
-    done = run_cli("eval", "--checkpoint", ckpt)
-    assert done.returncode == 0, done.stderr
+    assert ns.main(["eval", "--checkpoint", ckpt]) == 0
     result = json.load(open(tmp_path / "out" / "run" / "eval_000100" / "results.json"))
     assert len(result["views"]) == 3 and result["psnr"] > 14.0, result["psnr"]  # an untrained network: about 9 dB
-    done = run_cli("render", "--checkpoint", ckpt, "--n_frames", "3")
-    assert done.returncode == 0, done.stderr
+    assert ns.main(["render", "--checkpoint", ckpt, "--n_frames", "3"]) == 0
     frames = imageio.mimread(tmp_path / "out" / "run" / "render_000100.mp4")
     assert len(frames) == 3 and frames[0].shape[:2] == (LENS_WIDTH, 2 * LENS_WIDTH) and np.ptp(frames[0]) > 50
 

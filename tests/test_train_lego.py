@@ -7,7 +7,8 @@ import torch
 import nerf_single as ns
 from conftest import LEGO, load_blender, needs_lego, scene_config
 
-LEARNS = "W=64 D=4 skip=2 N_coarse=16 N_fine=16 batch_rays=256 n_iters=250 warmup_iters=30 lr=2e-3"
+# a tiny network that learns: 18.8 to 18.9 dB of test PSNR over seeds 0, 1, 2 (an untrained one: 10.0 dB)
+LEARNS = "W=64 D=4 skip=2 N_coarse=16 N_fine=16 batch_rays=128 n_iters=250 warmup_iters=30 lr=2e-3"
 # bf16 against fp32: a network small enough that bf16 trains it in seconds where bf16 is emulated (7x fp32's time)
 PRECISIONS = "W=32 D=2 skip=0 N_coarse=8 N_fine=8 batch_rays=128 n_iters=100 warmup_iters=10 lr=5e-3"
 

@@ -23,6 +23,16 @@ if os.environ.get("PYTEST_XDIST_WORKER"):  # a worker a core (-n auto): one thre
     torch.set_num_threads(1)
     os.environ["OMP_NUM_THREADS"] = "1"
 
+# The files whose runs take longest, longest first: with a file a worker (--dist loadfile --no-loadscope-reorder,
+# which keeps this order) the workers end together; xdist's own order, by how many tests a file has, can leave one
+# of them for last.
+LONGEST = ("test_mesh", "test_runs", "test_scenes", "test_distributed", "test_devices", "test_train_lego")
+
+
+def pytest_collection_modifyitems(items):
+    place = {name: k for k, name in enumerate(LONGEST)}
+    items.sort(key=lambda item: place.get(item.path.stem, len(LONGEST)))  # stable: each file's tests in their order
+
 
 def scene_dir(variable, *where):
     """A real scene: in $variable if set, else the first of `where` (relative to the project) that exists."""

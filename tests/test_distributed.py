@@ -109,8 +109,9 @@ def test_the_grids_of_the_processes_are_identical_after_several_updates(launched
     assert (a["density"] > 0).any() and not a["occupied"].all()
 
 
-def test_a_process_with_no_occupied_sample_steps_as_one_process_given_both_halves(launched, scene, tmp_path,
-                                                                                 monkeypatch):  # fmt: skip
+def test_a_process_with_no_occupied_sample_steps_as_one_process_given_both_halves(
+    launched, scene, tmp_path, monkeypatch
+):
     """The second process's rays all miss the box: it still runs the network (on padding), so DDP's
     all-reduce sees every weight, and the step equals one process's on the whole batch (a process
     that skipped its network would hang or, with unused weights allowed, average in nothing)."""

@@ -381,7 +381,7 @@ def trained_mesh(tmp_path_factory):
     """The built-in scene at 32 px after 600 iterations with the occupancy sampler, 16 + 16 samples, in fp32, on white,
     its mesh at MESH_RES: the scene, vertices, faces, colours and the mesh's cell. Over seeds 0, 1, 2: 90.4-93.1% of
     the vertices within 1.5 cells of the shapes, 95.4-98.9% of the seen surface covered, a colour error of 0.107-0.125
-    (after 800 iterations: 92.5-95.5%, 96.6-99.7%, 0.091-0.100; after 400: 87.5-89.9%, 95.0-96.4%, 0.115-0.138)."""
+    (after 800 iterations: 92.5-95.5%, 96.6-99.7%, 0.091-0.100; docs/results.md, section 30)."""
     import nerf_single as ns
     from data.builtin import prepare as builtin
 

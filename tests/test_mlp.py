@@ -76,8 +76,9 @@ def test_the_coarse_network_takes_its_own_width_and_the_fine_one_the_paper_s():
 def test_far_fewer_new_networks_are_born_with_no_positive_density_than_with_pytorch_s_initialisation():
     """sigma passes a ReLU: a network born with sigma <= 0 at every point of the scene gets no gradient through it
     and never learns it. Of the CPU preset's 40 networks of seeds 0-19, PyTorch's own initialisation (each layer's
-    reset_parameters) leaves 12 so, the original code's (Glorot-uniform weights, zero biases) one."""
-    pts = (torch.rand(20000, 3, generator=torch.Generator().manual_seed(1)) * 2 - 1) * 1.5  # lego's box
+    reset_parameters) leaves 12 so, the original code's (Glorot-uniform weights, zero biases) one (at 2,000, 5,000 or
+    20,000 random points of lego's box alike)."""
+    pts = (torch.rand(5000, 3, generator=torch.Generator().manual_seed(1)) * 2 - 1) * 1.5
     cfg = ns.Config(**{k: v for k, v in ns.PRESETS["cpu"].items() if k in ("W", "W_coarse")})
     dead = {"ours": 0, "pytorch": 0}
     for seed in range(20):

@@ -111,8 +111,8 @@ def test_a_short_run_on_the_forward_facing_scene_learns_its_test_views(forward):
 
 @needs_juicebox
 def test_a_short_run_on_a_real_capture_learns_it(tmp_path):
-    """juicebox at 60 px, 200 iterations contracted: far above an untrained network on its test views (14.8 to 15.5
-    dB over seeds 0, 1, 2, against 6.1)."""
+    """juicebox at 60 px, 200 iterations contracted: far above an untrained network on its test views (over seeds
+    0, 1, 2: 14.8 to 15.5 dB, against 6.1)."""
     cfg = tiny_config(JUICEBOX, tmp_path, res=60, W=32, N_coarse=16, N_fine=16, batch_rays=256, lr=3e-3,
                       n_iters=200, warmup_iters=20, i_save=200, i_print=100, i_video=0)  # fmt: skip
     run = ns.train(cfg)
@@ -170,11 +170,10 @@ def lens_config(scene, out, **kw):
 
 
 def test_a_capture_through_a_lens_learns_as_a_pinhole_capture_does(lens_scenes, tmp_path):
-    """250 iterations each: the distorted capture's test PSNR within 0.5 dB of the undistorted one's, and
-    both learn the scene (over seeds 0, 1, 2: 18.2 to 19.0 dB, 0.09 to 0.13 dB apart; an untrained network: about
-    9 dB). That the lens is undone in every ray made,
-    to 1e-4 px, is tests/test_rays.py's; at this size and length a run that drops the distortion scores
-    no lower (docs/results.md, section 11), so this test does not ask it to."""
+    """250 iterations each: the distorted capture's test PSNR within 0.5 dB of the undistorted one's, and both
+    learn the scene (over seeds 0, 1, 2: 18.2 to 19.0 dB, 0.09 to 0.13 dB apart; an untrained network: about 9 dB).
+    That the lens is undone in every ray made, to 1e-4 px, is tests/test_rays.py's; at this size and length a run
+    that drops the distortion scores no lower (docs/results.md, section 11), so this test does not ask it to."""
     psnr = {}
     for name, lens in (("lens", True), ("pinhole", False)):
         run = ns.train(lens_config(lens_scenes[lens], tmp_path / name))

@@ -189,7 +189,7 @@ class Viewer:
         if job is None:
             return False
         (watch, version, _, full), image = job, self.render(*job)
-        if image is not None:
+        if image is not None and watch.client.client_id in self.watches:  # not a browser that closed meanwhile
             watch.client.scene.set_background_image(image, format="jpeg", jpeg_quality=90)
             watch.shown, self.frames = (version, full, self.it), self.frames + 1
         return True

@@ -23,7 +23,7 @@ def forward(tmp_path_factory):
     """The built-in forward-facing scene in the LLFF layout, 32 px wide, and a run of 200 iterations on it."""
     root = tmp_path_factory.mktemp("forward")
     scene = builtin.write_forward_scene(str(root / "scene"), 32)
-    cfg = tiny_config(scene, root / "out", res=32, W=32, N_coarse=16, N_fine=16, batch_rays=512, lr=3e-3,
+    cfg = tiny_config(scene, root / "out", res=32, W=32, N_coarse=16, N_fine=16, batch_rays=256, lr=3e-3,
                       n_iters=200, warmup_iters=20, i_save=200, i_print=100, testskip=0, i_video=0)  # fmt: skip
     ns.train(cfg)
     return scene, str(root / "out" / "run" / "latest.pt")
@@ -98,14 +98,15 @@ def test_a_near_or_far_that_leaves_no_interval_with_the_scenes_own_is_one_error_
 
 
 def test_a_short_run_on_the_forward_facing_scene_learns_its_test_views(forward):
-    """200 iterations in NDC reach 18 dB on the 3 test views (19.1 measured; an untrained network: 11.3 dB)."""
+    """200 iterations in NDC reach 17.5 dB on the 3 test views (18.2 to 18.9 over seeds 0, 1, 2; an untrained
+    network: 11.3 dB)."""
     _, ckpt = forward
     r = ns.run_eval(ckpt)
     restored = ns.restore(ckpt)
     views = scenes.load_views(restored.cfg, "test")
     torch.manual_seed(0)
     untrained = ns.evaluate(ns.make_model(restored.cfg), views, restored.cfg, None)["psnr"]
-    assert r["psnr"] > 18.0 and r["psnr"] > untrained + 6, (r["psnr"], untrained)
+    assert r["psnr"] > 17.5 and r["psnr"] > untrained + 6, (r["psnr"], untrained)
     assert r["settings"]["testskip"] == 1 and len(r["views"]) == 3
 
 

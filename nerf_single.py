@@ -612,9 +612,9 @@ def cells_to_measure(grid, it, cfg):
     first = cfg.occ_warmup or cfg.occ_every
     if it < first or (it - first) % cfg.occ_every:
         return None, 1
-    n, device, k = grid.cells**3, grid.density.device, (it - first) // cfg.occ_every
-    if k in range(0, SWEEPS * SWEEP_EVERY, SWEEP_EVERY):
-        return torch.arange(n, device=device), cfg.occ_block if k < (SWEEPS - 1) * SWEEP_EVERY else 1
+    n, device, update = grid.cells**3, grid.density.device, (it - first) // cfg.occ_every
+    if update in range(0, SWEEPS * SWEEP_EVERY, SWEEP_EVERY):
+        return torch.arange(n, device=device), cfg.occ_block if update < (SWEEPS - 1) * SWEEP_EVERY else 1
     g = torch.Generator(device).manual_seed(cfg.seed * 1_000_003 + it)
     occ, k = grid.occupied.nonzero()[:, 0], max(1, n // 64)
     uniform = torch.randint(n, (k,), device=device, generator=g)
@@ -1238,15 +1238,17 @@ def update_grid(grid, density_fn, it, cfg):
     """The grid's update after iteration `it`, if cells_to_measure has cells then: each process measures its share
     of them, and all update by the summed measurements and by what every process's rays saw."""
     ids, block = cells_to_measure(grid, it, cfg)
-    if ids is not None:
-        lattice = grid if block == 1 else grid.coarser(block)  # the blocks, as cells of a coarser grid
-        cells = ids if block == 1 else torch.arange(lattice.cells**3, device=ids.device)  # ids: every cell, in order
-        sigma = torch.zeros(len(cells), device=ids.device)
-        runtime.summed_shares(lambda part: lattice.measure(density_fn, part), cells, sigma)
-        n = lattice.cells  # each cell its block's sigma
-        sigma = sigma if block == 1 else sigma.view(n, 1, n, 1, n, 1).expand(n, block, n, block, n, block).flatten()
-        runtime.largest(grid.seen)
-        grid.update(ids, sigma, cfg.occ_decay, cfg.occ_thresh, cfg.occ_sight)
+    if ids is None:
+        return
+    lattice = grid.coarser(block) if block > 1 else grid  # by blocks: the blocks, as the cells of a coarser grid
+    cells = torch.arange(lattice.cells**3, device=ids.device) if block > 1 else ids  # (ids then: every cell, in order)
+    sigma = torch.zeros(len(cells), device=ids.device)
+    runtime.summed_shares(lambda part: lattice.measure(density_fn, part), cells, sigma)
+    if block > 1:  # each cell its block's sigma
+        n = lattice.cells
+        sigma = sigma.view(n, 1, n, 1, n, 1).expand(n, block, n, block, n, block).flatten()
+    runtime.largest(grid.seen)
+    grid.update(ids, sigma, cfg.occ_decay, cfg.occ_thresh, cfg.occ_sight)
 
 
 def timed_step(run, i):

@@ -80,6 +80,7 @@ class Config:
     occ_every: int = 16  # occupancy: iterations between grid updates
     occ_decay: float = 0.95  # occupancy: running-max decay of a cell's density per update
     occ_sight: float = 0.02  # occupancy: empty too unless a training ray entered it lately with T_i >= this
+    occ_samples: float = 0.0  # occupancy: a ray's coarse samples per occupied cell it crosses (0: N_coarse on all)
     T_min: float = 1e-4  # occupancy, rendering: stop a ray once T_i falls below this
     # optimisation
     batch_rays: int = 4096  # random rays per training step
@@ -120,10 +121,11 @@ PRESETS = {
                   random_bkgd=False),
     # lego at 100x100 for 10 minutes on a 2-core CPU: the benchmark's best, chosen on val (docs/results.md); the grid
     # measured from iteration 128, not 256, its first sweeps by blocks of 2^3 cells: sooner pruned and 8x cheaper to
-    # measure, the first minute trains and scores faster (sections 28, 29)
+    # measure, the first minute trains and scores faster (sections 28, 29); a ray's samples by the occupied cells it
+    # crosses, up to 12 + 24: a fifth fewer queries, none of what a ray needs (section 31)
     "cpu": dict(res=100, W=128, W_coarse=64, N_coarse=12, N_fine=24, batch_rays=512, lr=4e-3, lr_decay=12,
-                warmup_iters=30, precrop_iters=100, occ_warmup=128, occ_block=2, time_budget=600.0, n_iters=10**7,
-                i_print=250, i_test=10**7, i_save=2000, i_video=10**7, device="cpu", precision="auto"),
+                warmup_iters=30, precrop_iters=100, occ_warmup=128, occ_block=2, occ_samples=1.0, time_budget=600.0,
+                n_iters=10**7, i_print=250, i_test=10**7, i_save=2000, i_video=10**7, device="cpu", precision="auto"),
     # the built-in scene at 64x64 on a CPU in a few minutes: the whole loop, from nothing to a test score
     "demo": dict(scene_dir="builtin", holdout="test", res=64, W=64, D=4, skip=1, N_coarse=16, N_fine=32,
                  batch_rays=1024, lr=2e-3, warmup_iters=50, precrop_iters=0, occ_warmup=100, occ_res=64, n_iters=1500,
@@ -137,7 +139,7 @@ LIMITS = {
     "res": (0, 16384), "factor": (0, 64), "testskip": (0, None), "L_pos": (0, 30), "L_dir": (0, 30), "D": (2, 64),
     "W": (2, 4096), "W_coarse": (0, 4096), "N_coarse": (3, 1024), "N_fine": (1, 2048), "occ_res": (1, 512),
     "occ_thresh": (0, 1), "occ_warmup": (0, None), "occ_block": (1, None), "occ_every": (1, None),
-    "occ_decay": (0, 1), "occ_sight": (0, 1),
+    "occ_decay": (0, 1), "occ_sight": (0, 1), "occ_samples": (0, 1024),
     "batch_rays": (1, 1 << 16), "warmup_iters": (0, None), "lr_decay": (1, None), "n_iters": (1, None),
     "time_budget": (0, math.inf), "precrop_iters": (0, None), "collapse_check": (0, None),
     "stall_check": (0, None), "chunk": (1, 1 << 16),
@@ -373,9 +375,11 @@ SEGMENT_FIELDS = "rays_o rays_d s_near s_far s_knots t_knots s_end viewdirs w_kn
 Segments = collections.namedtuple("Segments", SEGMENT_FIELDS, defaults=(None,) * 7)
 
 
-def stratified(near, far, R, N, perturb, device):
-    """N samples on each of R rays' [near, far] (Eq. 2): evenly spaced, or one uniform in each bin."""
-    t = torch.linspace(0.0, 1.0, N, device=device)
+def stratified(near, far, R, N, perturb, device, n=None):
+    """N samples on each of R rays' [near, far] (Eq. 2): evenly spaced, or one uniform in each bin. n [R]: each
+    ray's own count, 3 to N, on its [near, far]; its other N - n wait at far, where their intervals are empty."""
+    t = torch.linspace(0.0, 1.0, N, device=device) if n is None else torch.arange(N, device=device) / (n[:, None] - 1)
+    t = t.clamp(max=1.0)
     s = (near * (1.0 - t) + far * t).expand(R, N)
     if not perturb:
         return s
@@ -388,10 +392,12 @@ def query_all(net, pts, viewdirs, delta):  # the paper's: the network at every s
     return net(pts, viewdirs[:, None])
 
 
-def render_rays(coarse, fine, seg, N_coarse, N_fine, perturb=True, white_bkgd=True, query=query_all):
+def render_rays(coarse, fine, seg, N_coarse, N_fine, perturb=True, white_bkgd=True, query=query_all, counts=None):
     """Hierarchical volume sampling (section 5.2) on the rays of `seg`: the coarse network on
     N_coarse stratified samples, N_fine more from its weights by sample_pdf, the fine network on
-    both sets. `query(net, pts, viewdirs, delta)`: query_all, or the occupancy grid's."""
+    both sets. `query(net, pts, viewdirs, delta)`: query_all, or the occupancy grid's. counts [R]: each ray's own
+    number of coarse samples, 3 to N_coarse (its fine ones in proportion); the rest wait at s_far, where their
+    intervals are empty (alpha 0: the grid's query skips them)."""
     viewdirs = unit(seg.rays_d) if seg.viewdirs is None else seg.viewdirs
 
     def shade(net, s):
@@ -401,11 +407,19 @@ def render_rays(coarse, fine, seg, N_coarse, N_fine, perturb=True, white_bkgd=Tr
         pts = pts if seg.radius is None else contract(pts, seg.radius)
         return *volume_render(query(net, pts, viewdirs, delta), t, delta, white_bkgd), t
 
-    s_c = stratified(seg.s_near, seg.s_far, len(seg.rays_o), N_coarse, perturb, seg.rays_o.device)
+    R, device = len(seg.rays_o), seg.rays_o.device
+    s_c = stratified(seg.s_near, seg.s_far, R, N_coarse, perturb, device, counts)
     rgb_c, _, weights_c, _ = shade(coarse, s_c)
     # the PDF on the intervals between coarse midpoints, by the inner samples' weights; detached: no gradient through it
-    s_mid = 0.5 * (s_c[:, 1:] + s_c[:, :-1])
-    s_f = sample_pdf(s_mid, weights_c[:, 1:-1].detach(), N_fine, det=not perturb)
+    s_mid, inner, u = 0.5 * (s_c[:, 1:] + s_c[:, :-1]), weights_c[:, 1:-1].detach(), None
+    if counts is not None:  # a ray's own: its inner samples' weights, on bins that end at its own last midpoint
+        inner = torch.where(torch.arange(N_coarse - 2, device=device) < counts[:, None] - 2, inner, 0.0)
+        s_mid = torch.minimum(s_mid, s_mid.gather(-1, counts[:, None].long() - 2))
+        j, n_f = torch.arange(N_fine, device=device), (counts[:, None] * (N_fine / N_coarse)).ceil()
+        u = torch.rand(R, N_fine, device=device) if perturb else (j / (n_f - 1).clamp(min=1)).clamp(max=1.0)
+    s_f = sample_pdf(s_mid, inner, N_fine, det=not perturb, u=u)
+    if counts is not None:  # its n_f fine samples, random or evenly spaced in u; the others wait at far
+        s_f = torch.where(j < n_f, s_f, seg.s_far)
     rgb, depth, weights, t = shade(fine, torch.sort(torch.cat([s_c, s_f], -1), -1).values)
     acc, acc_c = weights.sum(-1), weights_c.sum(-1)
     return {"rgb_c": rgb_c, "rgb": rgb, "depth": depth, "acc": acc, "acc_c": acc_c, "z_vals": t, "weights": weights}
@@ -550,7 +564,8 @@ class OccupancyGrid:
         to back: a ray stops once T_i < T_min (rendering's early termination; training's is 0)."""
         R, N = pts.shape[:2]
         span, raw = span or N, pts.new_zeros(R, N, 4)  # samples not queried: sigma 0, no contribution
-        occupied, log_T, log_T_min = self.lookup(pts), pts.new_zeros(R), math.log(T_min) if T_min > 0 else -math.inf
+        occupied = self.lookup(pts) & (delta > 0)  # an empty interval has alpha 0 whatever sigma is
+        log_T, log_T_min = pts.new_zeros(R), math.log(T_min) if T_min > 0 else -math.inf
         for k in range(0, N, span):
             m = occupied[:, k : k + span] & (log_T > log_T_min)[:, None]
             flat = m.flatten().nonzero()[:, 0]  # the network runs even on none: every weight gets its gradient
@@ -667,13 +682,15 @@ def make_grid(cfg, device):  # the occupancy sampler's grid, over the contracted
 # ----------------------------------------------------------------------------- rendering batches and images
 RENDER_SPAN = 8  # rendering queries a ray's samples this many at a time, front to back, to stop it once opaque
 # what render_batch needs of a run's Config (sampling): samples per ray, the stretch [near, far] of each ray, the
-# white background, rendering's early stop, the grid's cells per side, and in a contracted scene the ball's radius
-Sampling = collections.namedtuple("Sampling", "N_coarse N_fine near far white_bkgd T_min occ_res radius")
+# white background, rendering's early stop, the grid's cells per side, in a contracted scene the ball's radius, and
+# the coarse samples a ray takes per occupied cell it crosses
+Sampling = collections.namedtuple("Sampling", "N_coarse N_fine near far white_bkgd T_min occ_res radius occ_samples")
 
 
 def sampling(cfg):
     radius = cfg.bound / 2 if cfg.scene_space == "contract" else None  # the contracted cube is twice the ball
-    return Sampling(cfg.N_coarse, cfg.N_fine, cfg.near, cfg.far, cfg.white_bkgd, cfg.T_min, cfg.occ_res, radius)
+    how = cfg.N_coarse, cfg.N_fine, cfg.near, cfg.far, cfg.white_bkgd, cfg.T_min, cfg.occ_res, radius, cfg.occ_samples
+    return Sampling(*how)
 
 
 def render_batch(model, rays_o, rays_d, viewdirs, how, grid=None, training=False):
@@ -691,6 +708,9 @@ def render_batch(model, rays_o, rays_d, viewdirs, how, grid=None, training=False
         idx, seg, missed = grid.segments(rays_o, rays_d, viewdirs, how.near, how.far, training)
     stops = {} if training else dict(T_min=how.T_min, span=RENDER_SPAN)  # rendering's early stops
     query = query_all if grid is None else lambda *args: grid.query(*args, **stops)
+    if how.occ_samples and grid is not None:  # samples by the occupied cells a ray crosses (about, beyond the ball)
+        cells = seg.s_far[:, 0] * seg.rays_d.norm(dim=-1) * (grid.cells / (2 * grid.bound))
+        kw["counts"] = (cells * how.occ_samples).ceil().clamp(3, how.N_coarse)
     out = render_rays(model["coarse"], model["fine"], seg, query=query, **kw)
     z_vals, weights = out.pop("z_vals"), out.pop("weights")
     bg = 1.0 if how.white_bkgd else 0.0  # the colour of the rays not rendered; their depth and acc are 0

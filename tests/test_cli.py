@@ -30,7 +30,8 @@ BAD_SETTINGS = [  # the arguments after `train`, and what the error line says
     (["--bound", "-1"], "bound"), (["--occ_res", "0"], "occ_res"), (["--occ_every", "0"], "occ_every"),
     (["--occ_decay", "1.5"], "occ_decay"), (["--occ_thresh", "-0.1"], "occ_thresh"), (["--T_min", "1"], "T_min"),
     (["--occ_res", "100", "--occ_block", "3"], "occ_block must divide occ_res, got 3 and 100"),
-    (["--occ_block", "0"], "occ_block must be in"),
+    (["--occ_block", "0"], "occ_block must be in"), (["--occ_samples", "-1"], "occ_samples must be in"),
+    (["--occ_samples", "nan"], "occ_samples must be in"),
     # values that would exhaust memory, refused before anything is allocated
     (["--occ_res", "100000"], "occ_res must be in"), (["--W", "1000000"], "W must be in"),
     (["--D", "500"], "D must be in"), (["--res", "100000"], "res must be in"),

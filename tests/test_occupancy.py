@@ -493,6 +493,31 @@ def test_samples_lie_only_in_occupied_cells_and_match_the_masked_field():
     assert (out["rgb"][~crosses] == 1.0).all() and (out["acc"][~crosses] == 0).all()
 
 
+def test_occ_samples_gives_each_ray_samples_by_the_occupied_cells_it_crosses():
+    """Fog in a slab 4 cells thick (z in [-0.375, 0.375] of a 16^3 grid over +-1.5, the only cells occupied), crossed
+    along z: at occ_samples k a ray takes ceil(4 k) coarse samples (3 to N_coarse, 16) and twice as many fine ones,
+    and the networks are queried at exactly those, not at the ones waiting at the far end with empty intervals.
+    Where every ray takes N_coarse, the render is occ_samples 0's (the same random draws)."""
+
+    def fog(x):
+        return torch.where(x[..., 2].abs() < 0.375, 1.0, 0.0)
+
+    grid = ns.OccupancyGrid(1.5, 16, "cpu")
+    z_index = torch.arange(16**3) % 16  # a cell's flat index is (i * 16 + j) * 16 + k, k along z
+    grid.occupied = (z_index >= 6) & (z_index < 10)
+    xy = torch.stack(torch.meshgrid(torch.linspace(-1, 1, 5), torch.linspace(-1, 1, 5), indexing="ij"), -1)
+    rays_o = torch.cat([xy.reshape(-1, 2), torch.full((25, 1), 4.0)], -1)
+    rays_d = torch.tensor([[0.0, 0.0, -1.0]]).expand(25, 3)
+    renders = {}
+    for k, n in ((0.5, 3), (1.0, 4), (2.0, 8), (8.0, 16), (0.0, 16)):
+        coarse, fine = Field(fog), Field(fog)
+        torch.manual_seed(0)
+        renders[k] = render(coarse, fine, rays_o, rays_d, 16, 32, grid, training=True, occ_samples=k)
+        assert (coarse.count, fine.count) == (25 * n, 25 * 3 * n), k
+    for key in ("rgb_c", "rgb", "acc"):
+        torch.testing.assert_close(renders[8.0][key], renders[0.0][key], atol=1e-6, rtol=0)
+
+
 def test_occupancy_render_agrees_with_the_uniform_render_and_the_closed_form():
     """A ball of radius 0.6, density 100 and constant colour: a ray at distance b from its
     centre has acc = 1 - exp(-100 * 2 sqrt(0.36 - b^2)). The grid is measured four times, as

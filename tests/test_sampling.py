@@ -218,3 +218,50 @@ def test_training_draws_a_stratified_sample_in_each_bin_and_rendering_takes_the_
     mids = torch.cat([edges[:1], 0.5 * (edges[1:] + edges[:-1]), edges[-1:]])
     assert ((first >= mids[:-1]) & (first <= mids[1:])).all()  # one sample in each bin
     assert (first - second).abs().min() > 0 and (first - edges).abs().mean() > 0.05  # drawn anew, not the edges
+
+
+class Haze(torch.nn.Module):
+    """Along rays down -z from z = 6: a smooth bump of density about t = 4 (t = 6 - z), its colour changing with t,
+    so that where each sample falls shows in the render."""
+
+    def forward(self, x, d):
+        t = 6.0 - x[..., 2]
+        sigma = 2.0 * torch.exp(-(((t - 4.0) / 0.4) ** 2))
+        return torch.cat([torch.stack([t - 4.0, 4.0 - t, torch.zeros_like(t)], -1), sigma[..., None]], -1)
+
+
+@pytest.mark.parametrize("perturb", [False, True])
+def test_a_rays_own_sample_count_renders_as_a_run_of_that_many_samples(perturb):
+    """counts: rays of 3, 5 and 8 coarse samples of N_coarse 8 (6, 10 and 16 fine of 16). Evenly spaced, each renders
+    as the ray alone with its own N_coarse and N_fine (the coarse pass to 1e-6); the samples past a ray's count
+    wait at far with weight 0. Random (training's), a ray's coarse samples lie one in each of its own bins."""
+    R, N_coarse, N_fine = 3, 8, 16
+    rays_o, rays_d = torch.tensor([[0.0, 0.0, 6.0]]).expand(R, 3), torch.tensor([[0.0, 0.0, -1.0]]).expand(R, 3)
+    far, counts, seen = torch.full((R, 1), 6.0), torch.tensor([3.0, 5.0, 8.0]), []
+
+    class Coarse(Haze):
+        def forward(self, x, d):
+            seen.append(6.0 - x[..., 2])
+            return super().forward(x, d)
+
+    torch.manual_seed(0)
+    seg = ns.Segments(rays_o, rays_d, 2.0, far, s_end=far)  # the interval of the last sample ends at far
+    out = ns.render_rays(Coarse(), Haze(), seg, N_coarse, N_fine, perturb=perturb, counts=counts)
+    for i, (n, n_f) in enumerate([(3, 6), (5, 10), (8, 16)]):
+        z, w, t = out["z_vals"][i], out["weights"][i], seen[0][i]
+        waiting = N_coarse - n + N_fine - n_f
+        assert (t[n:] == 6.0).all() and (t[: n - 1] < 6.0).all()
+        assert (z[z.numel() - waiting :] == 6.0).all() and (w[w.numel() - waiting :] == 0).all()
+        if perturb:
+            edges = torch.linspace(2.0, 6.0, n)
+            mids = torch.cat([edges[:1], 0.5 * (edges[1:] + edges[:-1]), edges[-1:]])
+            assert ((t[:n] >= mids[:-1]) & (t[:n] <= mids[1:])).all() and (t[:n] != edges).all()
+            assert (z[: n + n_f] < 6.0).all()  # its n coarse and n_f fine samples, all before far
+            continue
+        alone = ns.Segments(rays_o[i : i + 1], rays_d[i : i + 1], 2.0, far[i : i + 1], s_end=far[i : i + 1])
+        ref = ns.render_rays(Haze(), Haze(), alone, n, n_f, perturb=False)
+        torch.testing.assert_close(out["rgb_c"][i], ref["rgb_c"][0], atol=1e-6, rtol=0)
+        torch.testing.assert_close(out["acc_c"][i], ref["acc_c"][0], atol=1e-6, rtol=0)
+        torch.testing.assert_close(z[: n + n_f], ref["z_vals"][0], atol=2e-4, rtol=0)  # the PDF floor of the rest
+        torch.testing.assert_close(out["rgb"][i], ref["rgb"][0], atol=2e-5, rtol=0)
+        torch.testing.assert_close(out["acc"][i], ref["acc"][0], atol=5e-5, rtol=0)

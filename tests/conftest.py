@@ -215,7 +215,7 @@ def deterministic_samples():
     """Make training's stratified and inverse-CDF samples the evenly spaced ones, so that a
     step's result depends on its rays alone (not on which process drew which random numbers)."""
     stratified, sample_pdf = ns.stratified, ns.sample_pdf
-    ns.stratified = lambda near, far, R, N, perturb, device: stratified(near, far, R, N, False, device)
+    ns.stratified = lambda near, far, R, N, perturb, device, n=None: stratified(near, far, R, N, False, device, n)
     ns.sample_pdf = lambda bins, weights, N, det=False, u=None: sample_pdf(bins, weights, N, det=True)
 
 

@@ -265,3 +265,15 @@ def test_a_rays_own_sample_count_renders_as_a_run_of_that_many_samples(perturb):
         torch.testing.assert_close(z[: n + n_f], ref["z_vals"][0], atol=2e-4, rtol=0)  # the PDF floor of the rest
         torch.testing.assert_close(out["rgb"][i], ref["rgb"][0], atol=2e-5, rtol=0)
         torch.testing.assert_close(out["acc"][i], ref["acc"][0], atol=5e-5, rtol=0)
+
+
+def test_rays_at_the_full_count_render_as_without_counts_at_any_ratio_of_fine_to_coarse():
+    """counts all N_coarse, 13 coarse and 7 fine (13 * (7 / 13) rounds above 7 in float32): every ray takes its 7
+    fine samples, evenly spaced in u as without counts, and the renders agree."""
+    rays_o, rays_d = torch.tensor([[0.0, 0.0, 6.0]]).expand(2, 3), torch.tensor([[0.0, 0.0, -1.0]]).expand(2, 3)
+    far = torch.full((2, 1), 6.0)
+    seg = ns.Segments(rays_o, rays_d, 2.0, far, s_end=far)
+    full = ns.render_rays(Haze(), Haze(), seg, 13, 7, perturb=False, counts=torch.full((2,), 13.0))
+    ref = ns.render_rays(Haze(), Haze(), seg, 13, 7, perturb=False)
+    for k in ("z_vals", "rgb", "acc"):
+        torch.testing.assert_close(full[k], ref[k], atol=1e-5, rtol=0)

@@ -11,6 +11,7 @@ import io
 import math
 import threading
 import time
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -190,7 +191,9 @@ class Viewer:
             return False
         (watch, version, _, full), image = job, self.render(*job)
         if image is not None and watch.client.client_id in self.watches:  # not a browser that closed meanwhile
-            watch.client.scene.set_background_image(image, format="jpeg", jpeg_quality=90)
+            with warnings.catch_warnings():  # nor one that closed before viser told us: its frame is dropped, rightly
+                warnings.filterwarnings("ignore", "Queued a BackgroundImageMessage on a closed connection")
+                watch.client.scene.set_background_image(image, format="jpeg", jpeg_quality=90)
             watch.shown, self.frames = (version, full, self.it), self.frames + 1
         return True
 

@@ -277,19 +277,28 @@ def test_a_drag_in_the_page_brings_a_new_frame(viewing):
     assert psnr_to_render(after, v, watch, r) >= 30.0
 
 
-def test_a_run_watched_in_the_browser_goes_on_when_the_browser_closes(scene, chromium, tmp_path, monkeypatch):
-    """train --view: the browser sees frames of the run, the browser closes, and the run trains on to its end."""
-    seen, watched, closed = [], threading.Event(), threading.Event()
-    between_steps = viewer.Viewer.between_steps
+def test_a_run_watched_in_the_browser_goes_on_when_the_browser_closes(scene, chromium, tmp_path, monkeypatch, recwarn):
+    """train --view: the browser sees frames of the run, the browser closes, and the run trains on to its end. viser
+    tells the viewer of the closing late here, after a frame went to the closed connection: it is dropped silently."""
+    seen, watched, closed, told = [], threading.Event(), threading.Event(), []
+    between_steps, disconnect = viewer.Viewer.between_steps, viewer.Viewer.disconnect
 
     def step_and_wait(self, it):  # hold training at iteration 10 until the page shows a frame, at 20 until it closed
         seen.append((it, self))
         between_steps(self, it)
-        while it == 10 and not watched.is_set() or it == 20 and not closed.is_set():
+        while it == 10 and not watched.is_set() or it == 20 and not (closed.is_set() and told):
             time.sleep(0.01)
             between_steps(self, it)
+        if it == 20:  # closed, and viser has called disconnect: a frame to the closed browser, then the news
+            frames = self.frames
+            self.refresh()
+            while self.frames == frames:
+                time.sleep(0.01)
+                between_steps(self, it)
+            disconnect(self, told[0])
 
     monkeypatch.setattr(viewer.Viewer, "between_steps", step_and_wait)
+    monkeypatch.setattr(viewer.Viewer, "disconnect", lambda self, client: told.append(client))
     cfg = tiny_config(scene, tmp_path, n_iters=30, i_save=30, testskip=0)
     urls = []
     monkeypatch.setattr(ns.runtime, "log", lambda text: urls.append(text.split()[1]) if text[:7] == "viewer:" else 0)
@@ -308,4 +317,5 @@ def test_a_run_watched_in_the_browser_goes_on_when_the_browser_closes(scene, chr
     assert not training.is_alive()
     assert torch.load(tmp_path / "run" / "latest.pt", weights_only=True)["iter"] == 30
     v = seen[-1][1]
-    assert [it for it, _ in seen] == list(range(1, 31)) and v.frames >= 1 and v.closed  # closed at the end
+    assert [it for it, _ in seen] == list(range(1, 31)) and v.frames >= 2 and v.closed  # closed at the end
+    assert not v.watches and not [w for w in recwarn if "closed connection" in str(w.message)]

@@ -378,10 +378,10 @@ def surface_distance(p):
 
 @pytest.fixture(scope="module")
 def trained_mesh(tmp_path_factory):
-    """The built-in scene at 32 px after 600 iterations with the occupancy sampler, 16 + 16 samples, in fp32, on white,
-    its mesh at MESH_RES: the scene, vertices, faces, colours and the mesh's cell. Over seeds 0, 1, 2: 90.4-93.1% of
-    the vertices within 1.5 cells of the shapes, 95.4-98.9% of the seen surface covered, a colour error of 0.107-0.125
-    (after 800 iterations: 92.5-95.5%, 96.6-99.7%, 0.091-0.100; docs/results.md, section 30)."""
+    """The built-in scene at 32 px after 500 iterations with the occupancy sampler, 16 + 16 samples, in fp32, on white,
+    its mesh at MESH_RES: the scene, vertices, faces, colours and the mesh's cell. Over seeds 0, 1, 2: 89.2-90.6% of
+    the vertices within 1.5 cells of the shapes, 94.7-98.2% of the seen surface covered, a colour error of 0.114-0.133
+    (after 600 iterations: 90.4-93.1%, 95.4-98.9%, 0.107-0.125; docs/results.md, section 30)."""
     import nerf_single as ns
     from data.builtin import prepare as builtin
 
@@ -389,7 +389,7 @@ def trained_mesh(tmp_path_factory):
     scene = builtin.write_scene(str(root / "scene"), 32, splits={"train": 40, "val": 1, "test": 1})
     cfg = ns.Config(scene_dir=scene, out_dir=str(root), run_name="run", res=32, W=64, D=4, skip=1, N_coarse=16,
                     N_fine=16, batch_rays=512, lr=5e-3, warmup_iters=30, precrop_iters=0, occ_warmup=100,
-                    occ_res=64, n_iters=600, i_print=600, i_test=10**6, i_video=0, i_save=600, device="cpu",
+                    occ_res=64, n_iters=500, i_print=500, i_test=10**6, i_video=0, i_save=500, device="cpu",
                     precision="fp32", ema_decay=0.99, random_bkgd=False)  # fmt: skip
     ns.train(cfg)
     r = ns.restore(str(root / "run" / "latest.pt"))

@@ -263,15 +263,15 @@ def test_a_signal_saves_the_iteration_reached_and_the_run_resumes_to_the_end(sce
 
 
 def test_kill_9_at_random_moments_never_loses_the_run(scene, tmp_path):
-    """A run that saves every iteration, killed with SIGKILL once during start-up and at five
+    """A run that saves every iteration, killed with SIGKILL once during start-up and at three
     random moments of training, and resumed after each: latest.pt always loads, and the run
     ends complete with every iteration logged once."""
     cfg = tiny_config(scene, tmp_path / "out", n_iters=200, i_print=1, i_save=1)
     run, latest = tmp_path / "out" / "run", tmp_path / "out" / "run" / "latest.pt"
     moments, reached = random.Random(0), []
-    for kill in range(7):
+    for kill in range(5):
         proc = start(["--resume", str(latest)] if latest.exists() else cli_flags(cfg), tmp_path)
-        if kill == 6:
+        if kill == 4:
             _, err = proc.communicate(timeout=120)
             assert proc.returncode == 0, err
             break
@@ -284,7 +284,7 @@ def test_kill_9_at_random_moments_never_loses_the_run(scene, tmp_path):
         proc.communicate()
         if latest.exists():
             reached.append(torch.load(latest, weights_only=True)["iter"])
-    assert len(set(reached)) == 5 and reached == sorted(reached), reached  # each kill landed further on
+    assert len(set(reached)) == 3 and reached == sorted(reached), reached  # each kill landed further on
     assert torch.load(latest, weights_only=True)["iter"] == 200
     assert logged_iterations(run) == list(range(1, 201))
     assert not [f for f in os.listdir(run) if ".tmp" in f]

@@ -292,7 +292,7 @@ def test_a_run_watched_in_the_browser_goes_on_when_the_browser_closes(scene, chr
         if it == 20:  # closed, and viser has called disconnect: a frame to the closed browser, then the news
             frames = self.frames
             self.refresh()
-            while self.frames == frames:
+            while self.frames == frames and not self.closed:
                 time.sleep(0.01)
                 between_steps(self, it)
             disconnect(self, told[0])

@@ -416,7 +416,7 @@ def render_rays(coarse, fine, seg, N_coarse, N_fine, perturb=True, white_bkgd=Tr
         inner = torch.where(torch.arange(N_coarse - 2, device=device) < counts[:, None] - 2, inner, 0.0)
         s_mid = torch.minimum(s_mid, s_mid.gather(-1, counts[:, None].long() - 2))
         j, n_f = torch.arange(N_fine, device=device), (counts[:, None] * N_fine / N_coarse).ceil()
-        u = torch.rand(R, N_fine, device=device) if perturb else (j / (n_f - 1).clamp(min=1)).clamp(max=1.0)
+        u = None if perturb else (j / (n_f - 1).clamp(min=1)).clamp(max=1.0)  # random: sample_pdf's own draw
     s_f = sample_pdf(s_mid, inner, N_fine, det=not perturb, u=u)
     if counts is not None:  # its n_f fine samples, random or evenly spaced in u; the others wait at far
         s_f = torch.where(j < n_f, s_f, seg.s_far)
